@@ -252,7 +252,10 @@ class RunRecorder:
         self._last_flush = 0.0
         self._next_index = 0
         self._rows_written = 0
-        self._buffer: list[tuple[int, dict[str, np.ndarray], np.ndarray | None]] = []
+        # Rows wait in preallocated arrays (one copy per block) until they are written.
+        self._buf = {name: np.empty(MAX_BUFFER_ROWS, dtype=np.float64)
+                     for name in ("sample_index", *self.settings.channels)}
+        self._buf_contact = np.empty(MAX_BUFFER_ROWS if sim else 0, dtype=np.bool_)
         self._buffered_rows = 0
         self.flush_count = 0
 
@@ -451,12 +454,20 @@ class RunRecorder:
             rate = s.sample_rate_hz
             self.add_event("gap", self._next_index / rate, first / rate, float(lost),
                            f"{lost} samples missing before index {first}")
-        if n == 0:
-            self._next_index = first
-            self._maybe_flush()
-            return
-        self._buffer.append((first, arrays, contact))
-        self._buffered_rows += n
+        self._next_index = first
+        pos = 0
+        while pos < n:  # a block larger than the buffer is written in pieces
+            if self._buffered_rows == MAX_BUFFER_ROWS:
+                self.flush()
+            b0 = self._buffered_rows
+            m = min(n - pos, MAX_BUFFER_ROWS - b0)
+            self._buf["sample_index"][b0:b0 + m] = np.arange(first + pos, first + pos + m)
+            for name, a in arrays.items():
+                self._buf[name][b0:b0 + m] = a[pos:pos + m]
+            if contact is not None:
+                self._buf_contact[b0:b0 + m] = contact[pos:pos + m]
+            self._buffered_rows += m
+            pos += m
         self._next_index = first + n
         self._maybe_flush()
 
@@ -470,21 +481,17 @@ class RunRecorder:
         f = self._require_open("flush")
         s = self.settings
         data = f["entry/data"]
-        if self._buffer:
-            idx = np.concatenate([
-                np.arange(first, first + next(iter(cols.values())).shape[0], dtype=np.int64)
-                for first, cols, _ in self._buffer
-            ])
+        m = self._buffered_rows
+        if m:
+            idx = self._buf["sample_index"][:m].astype(np.int64)
             _append_rows(data["sample_index"], idx)
             # time_s = sample_index / f_s: the DAQ sample clock is the only clock.
-            _append_rows(data["time_s"], idx / s.sample_rate_hz)
+            _append_rows(data["time_s"], self._buf["sample_index"][:m] / s.sample_rate_hz)
             for name in s.channels:
-                _append_rows(data[name], np.concatenate([c[name] for _, c, _ in self._buffer]))
+                _append_rows(data[name], self._buf[name][:m])
             if s.sim:
-                contacts = [c for _, _, c in self._buffer if c is not None]
-                _append_rows(f["entry/sim/contact"], np.concatenate(contacts))
-            self._rows_written += idx.shape[0]
-            self._buffer.clear()
+                _append_rows(f["entry/sim/contact"], self._buf_contact[:m])
+            self._rows_written += m
             self._buffered_rows = 0
         now = self._clock()
         f["entry/live/samples_written"][()] = np.int64(self._rows_written)
