@@ -1,0 +1,677 @@
+"""The stagelab operator console (Textual).
+
+Threads: the UI thread never touches a device. Device polling (4 Hz), pre-run checks, starting a
+run, sim-control calls and the emergency stop run in thread workers; their results come back as
+worker-state messages. The engine's worker thread pushes live blocks straight into a LiveBuffer
+(a copy under a short lock); the live view redraws from it at 15 Hz.
+
+EMERGENCY STOP is an App-level *priority* binding (F12 and Ctrl+E), so it fires on every screen,
+inside modal dialogs and text inputs, whatever has focus.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+from textual import on
+from textual.app import App, ComposeResult, SystemCommand
+from textual.binding import Binding
+from textual.containers import Grid, Horizontal, Vertical, VerticalScroll
+from textual.screen import Screen
+from textual.widgets import (
+    Button,
+    DataTable,
+    Footer,
+    Input,
+    Label,
+    ProgressBar,
+    RichLog,
+    Select,
+    Static,
+    TabbedContent,
+    TabPane,
+)
+from textual.worker import Worker, WorkerState
+
+from app.tui.backend import ConsoleBackend, RigSnapshot, describe_error
+from app.tui.catalog import (
+    CAMPAIGN,
+    DEFAULT_CAMPAIGN,
+    check_lines,
+    load_campaign_file,
+    result_lines,
+    separation_count,
+)
+from app.tui.form import ProtocolForm
+from app.tui.live import LiveBuffer
+from app.tui.liveview import LiveView
+from app.tui.screens import HelpScreen, OperatorStepScreen
+
+SIM_FAULTS = (("sensor_unplugged", "Unplug sensor"), ("amplifier_trip", "Trip amplifier"),
+              ("stream_stall", "Stall stream"), ("clear", "Clear faults"))
+
+TABS = ("tab-run", "tab-live", "tab-devices", "tab-results", "tab-sim", "tab-log")
+
+#: Run states after which a handle is finished (app.engine.Progress.state).
+FINAL_STATES = frozenset({"complete", "aborted", "failed"})
+
+
+@dataclass
+class HistoryEntry:
+    """One finished run of this session."""
+
+    when: str
+    protocol: str
+    status: str
+    file: str
+    abort_reason: str
+    results: dict[str, Any] = field(default_factory=dict)
+    separations: int = 0
+
+
+def _fmt(value: float | None, spec: str = ".2f", unit: str = "") -> str:
+    if value is None:
+        return "—"
+    return f"{value:{spec}}{unit}"
+
+
+class ConsoleApp(App[int]):
+    """The operator console over one ConsoleBackend (a rig session and its run engine)."""
+
+    CSS_PATH = "console.tcss"
+    TITLE = "stagelab"
+    BINDINGS = [
+        Binding("f12,ctrl+e", "emergency_stop", "E-STOP", priority=True, show=True),
+        Binding("f1,question_mark", "help", "Help"),
+        Binding("f2", "check", "Check"),
+        Binding("f5", "start", "Start"),
+        Binding("f6", "pause_resume", "Pause/Resume"),
+        Binding("f8", "abort", "Abort"),
+        Binding("1", "tab('tab-run')", "Run", show=False),
+        Binding("2", "tab('tab-live')", "Live", show=False),
+        Binding("3", "tab('tab-devices')", "Devices", show=False),
+        Binding("4", "tab('tab-results')", "Results", show=False),
+        Binding("5", "tab('tab-sim')", "Sim", show=False),
+        Binding("6", "tab('tab-log')", "Log", show=False),
+        Binding("ctrl+q", "quit", "Quit", priority=True, show=False),
+    ]
+
+    def __init__(self, backend: ConsoleBackend, *, protocols: dict[str, type[BaseModel]],
+                 campaign_model: type[BaseModel] | None = None,
+                 campaign_loader: Any = None, poll_hz: float = 4.0,
+                 refresh_hz: float = 15.0, live_window_s: float = 2.0,
+                 operator: str = "console") -> None:
+        super().__init__()
+        self.backend = backend
+        self.protocols = protocols
+        self.campaign_model = campaign_model
+        self.campaign_loader = campaign_loader
+        self.poll_hz = poll_hz
+        self.refresh_hz = refresh_hz
+        self.live_window_s = live_window_s
+        self.operator = operator
+        self.live = LiveBuffer()
+        self.handle: Any = None
+        self.history: list[HistoryEntry] = []
+        self.last_snapshot = RigSnapshot()
+        self.last_check: tuple[bool, list[tuple[str, str]]] | None = None
+        self.estop_count = 0
+        self.estop_active = False
+        self._polling = False
+        self._starting = False
+        self._run_events = 0
+        self._run_started_s = 0.0
+        self._kind = next(iter(protocols), CAMPAIGN)
+
+    # -- layout ----------------------------------------------------------------------------
+    def compose(self) -> ComposeResult:
+        yield Static("no run", id="sep-banner", classes="-idle")
+        yield Static("", id="status")
+        with TabbedContent(id="tabs", initial="tab-run"):
+            with TabPane("1 Run", id="tab-run"), Horizontal(id="run-pane"):
+                with VerticalScroll(id="form-pane"):
+                    options = [(k, k) for k in self.protocols]
+                    if self.campaign_model is not None or self.campaign_loader is not None:
+                        options.append(("campaign file", CAMPAIGN))
+                    yield Select(options, value=self._kind, allow_blank=False,
+                                 compact=True, id="protocol-select")
+                    yield Input(str(DEFAULT_CAMPAIGN), id="campaign-path", compact=True,
+                                placeholder="campaign file (.toml)")
+                    yield Vertical(id="form-holder")
+                with Vertical(id="control-pane"):
+                    yield Static("Press F2 to check the protocol.", id="checks")
+                    with Grid(id="run-buttons"):
+                        yield Button("Check F2", id="btn-check", compact=True)
+                        yield Button("Start F5", id="btn-start", compact=True, variant="success")
+                        yield Button("Pause F6", id="btn-pause", compact=True)
+                        yield Button("Abort F8", id="btn-abort", compact=True, variant="error")
+                    yield ProgressBar(total=1.0, show_eta=False, id="progress")
+                    yield Static("idle", id="progress-text")
+            with TabPane("2 Live", id="tab-live"):
+                yield LiveView(self.live, window_s=self.live_window_s,
+                               refresh_hz=self.refresh_hz, id="live-view")
+                yield RichLog(id="event-log", max_lines=500, markup=True, wrap=False)
+            with TabPane("3 Devices", id="tab-devices"):
+                yield DataTable(id="devices-table", cursor_type="row")
+                yield Static("", id="live-state")
+                with Horizontal(id="amp-buttons"):
+                    yield Button("Enable amplifier", id="btn-amp-enable")
+                    yield Button("Reset trip", id="btn-amp-reset")
+                    yield Button("Disable", id="btn-amp-disable")
+            with TabPane("4 Results", id="tab-results"), VerticalScroll():
+                yield Static("No run yet.", id="result-summary")
+                yield DataTable(id="history-table", cursor_type="row")
+            with TabPane("5 Sim", id="tab-sim"), VerticalScroll(id="sim-pane"):
+                if self.backend.sim:
+                    yield Label("Offset Δy (mm), 0–7")
+                    with Horizontal(classes="sim-row"):
+                        yield Input("0", id="sim-offset", type="number")
+                        yield Button("Set Δy", id="btn-sim-offset")
+                    yield Label("Preload (N): tighten or loosen the screw")
+                    with Horizontal(classes="sim-row"):
+                        yield Input("10", id="sim-preload", type="number")
+                        yield Button("Set preload", id="btn-sim-preload")
+                    yield Label("Inject a fault")
+                    with Horizontal(classes="sim-row"):
+                        for kind, text in SIM_FAULTS:
+                            yield Button(text, id=f"btn-fault-{kind}")
+                    yield Static("", id="sim-state")
+                else:
+                    yield Static("Hardware rig: sim controls are only available on the "
+                                 "simulated rig.")
+            with TabPane("6 Log", id="tab-log"):
+                yield RichLog(id="log", max_lines=2000, markup=True, wrap=True)
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.title = f"stagelab · {self.backend.label}"
+        table = self.query_one("#devices-table", DataTable)
+        table.add_columns("device", "name", "backend", "address", "link", "detail")
+        hist = self.query_one("#history-table", DataTable)
+        hist.add_columns("time", "protocol", "status", "max µm", "hyst %", "FNF Hz", "sep",
+                         "file")
+        self._show_form(self._kind)
+        self.set_interval(1.0 / self.poll_hz, self._poll_tick)
+        self.set_interval(0.1, self._run_tick)
+        self._poll_tick()
+        self._update_status()
+        self.log_line(f"console on {self.backend.label}; records in {self.backend.out_dir}")
+
+    # -- helpers ---------------------------------------------------------------------------
+    def log_line(self, text: str, style: str = "") -> None:
+        stamp = time.strftime("%H:%M:%S")
+        markup = f"[{style}]{text}[/]" if style else text
+        self.query_one("#log", RichLog).write(f"[dim]{stamp}[/] {markup}")
+
+    def error(self, text: str, title: str = "error") -> None:
+        """Show an error as a notification (and in the log), never as a traceback."""
+        self.notify(text, title=title, severity="error", timeout=8)
+        self.log_line(text, "red")
+
+    @property
+    def run_active(self) -> bool:
+        return self.handle is not None or self._starting
+
+    def form(self) -> ProtocolForm | None:
+        forms = self.query(ProtocolForm)
+        return forms.first() if forms else None
+
+    def _show_form(self, kind: str) -> None:
+        self._kind = kind
+        holder = self.query_one("#form-holder", Vertical)
+        holder.remove_children()
+        campaign = kind == CAMPAIGN
+        self.query_one("#campaign-path", Input).display = campaign
+        if not campaign:
+            holder.mount(ProtocolForm(kind, self.protocols[kind], id="protocol-form"))
+        self.last_check = None
+        self.query_one("#checks", Static).update("Press F2 to check the protocol.")
+
+    def build_protocol(self) -> Any | None:
+        """The protocol in the form (or the campaign file), validated; None if invalid."""
+        if self._kind == CAMPAIGN:
+            path = Path(self.query_one("#campaign-path", Input).value.strip())
+            try:
+                if self.campaign_loader is not None:
+                    return self.campaign_loader(path)
+                return load_campaign_file(path, self.campaign_model)
+            except (OSError, ValueError, ValidationError) as exc:
+                self.error(f"campaign file {path}: {exc}", "campaign")
+                return None
+        form = self.form()
+        if form is None:
+            return None
+        protocol = form.build()
+        if protocol is None:
+            errors = form.errors()
+            self.notify("; ".join(f"{k}: {v}" for k, v in errors.items()),
+                        title="invalid parameters", severity="error", timeout=8)
+        return protocol
+
+    # -- events ----------------------------------------------------------------------------
+    @on(Select.Changed, "#protocol-select")
+    def _protocol_changed(self, event: Select.Changed) -> None:
+        if isinstance(event.value, str) and event.value != self._kind:
+            self._show_form(event.value)
+
+    @on(Input.Changed, "#protocol-form Input")
+    def _field_changed(self) -> None:
+        # Any edit makes the last check stale; validate as the operator types.
+        self.last_check = None
+        form = self.form()
+        if form is not None:
+            form.build()
+
+    @on(Button.Pressed)
+    def _button(self, event: Button.Pressed) -> None:
+        bid = event.button.id or ""
+        actions = {"btn-check": self.action_check, "btn-start": self.action_start,
+                   "btn-pause": self.action_pause_resume, "btn-abort": self.action_abort,
+                   "btn-sim-offset": self.action_sim_offset,
+                   "btn-sim-preload": self.action_sim_preload,
+                   "btn-amp-enable": lambda: self.action_amplifier("enable"),
+                   "btn-amp-reset": lambda: self.action_amplifier("reset_trip"),
+                   "btn-amp-disable": lambda: self.action_amplifier("disable")}
+        if bid in actions:
+            actions[bid]()
+        elif bid.startswith("btn-fault-"):
+            self.action_sim_fault(bid.removeprefix("btn-fault-"))
+
+    def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
+        worker = event.worker
+        if event.state == WorkerState.ERROR:
+            err = worker.error
+            if worker.name == "poll":
+                self._polling = False
+            if worker.name == "start":
+                self._starting = False
+            self.error(describe_error(err) if err is not None else "worker failed", worker.name)
+            return
+        if event.state != WorkerState.SUCCESS:
+            return
+        handler = {"poll": self._poll_done, "check": self._check_done,
+                   "start": self._start_done, "estop": self._estop_done,
+                   "sim": self._sim_done, "amplifier": self._amplifier_done}.get(worker.name)
+        if handler is not None:
+            handler(worker.result)
+
+    # -- device polling --------------------------------------------------------------------
+    def _poll_tick(self) -> None:
+        if self._polling:
+            return
+        self._polling = True
+        running = self.handle is not None
+        snap = self.live.snapshot(0.05) if running else None
+        kwargs = {}
+        if snap is not None and not snap.empty:
+            kwargs = dict(live_displacement_um=snap.last("displacement_um"),
+                          live_command_v=snap.last("command_v"),
+                          live_amplifier_v=snap.last("amplifier_v"))
+        self.run_worker(lambda: self.backend.poll(running=running, **kwargs), name="poll",
+                        group="poll", thread=True, exit_on_error=False)
+
+    def _poll_done(self, snap: RigSnapshot) -> None:
+        self._polling = False
+        previous = {e for e in self.last_snapshot.errors}
+        self.last_snapshot = snap
+        for err in snap.errors:
+            if err not in previous:  # notify each new problem once, not 4 times a second
+                self.error(err, "device")
+        table = self.query_one("#devices-table", DataTable)
+        table.clear()
+        for row in snap.devices:
+            table.add_row(row.role, row.name, row.backend, row.address,
+                          "connected" if row.connected else "DISCONNECTED", row.detail)
+        amp = ("TRIPPED" if snap.amplifier_tripped else
+               "enabled" if snap.amplifier_enabled else
+               "disabled" if snap.amplifier_enabled is not None else "—")
+        preload = (f"{snap.preload_n:.2f} ± {snap.preload_uncertainty_n:.2f} N"
+                   if snap.preload_n is not None and snap.preload_uncertainty_n is not None
+                   else "—")
+        lines = [
+            f"command (AO)   {_fmt(snap.command_v, '.3f', ' V')}",
+            f"amplifier out  {_fmt(snap.amplifier_v, '.2f', ' V')}   [{amp}]",
+            f"displacement   {_fmt(snap.displacement_um, '.2f', ' µm')}   sensor range use "
+            f"{_fmt(snap.sensor_range_pct, '.1f', ' %')}"
+            + ("  OVER RANGE" if snap.sensor_over_range else ""),
+            f"torque         {_fmt(snap.torque_nm, '.4f', ' N·m')}   preload estimate {preload}",
+            f"offset Δy      {_fmt(snap.offset_mm, '.2f', ' mm')}",
+        ]
+        self.query_one("#live-state", Static).update("\n".join(lines))
+        if self.backend.sim and snap.sim_state:
+            state = ", ".join(f"{k}: {v}" for k, v in snap.sim_state.items())
+            self.query_one("#sim-state", Static).update(f"sim state — {state}")
+        self._update_status()
+
+    def _update_status(self) -> None:
+        snap = self.last_snapshot
+        state = "idle"
+        if self.handle is not None:
+            p = self._progress()
+            if p is not None:
+                state = f"{p.state} {100 * p.fraction:.0f}% rem {p.remaining_s:.1f}s"
+        elif self._starting:
+            state = "starting"
+        amp = ("TRIP" if snap.amplifier_tripped else "on" if snap.amplifier_enabled else "off")
+        rig = "SIM" if self.backend.sim else "HW"
+        text = (f"{rig} │ {state} │ cmd {_fmt(snap.command_v, '.2f')} V │ amp "
+                f"{_fmt(snap.amplifier_v, '.1f')} V {amp} │ {_fmt(snap.displacement_um, '.1f')}"
+                f" µm │ F12/^E E-STOP")
+        self.query_one("#status", Static).update(text)
+
+    # -- checks and run control ------------------------------------------------------------
+    def action_check(self) -> None:
+        """Run the pre-run checks for the protocol in the form (worker thread)."""
+        protocol = self.build_protocol()
+        if protocol is None:
+            return
+        self.query_one("#checks", Static).update("checking…")
+        self.run_worker(lambda: self.backend.engine.check(protocol), name="check",
+                        group="check", thread=True, exit_on_error=False)
+
+    def _show_check(self, report: Any) -> bool:
+        ok, lines = check_lines(report)
+        self.last_check = (ok, lines)
+        marks = {"ok": "[green]✔[/]", "warning": "[yellow]▲[/]", "error": "[red]✘[/]"}
+        head = "[b green]checks passed[/]" if ok else "[b red]checks FAILED — start refused[/]"
+        body = "\n".join(f"{marks.get(lv, '•')} {text}" for lv, text in lines)
+        self.query_one("#checks", Static).update(f"{head}\n{body}")
+        return ok
+
+    def _check_done(self, report: Any) -> None:
+        self._show_check(report)
+
+    def action_start(self) -> None:
+        """Check, then start the protocol (refused while a run is active)."""
+        if self.run_active:
+            self.notify("a run is already active", severity="warning")
+            return
+        if self.estop_active:
+            self.estop_active = False
+        protocol = self.build_protocol()
+        if protocol is None:
+            return
+        self._starting = True
+        self.live.clear()
+        self._run_events = 0
+        self.query_one("#event-log", RichLog).clear()
+        self._set_banner("starting…", "-idle")
+        self.query_one("#checks", Static).update("checking…")
+        metadata = {"operator": self.operator, "source": "console"}
+
+        def start() -> tuple[Any, Any]:
+            report = self.backend.engine.check(protocol)
+            ok, _ = check_lines(report)
+            if not ok:
+                return report, None
+            handle = self.backend.engine.start(protocol, operator_step=self._operator_step,
+                                               metadata=metadata)
+            handle.subscribe(self.live.push)
+            return report, handle
+
+        self.run_worker(start, name="start", group="start", thread=True, exit_on_error=False)
+
+    def _start_done(self, result: tuple[Any, Any]) -> None:
+        self._starting = False
+        report, handle = result
+        ok = self._show_check(report)
+        if handle is None or not ok:
+            self._set_banner("start refused by the pre-run checks", "-idle")
+            self.error("start refused by the pre-run checks (see the Run tab)", "checks")
+            return
+        self.handle = handle
+        self._run_started_s = time.monotonic()
+        self.log_line(f"run started: {self._kind}", "bold")
+        self._set_banner("● running — contact OK, no separation", "-ok")
+        self.action_tab("tab-live")
+
+    def _progress(self) -> Any:
+        try:
+            return self.handle.progress() if self.handle is not None else None
+        except (AttributeError, RuntimeError) as exc:
+            self.log_line(f"progress unavailable: {exc}", "yellow")
+            return None
+
+    def _run_tick(self) -> None:
+        """10 Hz: progress, new separation events, end of run."""
+        for ev in self.live.take_new_events():
+            self._run_events += 1
+            end = f"{ev.end_s:.4f}" if ev.end_s is not None else "…"
+            text = (f"SEPARATION #{self._run_events} t={ev.start_s:.4f}–{end} s "
+                    f"severity {ev.severity:.2f} {ev.detail}")
+            self.query_one("#event-log", RichLog).write(f"[b red]{text}[/]")
+            self.log_line(text, "red")
+        handle = self.handle
+        if handle is None:
+            return
+        p = self._progress()
+        if p is not None:
+            self.query_one("#progress", ProgressBar).update(total=1.0, progress=p.fraction)
+            self.query_one("#progress-text", Static).update(
+                f"{p.state} · {p.segment}\nelapsed {p.elapsed_s:.1f} s · remaining "
+                f"{p.remaining_s:.1f} s")
+            self.query_one("#btn-pause", Button).label = (
+                "Resume F6" if p.state == "paused" else "Pause F6")
+        if self._run_events and not self.estop_active:
+            last = self.live.snapshot(0.0).events
+            t_last = last[-1].start_s if last else float("nan")
+            self._set_banner(f"▲▲ SEPARATION ×{self._run_events} — last at t={t_last:.3f} s "
+                             f"— increase the preload ▲▲", "-separated")
+        if getattr(handle, "done", False):
+            self._finish_run(handle)
+        self._update_status()
+
+    def _finish_run(self, handle: Any) -> None:
+        self.handle = None
+        try:
+            outcome = handle.wait(0.0)
+        except TimeoutError:
+            outcome = None
+        results = outcome if isinstance(outcome, list) else [outcome]
+        for res in results:
+            if res is None:
+                continue
+            entry = HistoryEntry(when=time.strftime("%H:%M:%S"), protocol=str(res.protocol),
+                                 status=str(res.status), file=str(res.file),
+                                 abort_reason=str(res.abort_reason or ""),
+                                 results=dict(res.results or {}),
+                                 separations=separation_count(dict(res.results or {}),
+                                                              list(res.events or [])))
+            self._add_history(entry)
+        self.query_one("#progress-text", Static).update(
+            f"finished: {self.history[-1].status}" if self.history else "finished")
+        if self.history:
+            last = self.history[-1]
+            sev = "information" if last.status == "complete" else "warning"
+            self.notify(f"{last.protocol}: {last.status} {last.abort_reason}".strip(),
+                        title="run finished", severity=sev)
+            if not self._run_events and not self.estop_active:
+                if last.separations:
+                    self._run_events = last.separations
+                    self._set_banner(f"▲▲ SEPARATION ×{last.separations} (analysis) ▲▲",
+                                     "-separated")
+                else:
+                    self._set_banner(f"run {last.status} — no separation", "-idle")
+        self.action_tab("tab-results")
+
+    def _add_history(self, entry: HistoryEntry) -> None:
+        self.history.append(entry)
+        r = entry.results
+
+        def num(key: str) -> str:
+            v = r.get(key)
+            return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else "—"
+
+        self.query_one("#history-table", DataTable).add_row(
+            entry.when, entry.protocol, entry.status, num("max_displacement_um"),
+            num("hysteresis_pct"), num("fnf_hz"), str(entry.separations), entry.file)
+        lines = [f"[b]{entry.protocol}[/] — status [b]{entry.status}[/]"
+                 + (f" ({entry.abort_reason})" if entry.abort_reason else ""),
+                 f"file: {entry.file}", f"separation events: {entry.separations}", ""]
+        lines += [f"{label:32} {value}" for label, value in result_lines(r)]
+        self.query_one("#result-summary", Static).update("\n".join(lines))
+        self.log_line(f"run {entry.status}: {entry.protocol} → {entry.file}", "bold")
+
+    def action_pause_resume(self) -> None:
+        if self.handle is None:
+            self.notify("no run to pause", severity="warning")
+            return
+        p = self._progress()
+        try:
+            if p is not None and p.state == "paused":
+                self.handle.resume()
+                self.log_line("resumed")
+            else:
+                self.handle.pause()
+                self.log_line("pause requested (at the next segment boundary)")
+        except RuntimeError as exc:
+            self.error(str(exc), "pause")
+
+    def action_abort(self) -> None:
+        if self.handle is None:
+            self.notify("no run to abort", severity="warning")
+            return
+        self.handle.abort("operator abort (console)")
+        self.log_line("abort requested: output ramps to 0 V", "yellow")
+
+    def _operator_step(self, step: Any) -> bool:
+        """Called by the engine's worker thread: ask the operator, block until answered."""
+        answer: concurrent.futures.Future[bool] = concurrent.futures.Future()
+
+        def show() -> None:
+            self.push_screen(OperatorStepScreen(step),
+                             callback=lambda ok: answer.set_result(bool(ok)))
+
+        self.call_from_thread(show)
+        while True:
+            try:
+                return answer.result(timeout=0.2)
+            except TimeoutError:
+                if self.estop_active or not self.is_running:
+                    return False
+
+    # -- emergency stop --------------------------------------------------------------------
+    def action_emergency_stop(self) -> None:
+        """Abort everything and drive the output to 0 V (priority binding: always works)."""
+        self.estop_count += 1
+        self.estop_active = True
+        self._set_banner("■ EMERGENCY STOP — driving the output to 0 V …", "-estop")
+        run_active = self.run_active
+        self.run_worker(lambda: self.backend.emergency_stop(run_active=run_active),
+                        name="estop", group="estop", thread=True, exit_on_error=False)
+
+    def _estop_done(self, errors: list[str]) -> None:
+        for err in errors:
+            self.error(err, "E-STOP")
+        text = ("■ EMERGENCY STOP — output at 0 V, amplifier disabled" if not errors else
+                "■ EMERGENCY STOP — errors: check the rig!")
+        self._set_banner(text, "-estop")
+        self.notify(text, title="emergency stop", severity="error" if errors else "warning")
+        self.log_line(text, "b red")
+        self._poll_tick()
+
+    def _set_banner(self, text: str, cls: str) -> None:
+        banner = self.query_one("#sep-banner", Static)
+        banner.update(text)
+        for c in ("-idle", "-ok", "-separated", "-estop"):
+            banner.set_class(c == cls, c)
+
+    # -- sim and amplifier -----------------------------------------------------------------
+    def _number(self, input_id: str, name: str) -> float | None:
+        text = self.query_one(input_id, Input).value.strip()
+        try:
+            return float(text)
+        except ValueError:
+            self.error(f"{name}: {text!r} is not a number", "sim")
+            return None
+
+    def action_sim_offset(self) -> None:
+        value = self._number("#sim-offset", "offset Δy (mm)")
+        if value is not None:
+            self._sim("set_offset_mm", value)
+
+    def action_sim_preload(self) -> None:
+        value = self._number("#sim-preload", "preload (N)")
+        if value is not None:
+            self._sim("set_preload_n", value)
+
+    def action_sim_fault(self, kind: str) -> None:
+        self._sim("inject_fault", kind)
+
+    def _sim(self, method: str, *args: Any) -> None:
+        if not self.backend.sim:
+            self.notify("sim controls are only on the simulated rig", severity="warning")
+            return
+
+        def call() -> str:
+            self.backend.sim_call(method, *args)
+            return f"sim: {method}({', '.join(map(str, args))}) done"
+
+        self.run_worker(call, name="sim", group="sim", thread=True, exit_on_error=False)
+
+    def _sim_done(self, text: str) -> None:
+        self.notify(text, title="sim control")
+        self.log_line(text)
+
+    def action_amplifier(self, method: str) -> None:
+        def call() -> str:
+            self.backend.amplifier_call(method)
+            return f"amplifier: {method} done"
+
+        self.run_worker(call, name="amplifier", group="amplifier", thread=True,
+                        exit_on_error=False)
+
+    def _amplifier_done(self, text: str) -> None:
+        if text.endswith("enable done") or text.endswith("reset_trip done"):
+            self.estop_active = False
+            self._set_banner("amplifier ready", "-idle")
+        self.notify(text)
+        self.log_line(text)
+
+    # -- navigation, help, palette, quit ---------------------------------------------------
+    def action_tab(self, tab: str) -> None:
+        self.query_one("#tabs", TabbedContent).active = tab
+
+    def action_help(self) -> None:
+        if not isinstance(self.screen, HelpScreen):
+            self.push_screen(HelpScreen())
+
+    async def action_quit(self) -> None:
+        if self.run_active:
+            self.notify("a run is active: abort it (F8) or E-STOP (F12) before quitting",
+                        severity="warning")
+            return
+        self.exit(0)
+
+    def get_system_commands(self, screen: Screen[Any]) -> Any:
+        yield from super().get_system_commands(screen)
+        yield SystemCommand("EMERGENCY STOP", "Abort and drive the output to 0 V (F12)",
+                            self.action_emergency_stop)
+        yield SystemCommand("Check protocol", "Pre-run checks (F2)", self.action_check)
+        yield SystemCommand("Start run", "Check, then start (F5)", self.action_start)
+        yield SystemCommand("Pause / resume run", "Between segments (F6)",
+                            self.action_pause_resume)
+        yield SystemCommand("Abort run", "Ramp to 0 V and stop (F8)", self.action_abort)
+        yield SystemCommand("Amplifier: enable", "Enable the amplifier",
+                            lambda: self.action_amplifier("enable"))
+        yield SystemCommand("Amplifier: reset trip", "Reset a tripped amplifier",
+                            lambda: self.action_amplifier("reset_trip"))
+        for tab, label in zip(TABS, ("Run", "Live", "Devices", "Results", "Sim", "Log"),
+                              strict=True):
+            yield SystemCommand(f"Show {label}", f"Switch to the {label} tab",
+                                lambda t=tab: self.action_tab(t))
+        if self.backend.sim:
+            for kind, text in SIM_FAULTS:
+                yield SystemCommand(f"Sim: {text}", f"inject_fault({kind})",
+                                    lambda k=kind: self.action_sim_fault(k))
+        yield SystemCommand("Help", "Keys and tabs (F1)", self.action_help)
+
+    def on_unmount(self) -> None:
+        # Leaving the console with a run still going must not leave the stage driven.
+        if self.run_active:
+            self.backend.emergency_stop(run_active=True)
