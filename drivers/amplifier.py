@@ -45,36 +45,36 @@ class AmplifierConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field("amplifier", min_length=1, description="device name used in errors")
+    name: str = Field(default="amplifier", min_length=1, description="device name used in errors")
     # --- electrical facts (used by the HAL's checks and by the twin) ---
-    gain_v_per_v: float = Field(20.0, gt=0.0, le=100.0, description="output V per input V")
-    output_low_v: float = Field(-30.0, ge=-200.0, le=0.0, description="lowest output, V")
-    output_high_v: float = Field(150.0, gt=0.0, le=1000.0, description="highest output, V")
-    current_limit_a: float = Field(0.3, gt=0.0, le=10.0, description="peak output current, A")
+    gain_v_per_v: float = Field(default=20.0, gt=0.0, le=100.0, description="output V per input V")
+    output_low_v: float = Field(default=-30.0, ge=-200.0, le=0.0, description="lowest output, V")
+    output_high_v: float = Field(default=150.0, gt=0.0, le=1000.0, description="highest output, V")
+    current_limit_a: float = Field(default=0.3, gt=0.0, le=10.0, description="peak output current, A")
     bandwidth_hz: float = Field(
-        20_000.0, gt=0.0, le=1.0e6, description="small-signal −3 dB bandwidth, Hz"
+        default=20_000.0, gt=0.0, le=1.0e6, description="small-signal −3 dB bandwidth, Hz"
     )
     pzt_capacitance_f: float = Field(
-        1.0e-6, ge=1.0e-9, le=1.0e-3, description="capacitance of the driven stack, F"
+        default=1.0e-6, ge=1.0e-9, le=1.0e-3, description="capacitance of the driven stack, F"
     )
     monitor_ratio: float = Field(
-        1.0 / 30.0, gt=0.0, le=1.0,
+        default=1.0 / 30.0, gt=0.0, le=1.0,
         description="monitor output V per amplifier output V (150 V -> 5 V for the myRIO MXP AI)",
     )
     vlimit_v: Literal[75, 100, 150] = Field(
-        150, description="position of the hardware limit switch (Thorlabs: 75, 100 or 150 V)"
+        default=150, description="position of the hardware limit switch (Thorlabs: 75, 100 or 150 V)"
     )
     enabled_at_power_on: bool = Field(
-        True, description="twin only: whether the output stage is on when the box powers up"
+        default=True, description="twin only: whether the output stage is on when the box powers up"
     )
     # --- serial link ---
-    url: str = Field("/dev/ttyUSB0", min_length=1, description="pyserial URL or port name")
-    baudrate: int = Field(115200, description="bits per second, 8N1")
-    terminator: str = Field("\r", description="request and reply line terminator")
-    timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="per-attempt reply timeout, s")
-    retries: int = Field(2, ge=0, le=10, description="extra attempts after timeout/garbage")
+    url: str = Field(default="/dev/ttyUSB0", min_length=1, description="pyserial URL or port name")
+    baudrate: int = Field(default=115200, description="bits per second, 8N1")
+    terminator: str = Field(default="\r", description="request and reply line terminator")
+    timeout_s: float = Field(default=0.5, gt=0.0, le=10.0, description="per-attempt reply timeout, s")
+    retries: int = Field(default=2, ge=0, le=10, description="extra attempts after timeout/garbage")
     extensions: bool = Field(
-        True, description="the device knows stagelab's extension commands (the twin does)"
+        default=True, description="the device knows stagelab's extension commands (the twin does)"
     )
 
     @field_validator("baudrate")
