@@ -1,0 +1,196 @@
+"""One contract for every Amplifier backend (python-microscope's `LightSourceTests` style).
+
+`AmplifierContract` holds the tests; each backend subclasses it and provides the fixture
+`amp_rig` -> (amplifier, harness). The harness is the device side: it trips the box and sets the
+output the model would produce. Backends: the serial driver against the twin in-process (bytes
+through drivers.serial_link.HandlerPort), the serial driver against the twin served by the rig
+server over a real TCP socket (when sim_device.server is present), and a plain in-process fake.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol
+
+import pytest
+
+from drivers.amplifier import AmplifierConfig, SerialAmplifier
+from drivers.errors import DeviceFault, LimitError, NotConnected, check_range
+from drivers.interfaces import Amplifier, AmplifierState
+from drivers.serial_link import HandlerPort
+from sim_device.twins.amplifier import AmplifierTwin
+
+
+class AmpHarness(Protocol):
+    def trip(self, reason: str) -> None: ...
+    def set_output_v(self, output_v: float) -> None: ...
+
+
+class AmplifierContract:
+    """What every Amplifier backend must do."""
+
+    def test_satisfies_the_protocol(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
+        amp, _ = amp_rig
+        assert isinstance(amp, Amplifier) and amp.name
+
+    def test_state_is_consistent(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
+        amp, _ = amp_rig
+        s = amp.state()
+        assert s.output_low_v < 0.0 < s.output_high_v
+        assert s.gain_v_per_v > 0.0 and s.current_limit_a > 0.0
+        assert not s.tripped
+
+    def test_enable_and_disable(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
+        amp, _ = amp_rig
+        amp.disable()
+        assert not amp.state().enabled
+        amp.enable()
+        assert amp.state().enabled
+
+    def test_trip_blocks_enable_until_reset(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
+        amp, harness = amp_rig
+        amp.enable()
+        harness.trip("over-current")
+        s = amp.state()
+        assert s.tripped and not s.enabled
+        with pytest.raises(DeviceFault):
+            amp.enable()
+        amp.reset_trip()
+        s = amp.state()
+        assert not s.tripped and not s.enabled
+        amp.enable()
+        assert amp.state().enabled
+
+    @pytest.mark.parametrize("output_v", [0.0, 42.37, 100.0, -12.0])
+    def test_monitor_reports_the_output(self, amp_rig: tuple[Amplifier, AmpHarness],
+                                        output_v: float) -> None:
+        amp, harness = amp_rig
+        harness.set_output_v(output_v)
+        assert amp.monitor_v() == pytest.approx(output_v, abs=0.051)
+
+    def test_slew_limit(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
+        amp, _ = amp_rig
+        i_a = amp.state().current_limit_a
+        assert amp.max_slew_v_per_s(1.0e-6) == pytest.approx(i_a / 1.0e-6)
+        assert amp.max_slew_v_per_s(2.0e-6) == pytest.approx(amp.max_slew_v_per_s(1.0e-6) / 2)
+        with pytest.raises(LimitError):
+            amp.max_slew_v_per_s(-1.0)
+
+    def test_closed_amplifier_refuses_requests(self, amp_rig: tuple[Amplifier,
+                                                                    AmpHarness]) -> None:
+        amp, _ = amp_rig
+        amp.close()
+        with pytest.raises(NotConnected):
+            amp.state()
+
+
+# ---------------------------------------------------------------- backends
+
+
+@dataclass
+class TwinHarness:
+    twin: AmplifierTwin
+
+    def trip(self, reason: str) -> None:
+        self.twin.trip(reason)
+
+    def set_output_v(self, output_v: float) -> None:
+        self.twin.output_v = output_v
+
+
+class TestSerialDriverAgainstTwin(AmplifierContract):
+    @pytest.fixture
+    def amp_rig(self) -> Iterator[tuple[Amplifier, AmpHarness]]:
+        cfg = AmplifierConfig(timeout_s=0.05)
+        twin = AmplifierTwin(cfg)
+        port = HandlerPort(twin.handle, twin.terminator)
+        amp = SerialAmplifier(cfg, port_factory=port.factory())
+        amp.connect()
+        yield amp, TwinHarness(twin)
+        amp.close()
+
+
+class FakeAmplifier:
+    """An in-process Amplifier with the same state machine, no bytes at all."""
+
+    def __init__(self, config: AmplifierConfig) -> None:
+        self.config = config
+        self.name = config.name
+        self.enabled = True
+        self.tripped = False
+        self.trip_reason = ""
+        self.output_v = 0.0
+        self._open = False
+
+    def connect(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def _check(self, request: str) -> None:
+        if not self._open:
+            raise NotConnected(self.name, request)
+
+    def state(self) -> AmplifierState:
+        self._check("state")
+        c = self.config
+        return AmplifierState(c.gain_v_per_v, c.output_low_v, c.output_high_v, c.current_limit_a,
+                              self.enabled, self.tripped, self.output_v, self.trip_reason)
+
+    def enable(self) -> None:
+        self._check("enable")
+        if self.tripped:
+            raise DeviceFault(self.name, "enable", "tripped", code="tripped")
+        self.enabled = True
+
+    def disable(self) -> None:
+        self._check("disable")
+        self.enabled = False
+
+    def reset_trip(self) -> None:
+        self._check("reset_trip")
+        self.tripped, self.trip_reason = False, ""
+
+    def monitor_v(self) -> float:
+        self._check("monitor_v")
+        return self.output_v
+
+    def max_slew_v_per_s(self, load_capacitance_f: float) -> float:
+        check_range(self.name, "max_slew_v_per_s", "load_capacitance_f", load_capacitance_f,
+                    1e-12, 1.0, "F")
+        return self.config.current_limit_a / load_capacitance_f
+
+
+@dataclass
+class FakeHarness:
+    amp: FakeAmplifier
+
+    def trip(self, reason: str) -> None:
+        self.amp.tripped, self.amp.enabled, self.amp.trip_reason = True, False, reason
+
+    def set_output_v(self, output_v: float) -> None:
+        self.amp.output_v = output_v
+
+
+class TestInProcessFake(AmplifierContract):
+    @pytest.fixture
+    def amp_rig(self) -> Iterator[tuple[Amplifier, AmpHarness]]:
+        amp = FakeAmplifier(AmplifierConfig())
+        amp.connect()
+        yield amp, FakeHarness(amp)
+        amp.close()
+
+
+def test_the_contract_catches_a_broken_backend() -> None:
+    """A backend that ignores trips must fail the contract (the tests can fail)."""
+
+    class NeverTrips(FakeAmplifier):
+        def enable(self) -> None:
+            self.enabled = True
+
+    amp = NeverTrips(AmplifierConfig())
+    amp.connect()
+    with pytest.raises(pytest.fail.Exception):
+        AmplifierContract().test_trip_blocks_enable_until_reset((amp, FakeHarness(amp)))

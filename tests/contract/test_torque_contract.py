@@ -1,0 +1,199 @@
+"""One contract for every TorqueTool backend.
+
+`TorqueToolContract` holds the tests; each backend subclasses it and provides the fixture
+`torque_rig` -> (tool, harness). The harness is the screw side: it tightens the screw to a true
+preload and tells the torque that preload should read (T = K_true·F·d) and the readings' scatter.
+Backends: the serial driver against the twin in-process (both presets), and an in-process fake.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import pytest
+
+from drivers.errors import LimitError, NotConnected, check_range
+from drivers.interfaces import TorqueReading, TorqueTool
+from drivers.preload import PreloadConfig, estimate_preload
+from drivers.serial_link import HandlerPort
+from drivers.torque import SerialTorqueTool, TorqueToolConfig
+from sim_device.twins.torque import TorqueToolTwin
+
+
+class TorqueHarness(Protocol):
+    preload: PreloadConfig
+    rel_scatter: float
+    resolution_nm: float
+
+    def tighten_to_n(self, preload_n: float) -> None: ...
+    def true_torque_nm(self) -> float: ...
+
+
+class TorqueToolContract:
+    """What every TorqueTool backend must do."""
+
+    def test_satisfies_the_protocol(self, torque_rig: tuple[TorqueTool, TorqueHarness]) -> None:
+        tool, _ = torque_rig
+        assert isinstance(tool, TorqueTool) and tool.name
+
+    @pytest.mark.parametrize("preload_n", [2.0, 10.0, 25.0])
+    def test_readings_follow_the_true_preload(self, torque_rig: tuple[TorqueTool, TorqueHarness],
+                                              preload_n: float) -> None:
+        tool, harness = torque_rig
+        harness.tighten_to_n(preload_n)
+        readings = tool.stream(12)
+        assert len(readings) == 12 and all(isinstance(r, TorqueReading) for r in readings)
+        t = np.array([r.torque_nm for r in readings])
+        true_nm = harness.true_torque_nm()
+        # mean of 12 within 4 standard errors of the scatter, plus the display resolution
+        tol = 4 * harness.rel_scatter * true_nm / math.sqrt(12) + harness.resolution_nm
+        assert abs(t.mean() - true_nm) <= tol
+        assert all(not r.peak for r in readings) and all(r.raw for r in readings)
+
+    def test_peak_is_flagged_and_near_the_tightening_torque(
+            self, torque_rig: tuple[TorqueTool, TorqueHarness]) -> None:
+        tool, harness = torque_rig
+        harness.tighten_to_n(10.0)
+        p = tool.read_peak()
+        assert p.peak
+        assert abs(p.torque_nm - harness.true_torque_nm()) <= (
+            5 * harness.rel_scatter * harness.true_torque_nm() + harness.resolution_nm)
+
+    def test_estimate_from_readings_covers_the_true_preload(
+            self, torque_rig: tuple[TorqueTool, TorqueHarness]) -> None:
+        tool, harness = torque_rig
+        harness.tighten_to_n(10.0)
+        est = estimate_preload(tool.stream(10), harness.preload)
+        assert est.uncertainty_n > 0.0
+        # K_true within ±25 % of nominal K0: est/F = K_true/K0, u = 14.4 % of est, so
+        # |est − F|/u = |1 − K0/K_true|/0.144 <= 2.31 at K_true = 0.75·K0; 2.5 u with scatter
+        assert abs(est.preload_n - 10.0) <= 2.5 * est.uncertainty_n
+
+    def test_stream_count_is_checked(self, torque_rig: tuple[TorqueTool, TorqueHarness]) -> None:
+        tool, _ = torque_rig
+        with pytest.raises(LimitError):
+            tool.stream(0)
+
+    def test_closed_tool_refuses(self, torque_rig: tuple[TorqueTool, TorqueHarness]) -> None:
+        tool, _ = torque_rig
+        tool.close()
+        with pytest.raises(NotConnected):
+            tool.read_torque()
+
+
+# ---------------------------------------------------------------- backends
+
+
+@dataclass
+class TwinHarness:
+    twin: TorqueToolTwin
+    preload: PreloadConfig
+    rel_scatter: float
+    resolution_nm: float
+
+    def tighten_to_n(self, preload_n: float) -> None:
+        self.twin.set_true_preload_n(preload_n)
+
+    def true_torque_nm(self) -> float:
+        return self.twin.true_torque_nm()
+
+
+class TestSerialDriverAgainstTwin(TorqueToolContract):
+    @pytest.fixture(params=["mark10", "imada"])
+    def torque_rig(self, request: pytest.FixtureRequest) -> Iterator[tuple[TorqueTool,
+                                                                           TorqueHarness]]:
+        cfg = TorqueToolConfig(preset=request.param, timeout_s=0.05)
+        twin = TorqueToolTwin(cfg, seed=11)
+        twin.set_true_preload_n(5.0)
+        port = HandlerPort(twin.handle, twin.terminator)
+        tool = SerialTorqueTool(cfg, port_factory=port.factory())
+        tool.connect()
+        # display resolution: one unit of the last decimal in N·cm = 1e-5 N·m (half: rounding)
+        yield tool, TwinHarness(twin, cfg.preload, cfg.sim.reading_rel_scatter, 0.5e-5)
+        tool.close()
+
+
+class FakeTorqueTool:
+    """An in-process TorqueTool: T = K·F·d with seeded scatter, no bytes."""
+
+    def __init__(self, preload: PreloadConfig, true_nut_factor: float, rel_scatter: float,
+                 seed: int) -> None:
+        self.name = "torque"
+        self.preload = preload
+        self.k = true_nut_factor
+        self.rel_scatter = rel_scatter
+        self._rng = np.random.default_rng(seed)
+        self.preload_n = 0.0
+        self.peak_nm = 0.0
+        self._open = False
+
+    def connect(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def true_torque_nm(self) -> float:
+        return self.k * self.preload_n * self.preload.screw_diameter_m
+
+    def _one(self, peak: bool) -> TorqueReading:
+        if not self._open:
+            raise NotConnected(self.name, "read")
+        t = self.peak_nm if peak else self.true_torque_nm() * (
+            1 + self.rel_scatter * self._rng.standard_normal())
+        return TorqueReading(torque_nm=t, unit="Nm", raw=f"{t:.6f} Nm", peak=peak)
+
+    def read_torque(self) -> TorqueReading:
+        return self._one(False)
+
+    def read_peak(self) -> TorqueReading:
+        return self._one(True)
+
+    def stream(self, n: int) -> list[TorqueReading]:
+        check_range(self.name, "stream", "n", n, 1, 1000)
+        return [self._one(False) for _ in range(n)]
+
+
+@dataclass
+class FakeHarness:
+    tool: FakeTorqueTool
+    preload: PreloadConfig
+    rel_scatter: float
+    resolution_nm: float = 0.0
+
+    def tighten_to_n(self, preload_n: float) -> None:
+        self.tool.preload_n = preload_n
+        self.tool.peak_nm = self.tool.true_torque_nm()
+
+    def true_torque_nm(self) -> float:
+        return self.tool.true_torque_nm()
+
+
+class TestInProcessFake(TorqueToolContract):
+    @pytest.fixture
+    def torque_rig(self) -> Iterator[tuple[TorqueTool, TorqueHarness]]:
+        pre = PreloadConfig()
+        tool = FakeTorqueTool(pre, true_nut_factor=0.23, rel_scatter=0.03, seed=5)
+        tool.connect()
+        yield tool, FakeHarness(tool, pre, 0.03)
+        tool.close()
+
+
+def test_the_contract_catches_a_tool_reading_the_wrong_unit() -> None:
+    """A tool that reports N·cm numbers as N·m must fail the contract (the tests can fail)."""
+
+    class WrongUnit(FakeTorqueTool):
+        def _one(self, peak: bool) -> TorqueReading:
+            r = super()._one(peak)
+            return TorqueReading(torque_nm=r.torque_nm * 100, unit="Nm", raw=r.raw, peak=peak)
+
+    pre = PreloadConfig()
+    tool = WrongUnit(pre, 0.2, 0.03, seed=1)
+    tool.connect()
+    with pytest.raises(AssertionError):
+        TorqueToolContract().test_readings_follow_the_true_preload(
+            (tool, FakeHarness(tool, pre, 0.03)), 10.0)
