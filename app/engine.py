@@ -1,0 +1,889 @@
+"""The run engine: a protocol in, a recorded, analysed run out. Used by the console and the CLI.
+
+    engine = RunEngine(session, Path("runs"))
+    handle = engine.start(Staircase())          # runs in a worker thread
+    handle.subscribe(lambda block: ...)         # live blocks (called from the worker thread)
+    result = handle.wait()                      # RunResult (a list of them for a campaign)
+
+What a run does, in order:
+1. check: the pre-run checks (app.protocols.checks) against the rig's limits and the preload
+   estimate; an error refuses the run before anything moves (status "failed", no record).
+2. compile the protocol at its sample rate; PZT V → AO V by dividing by the amplifier gain,
+   refused outside the AO channel's range (never clipped).
+3. configure the DAQ, enable the amplifier, open the record (app.recorder.RunRecorder) and the
+   separation detector (app.detection.make_detector).
+4. stream: the AO waveform is loaded ahead of playback by `lead_s` (load_waveform(append=True)),
+   the DAQ plays it hardware-timed, and every AiBlock is converted (sensor V → µm, monitor V →
+   amplifier V) and fanned out to the recorder, the detector, the live subscribers and an
+   in-memory copy for the analysis at the end.
+5. pause/resume between segments: on pause, loading stops at the next segment boundary; the DAQ
+   plays up to it and holds the output; resume loads from there and starts at that sample index.
+6. stop safely on abort, emergency stop, sensor over-range, amplifier trip (polled between
+   blocks at `amplifier_poll_hz`), a stalled stream (read_block timeout) or, by config, a
+   sample-index gap or a detected separation: daq.safe_stop ramps the output to 0 V within the
+   slew limit and the record says why (status "aborted" with the reason).
+7. analysis (app.analysis.analyze) on the run's data, into the record and RunResult.results; on
+   the simulated rig, the ground truth (contact per sample, true preload) goes to the record's
+   sim group only — never to the detector or the analysis.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from app.protocols import Campaign, CheckReport, CompiledProtocol, Message, SetOffset, SetPreload
+from app.protocols.campaign import OperatorStep
+from app.protocols.checks import CriterionModel, check
+from app.rig_session import RigSession
+from drivers.errors import DeviceError, StreamError
+from drivers.interfaces import AcquisitionConfig, AiBlock, PreloadEstimate
+
+log = logging.getLogger(__name__)
+
+STATES = ("idle", "checking", "running", "paused", "aborting", "complete", "aborted", "failed")
+#: Channels (name -> unit) of every record.
+CHANNELS = {"command_v": "V", "amplifier_v": "V", "displacement_um": "um"}
+
+
+# ----------------------------------------------------------------------------------------------
+# What the engine reports
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Progress:
+    """Where a run is: fraction done, elapsed and remaining wall time, segment and state."""
+
+    fraction: float
+    elapsed_s: float
+    remaining_s: float
+    segment: str
+    state: str  # idle|checking|running|paused|aborting|complete|aborted|failed
+    run_index: int = 0  # which run of a campaign (0-based)
+    run_count: int = 1
+
+
+@dataclass
+class LiveBlock:
+    """One acquired block, converted to physical units, for the live view."""
+
+    first_sample_index: int
+    time_s: np.ndarray
+    command_v: np.ndarray
+    amplifier_v: np.ndarray
+    displacement_um: np.ndarray
+    events: list[Any]  # new separation events in this block (app.detection SeparationEvent)
+
+
+@dataclass
+class RunResult:
+    """The outcome of one run: its record file (None if refused before anything moved)."""
+
+    file: Path | None
+    protocol: str
+    status: str  # complete | aborted | failed
+    abort_reason: str = ""
+    results: dict[str, Any] = field(default_factory=dict)
+    events: list[Any] = field(default_factory=list)
+    check: CheckReport | None = None
+    kind: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "file": str(self.file) if self.file is not None else None,
+            "protocol": self.protocol,
+            "kind": self.kind,
+            "status": self.status,
+            "abort_reason": self.abort_reason,
+            "results": self.results,
+            "events": [_event_dict(e) for e in self.events],
+        }
+
+
+class RunRefused(RuntimeError):
+    """The pre-run checks (or the AO range) refused the protocol; nothing moved."""
+
+    def __init__(self, report: CheckReport | None, message: str):
+        self.report = report
+        super().__init__(message)
+
+
+class _Stop(Exception):
+    """Internal: end the streaming loop with a status and reason."""
+
+    def __init__(self, status: Literal["aborted", "failed"], reason: str):
+        self.status = status
+        self.reason = reason
+        super().__init__(reason)
+
+
+def _event_dict(ev: Any) -> dict[str, Any]:
+    if isinstance(ev, dict):
+        return ev
+    return {
+        "start_s": getattr(ev, "start_s", None),
+        "end_s": getattr(ev, "end_s", None),
+        "severity": getattr(ev, "severity", None),
+        "evidence": dict(getattr(ev, "evidence", {}) or {}),
+    }
+
+
+def _event_detail(ev: Any) -> str:
+    detail = getattr(ev, "detail", None)
+    if callable(detail):
+        return str(detail())
+    return str(getattr(ev, "evidence", ""))[:250]
+
+
+# ----------------------------------------------------------------------------------------------
+# Default collaborators (the recorder, detector and analysis engineers' modules)
+# ----------------------------------------------------------------------------------------------
+
+
+def _default_recorder_factory(path: Path, **kw: Any) -> Any:
+    from app.recorder import RunRecorder
+
+    return RunRecorder(path, **kw)
+
+
+def _default_detector_factory(sample_rate_hz: float, context: dict[str, Any]) -> Any:
+    from app.detection import make_detector
+    from app.detection.events import DetectorContext
+
+    return make_detector(sample_rate_hz, DetectorContext(**context))
+
+
+def _default_analyzer(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
+    from app.analysis import analyze
+
+    return dict(analyze(kind, data, meta))
+
+
+def _detector_context(protocol: Any, offset_mm: float | None, preload: PreloadEstimate | None,
+                      gain: float) -> dict[str, Any]:
+    """What the detector may know before the run (never the sim's ground truth)."""
+    ctx: dict[str, Any] = {"protocol_kind": protocol.kind, "amplifier_gain_v_per_v": gain,
+                           "offset_mm": offset_mm}
+    if preload is not None:
+        ctx["preload_estimate_n"] = preload.preload_n
+        ctx["preload_uncertainty_n"] = preload.uncertainty_n
+    kind = protocol.kind
+    if kind in ("square", "triangle"):
+        ctx.update(drive_hz=protocol.frequency_hz, amplitude_v=(protocol.high_v - protocol.low_v) / 2,
+                   bias_v=(protocol.high_v + protocol.low_v) / 2)
+    elif kind == "sine":
+        ctx.update(drive_hz=protocol.frequency_hz, amplitude_v=protocol.amplitude_v,
+                   bias_v=protocol.bias_v)
+    elif kind == "sweep":
+        ctx.update(drive_hz=protocol.f_stop_hz, amplitude_v=protocol.amplitude_v,
+                   bias_v=protocol.bias_v)
+    elif kind == "staircase":
+        ctx.update(amplitude_v=(protocol.v_max_v - protocol.v_start_v) / 2,
+                   bias_v=(protocol.v_max_v + protocol.v_start_v) / 2)
+    return ctx
+
+
+def _safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "run"
+
+
+# ----------------------------------------------------------------------------------------------
+# The engine
+# ----------------------------------------------------------------------------------------------
+
+
+class RunEngine:
+    """Run protocols on a rig session; one run (or campaign) at a time.
+
+    session: the open RigSession. out_dir: where records go (created).
+    on_separation: "warn" (record and go on) or "abort" (safe stop on the first event).
+    detector_factory(sample_rate_hz, context_dict) -> detector with feed()/finish();
+    recorder_factory(path, **RunRecorder kwargs) -> recorder; analyzer(kind, data, meta) -> dict:
+    injectable for tests; the defaults are app.detection / app.recorder / app.analysis.
+    criterion_policy: "warn" or "refuse" when the preload estimate is below the criterion's
+    minimum. on_stream_gap: "warn" or "abort" on sample-index gaps / FIFO flags.
+    clock: monotonic wall clock in s (progress, amplifier polling), injectable.
+    """
+
+    def __init__(
+        self,
+        session: RigSession,
+        out_dir: Path,
+        *,
+        on_separation: str = "warn",
+        detector_factory: Callable[[float, dict[str, Any]], Any] | None = None,
+        recorder_factory: Callable[..., Any] | None = None,
+        analyzer: Callable[[str, dict[str, np.ndarray], dict[str, Any]], dict[str, Any]] | None = None,
+        criterion_policy: str = "warn",
+        on_stream_gap: str = "abort",
+        criterion_model: CriterionModel | None = None,
+        block_samples: int = 2000,
+        stall_timeout_s: float = 2.0,
+        lead_s: float = 0.25,
+        safe_ramp_s: float = 0.05,
+        amplifier_poll_hz: float = 10.0,
+        max_memory_samples: int = 20_000_000,
+        operator: str = "",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        for name, value, allowed in (("on_separation", on_separation, ("warn", "abort")),
+                                     ("criterion_policy", criterion_policy, ("warn", "refuse")),
+                                     ("on_stream_gap", on_stream_gap, ("warn", "abort"))):
+            if value not in allowed:
+                raise ValueError(f"{name} of {value!r} is not one of {allowed}")
+        self.session = session
+        self.out_dir = Path(out_dir)
+        self.on_separation = on_separation
+        self.criterion_policy = criterion_policy
+        self.on_stream_gap = on_stream_gap
+        self.detector_factory = detector_factory or _default_detector_factory
+        self.recorder_factory = recorder_factory or _default_recorder_factory
+        self.analyzer = analyzer or _default_analyzer
+        self.criterion_model = criterion_model or session.criterion_model()
+        self.block_samples = int(block_samples)
+        self.stall_timeout_s = float(stall_timeout_s)
+        self.lead_s = float(lead_s)
+        self.safe_ramp_s = float(safe_ramp_s)
+        self.amplifier_poll_hz = float(amplifier_poll_hz)
+        self.max_memory_samples = int(max_memory_samples)
+        self.operator = operator
+        self.clock = clock
+        self._handle: RunHandle | None = None
+        self._estop = threading.Event()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_settings(cls, session: RigSession, out_dir: Path, settings: Any,
+                      **kw: Any) -> RunEngine:
+        """Build an engine from an experiment file's [run] table (app.config.RunSettings)."""
+        return cls(session, out_dir, on_separation=settings.on_separation,
+                   criterion_policy=settings.criterion, on_stream_gap=settings.on_stream_gap,
+                   block_samples=settings.block_samples, stall_timeout_s=settings.stall_timeout_s,
+                   lead_s=settings.lead_s, safe_ramp_s=settings.safe_ramp_s,
+                   amplifier_poll_hz=settings.amplifier_poll_hz, **kw)
+
+    # -- checks ---------------------------------------------------------------------------------
+
+    def check(self, protocol: Any, preload_estimate: PreloadEstimate | float | None = None
+              ) -> CheckReport:
+        """Run the pre-run checks with the rig's limits and the session's preload estimate."""
+        if preload_estimate is None:
+            preload_estimate = self.session.last_preload
+        return check(protocol, self.session.limits(), preload_estimate, self.criterion_model,
+                     criterion_policy=self.criterion_policy)  # type: ignore[arg-type]
+
+    # -- running --------------------------------------------------------------------------------
+
+    @property
+    def busy(self) -> bool:
+        return self._handle is not None and not self._handle.done
+
+    def start(self, protocol: Any, *, operator_step: Callable[[OperatorStep], bool] | None = None,
+              metadata: dict[str, Any] | None = None) -> RunHandle:
+        """Start a protocol (or campaign) in a worker thread and return its handle.
+
+        Raises RunRefused if the checks refuse it (single protocols; a campaign checks each run
+        before it starts) and RuntimeError if a run is already going.
+        """
+        with self._lock:
+            if self.busy:
+                raise RuntimeError("a run is already in progress")
+            if not isinstance(protocol, Campaign):
+                report = self.check(protocol)
+                if not report.ok:
+                    raise RunRefused(report, f"{protocol.label}: refused: {report.summary()}")
+            self._estop.clear()
+            handle = RunHandle(self, protocol, operator_step, dict(metadata or {}))
+            self._handle = handle
+        handle._thread.start()
+        return handle
+
+    def run(self, protocol: Any, **kw: Any) -> RunResult | list[RunResult]:
+        """Run to the end and return the result (a list for a campaign)."""
+        return self.start(protocol, **kw).wait()
+
+    def emergency_stop(self) -> None:
+        """From any thread, at any moment: abort, ramp the AO to 0 V at once, disable the amp.
+
+        The amplifier is disabled first (its own link, immediate); the DAQ's safe stop runs here
+        too (the DAQ clients serialise requests), and the worker, seeing the flag, finishes the
+        record as aborted with reason "emergency stop".
+        """
+        self._estop.set()
+        handle = self._handle
+        if handle is not None and not handle.done:
+            handle.abort("emergency stop")
+        errors: list[DeviceError] = []
+        try:
+            self.session.amplifier.disable()
+        except DeviceError as exc:
+            errors.append(exc)
+        try:
+            self.session.daq.safe_stop(ramp_s=self._ramp_s(self.session.limits().pzt_max_v))
+        except DeviceError as exc:
+            errors.append(exc)
+        if errors:
+            raise errors[0]
+
+    def _ramp_s(self, from_v: float) -> float:
+        """Ramp time to 0 V that respects the slew limit and the current limit (I = C·dV/dt)."""
+        lim = self.session.limits()
+        slew_v_per_s = min(lim.max_slew_v_per_s, lim.current_limit_a / lim.pzt_capacitance_f)
+        return max(self.safe_ramp_s, abs(from_v) / slew_v_per_s)
+
+
+class RunHandle:
+    """A run in progress: progress, pause/resume, abort, live subscription, result."""
+
+    def __init__(self, engine: RunEngine, protocol: Any,
+                 operator_step: Callable[[OperatorStep], bool] | None,
+                 metadata: dict[str, Any]) -> None:
+        self.engine = engine
+        self.protocol = protocol
+        self.operator_step = operator_step
+        self.metadata = metadata
+        self._subscribers: list[Callable[[LiveBlock], None]] = []
+        self._lock = threading.Lock()
+        self._pause = threading.Event()
+        self._abort_reason: str | None = None
+        self._abort_event = threading.Event()
+        self._done = threading.Event()
+        self._result: RunResult | list[RunResult] | None = None
+        self._progress = Progress(0.0, 0.0, 0.0, "", "idle")
+        self._t0 = engine.clock()
+        self._thread = threading.Thread(target=self._main, name="stagelab-run", daemon=True)
+
+    # -- control (any thread) -------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def progress(self) -> Progress:
+        with self._lock:
+            p = self._progress
+            return Progress(p.fraction, p.elapsed_s, p.remaining_s, p.segment, p.state,
+                            p.run_index, p.run_count)
+
+    def pause(self) -> None:
+        """Pause at the next segment boundary (the output holds the segment's last value)."""
+        self._pause.set()
+
+    def resume(self) -> None:
+        self._pause.clear()
+
+    def abort(self, reason: str = "aborted by the operator") -> None:
+        """Abort now: the worker ramps the output to 0 V and records status aborted."""
+        with self._lock:
+            if self._abort_reason is None:
+                self._abort_reason = reason or "aborted"
+        self._abort_event.set()
+
+    def subscribe(self, callback: Callable[[LiveBlock], None]) -> None:
+        """Call callback(LiveBlock) for every block, from the worker thread (keep it cheap)."""
+        with self._lock:
+            self._subscribers.append(callback)
+
+    def wait(self, timeout_s: float | None = None) -> RunResult | list[RunResult]:
+        """Wait for the end and return the result; TimeoutError if timeout_s passes first."""
+        if not self._done.wait(timeout_s):
+            raise TimeoutError(f"run still going after {timeout_s} s")
+        assert self._result is not None
+        return self._result
+
+    # -- worker -------------------------------------------------------------------------------
+
+    def _set(self, **kw: Any) -> None:
+        with self._lock:
+            for k, v in kw.items():
+                setattr(self._progress, k, v)
+            self._progress.elapsed_s = self.engine.clock() - self._t0
+
+    def _aborting(self) -> str | None:
+        with self._lock:
+            return self._abort_reason
+
+    def _main(self) -> None:
+        try:
+            if isinstance(self.protocol, Campaign):
+                self._result = self._run_campaign(self.protocol)
+                final = self._result[-1].status if self._result else "complete"
+                statuses = {r.status for r in self._result}
+                final = "complete" if statuses <= {"complete"} else final
+            else:
+                self._result = self._run_one(self.protocol, None, 0, 1)
+                final = self._result.status
+            self._set(state=final, fraction=1.0 if final == "complete" else self._progress.fraction,
+                      remaining_s=0.0)
+        except BaseException as exc:  # the worker must always end with a result
+            log.exception("run failed")
+            name = getattr(self.protocol, "label", "protocol")
+            result = RunResult(None, name, "failed", f"{type(exc).__name__}: {exc}",
+                               kind=getattr(self.protocol, "kind", ""))
+            self._result = [result] if isinstance(self.protocol, Campaign) else result
+            self._set(state="failed", remaining_s=0.0)
+        finally:
+            self._done.set()
+
+    # -- campaign -------------------------------------------------------------------------------
+
+    def _run_campaign(self, campaign: Campaign) -> list[RunResult]:
+        session = self.engine.session
+        results: list[RunResult] = []
+        runs = campaign.runs()
+        offset_mm: float | None = session.offset_mm()
+        k = 0
+        for item in campaign.items:
+            reason = self._aborting()
+            if reason is not None:
+                break
+            if isinstance(item, SetOffset | SetPreload | Message):
+                self._set(state="running", segment=item.describe())
+                if not self._operator(item):
+                    self.abort(f"operator declined: {item.describe()}")
+                    break
+                if isinstance(item, SetOffset):
+                    offset_mm = item.offset_mm
+                continue
+            result = self._run_one(item, offset_mm, k, len(runs),
+                                   extra={"campaign": campaign.name, "campaign_index": k})
+            results.append(result)
+            k += 1
+            if result.status != "complete" and campaign.stop_on_failure:
+                break
+        reason = self._aborting()
+        if reason is not None and (not results or results[-1].status == "complete"):
+            # aborted between runs: say so in the result list
+            results.append(RunResult(None, campaign.name, "aborted", reason, kind="campaign"))
+        return results
+
+    def _operator(self, step: SetOffset | SetPreload | Message) -> bool:
+        """Carry out an operator step: through sim control on the sim, else ask the operator."""
+        session = self.engine.session
+        ctl = session.sim_control
+        if ctl is not None:
+            if isinstance(step, SetOffset):
+                ctl.set_offset_mm(step.offset_mm)
+            elif isinstance(step, SetPreload):
+                ctl.set_preload_n(step.preload_n)
+            if self.operator_step is not None and not self.operator_step(step):
+                return False
+        else:
+            if self.operator_step is None:
+                if isinstance(step, Message):
+                    log.info("operator message: %s", step.text)
+                    return True
+                raise RuntimeError(f"campaign step needs an operator on hardware: "
+                                   f"{step.describe()} (no operator_step callback)")
+            if not self.operator_step(step):
+                return False
+            if isinstance(step, SetOffset):
+                session.set_offset_mm(step.offset_mm)
+        if isinstance(step, SetPreload):
+            session.read_preload()  # the estimate from the torque tool, on sim and hardware alike
+        return True
+
+    # -- one run --------------------------------------------------------------------------------
+
+    def _run_one(self, protocol: Any, offset_mm: float | None, run_index: int, run_count: int,
+                 extra: dict[str, Any] | None = None) -> RunResult:
+        eng = self.engine
+        session = eng.session
+        name = protocol.label
+        self._set(state="checking", segment="checks", run_index=run_index, run_count=run_count,
+                  fraction=0.0)
+        if offset_mm is None:
+            offset_mm = session.offset_mm()
+        preload = session.last_preload
+        if preload is None:
+            preload = session.read_preload()
+        report = eng.check(protocol, preload)
+        if not report.ok:
+            return RunResult(None, name, "failed", f"refused: {report.summary()}",
+                             check=report, kind=protocol.kind)
+        if self._aborting() is not None:
+            return RunResult(None, name, "aborted", self._aborting() or "", check=report,
+                             kind=protocol.kind)
+        compiled = protocol.compile(protocol.sample_rate_hz)
+        gain = session.gain_v_per_v()
+        ao_channel = session.ao_channel
+        ao_rng = session.daq.ao_range(ao_channel)
+        # PZT V → AO V: the amplifier multiplies its input by its gain.
+        ao_v = compiled.pzt_v / gain
+        lo, hi = float(ao_v.min()), float(ao_v.max())
+        if lo < ao_rng.low_v - 1e-9 or hi > ao_rng.high_v + 1e-9:
+            return RunResult(None, name, "failed",
+                             f"refused: AO voltage [{lo:g}, {hi:g}] V is not in range "
+                             f"[{ao_rng.low_v:g}, {ao_rng.high_v:g}] V of {ao_channel}",
+                             check=report, kind=protocol.kind)
+        ao_v = np.clip(ao_v, ao_rng.low_v, ao_rng.high_v)  # rounding only (checked just above)
+
+        path = self._record_path(name)
+        meta = session.record_metadata(protocol, compiled, offset_mm, preload)
+        meta.update(self.metadata)
+        meta.update(extra or {})
+        meta["operator"] = eng.operator
+        meta["check"] = report.as_dict()
+        recorder = eng.recorder_factory(
+            path, protocol_name=name, channels=dict(CHANNELS),
+            sample_rate_hz=compiled.sample_rate_hz, metadata=meta, sim=session.sim,
+            flush_interval_s=0.5)
+        detector = eng.detector_factory(
+            compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
+        run = _Streamer(self, compiled, ao_v, recorder, detector)
+        with recorder:
+            status, reason = run.stream()
+            results = run.analyse(protocol, offset_mm, preload, status)
+            truth = session.sim_truth() if session.sim else None
+            if truth is not None and run.contact_samples:
+                truth["contact_fraction"] = run.contact_true / run.contact_samples
+            recorder.finish("complete" if status == "complete" else "aborted", abort_reason=reason,
+                            analysis=results, sim_truth=truth)
+        return RunResult(path, name, status, reason, results, run.events, check=report,
+                         kind=protocol.kind)
+
+    def _record_path(self, name: str) -> Path:
+        out = self.engine.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+        base = f"{stamp}_{_safe_name(name)}"
+        path = out / f"{base}.h5"
+        k = 1
+        while path.exists():
+            k += 1
+            path = out / f"{base}_{k}.h5"
+        return path
+
+
+class _Streamer:
+    """The streaming loop of one run (worker thread only)."""
+
+    def __init__(self, handle: RunHandle, compiled: CompiledProtocol, ao_v: np.ndarray,
+                 recorder: Any, detector: Any) -> None:
+        self.h = handle
+        self.eng = handle.engine
+        self.s = handle.engine.session
+        self.c = compiled
+        self.ao_v = ao_v
+        self.rec = recorder
+        self.det = detector
+        self.rate = compiled.sample_rate_hz
+        self.n = compiled.n_samples
+        self.events: list[Any] = []
+        self._event_ids: set[int] = set()
+        self._chunks: list[dict[str, np.ndarray]] = []
+        self._memory_samples = 0
+        self.memory_truncated = False
+        self.contact_samples = 0
+        self.contact_true = 0
+        self.acquired = 0  # next sample index expected from the DAQ
+        self.loaded = 0  # AO samples loaded so far (waveform index)
+        self.limit = self.n  # load no further than this (a segment boundary when pausing)
+        self.last_seq: int | None = None
+        self.last_command_v = 0.0
+        self._next_amp_poll = 0.0
+        self._t_run0 = self.eng.clock()
+        self._paused_s = 0.0
+        self.gap_samples = 0
+        self.separations = 0
+
+    # -- AO loading -------------------------------------------------------------------------
+
+    def _lead(self) -> int:
+        return max(int(self.eng.lead_s * self.rate), 4 * self.eng.block_samples)
+
+    def _load_more(self) -> None:
+        target = min(self.limit, self.acquired + 2 * self._lead())
+        if self.loaded < target and self.loaded - self.acquired < self._lead():
+            self.s.daq.load_waveform(self.ao_v[self.loaded:target], append=True)
+            self.loaded = target
+
+    def _start_at(self, index: int) -> None:
+        """Load up to the lead and start playing at waveform index `index` (start or resume).
+
+        Waveform indices count from the first (non-append) load; a resume appends the next part
+        and starts there (the DAQ seeks to start_sample_index in the loaded waveform).
+        """
+        self.acquired = index
+        self.last_seq = None  # the DAQ restarts its block sequence at every start
+        self.limit = self._limit_for_pause() if self.h._pause.is_set() else self.n
+        if self.limit <= index:  # pause asked right at this boundary: play the next segment
+            self.limit = self.c.next_boundary(index + 1)
+        end = min(self.limit, index + 2 * self._lead())
+        if index == 0:
+            self.s.daq.load_waveform(self.ao_v[0:end], append=False)
+            self.loaded = end
+        elif end > self.loaded:
+            self.s.daq.load_waveform(self.ao_v[self.loaded:end], append=True)
+            self.loaded = end
+        self.s.daq.start(start_sample_index=index)
+
+    def _limit_for_pause(self) -> int:
+        return self.c.next_boundary(max(self.loaded, self.acquired))
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def stream(self) -> tuple[str, str]:
+        """Play the waveform and fan out the blocks; return (status, reason)."""
+        s = self.s
+        try:
+            s.daq.configure(AcquisitionConfig(
+                sample_rate_hz=self.rate, ao_channels=(s.ao_channel,),
+                ai_channels=tuple(s.ai_channels), block_samples=self.eng.block_samples))
+            amp = s.amplifier.state()
+            if amp.tripped:
+                raise _Stop("failed", f"amplifier tripped before the run: {amp.detail}")
+            if not amp.enabled:
+                s.amplifier.enable()
+            self.h._set(state="running")
+            self._start_at(0)
+            while True:
+                self._poll_control()
+                block = self._read()
+                if block is None:
+                    if self.acquired >= self.n:
+                        break
+                    if self.loaded >= self.limit and self.limit < self.n:
+                        self._hold_paused()
+                        continue
+                    raise _Stop("failed", f"the DAQ ended the waveform at sample {self.acquired} "
+                                f"of {self.n} (underflow: the AO was not loaded far enough ahead)")
+                self._handle_block(block)
+                if self.h._pause.is_set():
+                    if self.limit == self.n:
+                        self.limit = self._limit_for_pause()
+                elif self.limit < self.n and self.loaded < self.limit:
+                    self.limit = self.n  # resumed before the boundary was reached
+                self._load_more()
+            self._finish_detector()
+            return "complete", ""
+        except _Stop as stop:
+            self._safe_stop()
+            self._finish_detector()
+            return stop.status if stop.status == "failed" else "aborted", stop.reason
+        except DeviceError as exc:
+            self._safe_stop()
+            self._finish_detector()
+            return "aborted", f"{exc.device}: {exc.request}: {exc.message}"
+
+    def _poll_control(self) -> None:
+        reason = self.h._aborting()
+        if reason is not None:
+            raise _Stop("aborted", reason)
+        now = self.eng.clock()
+        if now >= self._next_amp_poll:
+            self._next_amp_poll = now + 1.0 / self.eng.amplifier_poll_hz
+            st = self.s.amplifier.state()
+            if st.tripped:
+                raise _Stop("aborted", f"amplifier tripped at t = {self.acquired / self.rate:.3f} s"
+                            + (f": {st.detail}" if st.detail else ""))
+
+    def _read(self) -> AiBlock | None:
+        try:
+            return self.s.daq.read_block(timeout_s=self.eng.stall_timeout_s)
+        except StreamError as exc:
+            raise _Stop("aborted", f"stream stalled or broken at t = {self.acquired / self.rate:.3f}"
+                        f" s: {exc.message}") from None
+
+    def _hold_paused(self) -> None:
+        """Played up to a segment boundary: hold there until resume or abort."""
+        self.h._set(state="paused", segment=f"paused before sample {self.limit}")
+        t_pause = self.eng.clock()
+        while self.h._pause.is_set():
+            if self.h._abort_event.wait(0.05):
+                raise _Stop("aborted", self.h._aborting() or "aborted")
+        self._paused_s += self.eng.clock() - t_pause
+        self.h._set(state="running")
+        self._start_at(self.limit)
+
+    def _handle_block(self, b: AiBlock) -> None:
+        s = self.s
+        first, n = b.first_sample_index, b.n_samples
+        if self.last_seq is not None and b.seq != self.last_seq + 1:
+            self._gap(f"block sequence jumped from {self.last_seq} to {b.seq}", first)
+        self.last_seq = b.seq
+        if first != self.acquired or b.lost_samples or b.overflow or b.underflow:
+            lost = max(b.lost_samples, first - self.acquired)
+            flags = ", ".join(f for f, on in (("overflow", b.overflow),
+                                              ("underflow", b.underflow)) if on)
+            self._gap(f"{lost} samples lost before index {first}"
+                      + (f" ({flags})" if flags else ""), first)
+        if n == 0:
+            self.acquired = max(self.acquired, first)
+            return
+        idx = np.arange(first, first + n)
+        sensor_v = b.channel(s.sensor_channel)
+        over = np.asarray(s.sensor.over_range(sensor_v))
+        displacement_um = np.asarray(s.sensor.volts_to_um(sensor_v), dtype=np.float64)
+        amplifier_v = b.channel(s.monitor_channel) / s.monitor_ratio() \
+            if s.monitor_channel is not None else np.full(n, np.nan)
+        if b.ao_v is not None:
+            command_v = np.asarray(b.ao_v, dtype=np.float64).reshape(n, -1)[:, 0] * s.gain_v_per_v()
+        else:
+            command_v = self.c.pzt_v[np.clip(idx, 0, self.n - 1)]
+        time_s = idx / self.rate
+        columns = {"time_s": time_s, "command_v": command_v, "amplifier_v": amplifier_v,
+                   "displacement_um": displacement_um}
+        contact = None
+        if s.sim:
+            contact = s.truth_contact(first, n)
+            self.contact_samples += n
+            self.contact_true += int(np.count_nonzero(contact))
+        self.rec.append(first, {k: v for k, v in columns.items() if k != "time_s"}, contact)
+        new_events = self._feed_detector(first, command_v, displacement_um, amplifier_v)
+        self._keep(columns, idx)
+        self.acquired = first + n
+        self.last_command_v = float(command_v[-1])
+        live = LiveBlock(first, time_s, command_v, amplifier_v, displacement_um, new_events)
+        with self.h._lock:
+            subs = list(self.h._subscribers)
+        for cb in subs:
+            cb(live)
+        self._progress()
+        if over.any():
+            k = int(np.argmax(over))
+            raise _Stop("aborted", f"sensor over range at t = {(first + k) / self.rate:.4f} s "
+                        f"({sensor_v[k]:.3f} V)")
+        if new_events and self.eng.on_separation == "abort":
+            ev = new_events[0]
+            raise _Stop("aborted", f"separation detected at t = {ev.start_s:.4f} s "
+                        "(on_separation = abort)")
+
+    def _gap(self, what: str, first: int) -> None:
+        self.gap_samples += max(0, first - self.acquired)
+        t = first / self.rate
+        if first <= self.acquired:  # the recorder logs index jumps itself; flags only here
+            self.rec.add_event("gap", t, t, 0.0, what)
+        if self.eng.on_stream_gap == "abort":
+            raise _Stop("aborted", f"stream gap: {what}")
+        log.warning("stream gap: %s", what)
+
+    def _feed_detector(self, first: int, command_v: np.ndarray, displacement_um: np.ndarray,
+                       amplifier_v: np.ndarray) -> list[Any]:
+        return self._record_events(self.det.feed(first, command_v, displacement_um, amplifier_v))
+
+    def _finish_detector(self) -> None:
+        self._record_events(self.det.finish())
+
+    def _record_events(self, events: list[Any]) -> list[Any]:
+        """Keep every new event; completed events go into the record (once per event id)."""
+        new = []
+        for ev in events or []:
+            ev_id = getattr(ev, "event_id", None)
+            end_s = getattr(ev, "end_s", None)
+            key = id(ev) if ev_id is None else int(ev_id)
+            if key not in self._event_ids:
+                self._event_ids.add(key)
+                self.separations += 1
+                new.append(ev)
+                self.events.append(ev)
+            else:  # a later version of a known event (its end): replace it
+                self.events = [ev if getattr(e, "event_id", None) == ev_id else e
+                               for e in self.events]
+            if end_s is not None:
+                self.rec.add_event("separation", float(ev.start_s), float(end_s),
+                                   float(getattr(ev, "severity", 0.0)), _event_detail(ev))
+        return new
+
+    def _keep(self, columns: dict[str, np.ndarray], idx: np.ndarray) -> None:
+        if self._memory_samples + idx.size > self.eng.max_memory_samples:
+            self.memory_truncated = True
+            return
+        self._chunks.append({**columns, "sample_index": idx})
+        self._memory_samples += idx.size
+
+    def _progress(self) -> None:
+        fraction = min(1.0, self.acquired / self.n)
+        elapsed = self.eng.clock() - self._t_run0 - self._paused_s
+        remaining = (elapsed / fraction - elapsed) if fraction > 0 else self.c.duration_s
+        self.h._set(fraction=fraction, remaining_s=max(0.0, remaining),
+                    segment=self.c.segment_at(min(self.acquired, self.n - 1)).label)
+
+    def _safe_stop(self) -> None:
+        """Ramp the output to 0 V within the slew limit, then drain what the DAQ still sends."""
+        self.h._set(state="aborting")
+        ramp_s = self.eng._ramp_s(self.last_command_v)
+        try:
+            self.s.daq.safe_stop(ramp_s=ramp_s)
+        except DeviceError as exc:
+            log.error("safe stop failed: %s; disabling the amplifier", exc)
+            self.s.amplifier.disable()
+            return
+        deadline = self.eng.clock() + ramp_s + 1.0
+        while self.eng.clock() < deadline:
+            try:
+                b = self.s.daq.read_block(timeout_s=min(0.5, ramp_s + 0.2))
+            except StreamError:
+                break
+            if b is None:
+                break
+            if b.n_samples and b.first_sample_index >= self.acquired:
+                try:
+                    self._record_tail(b)
+                except DeviceError:
+                    break
+
+    def _record_tail(self, b: AiBlock) -> None:
+        """Record a block played during the safe-stop ramp (no detector, no abort checks)."""
+        s = self.s
+        n = b.n_samples
+        sensor_v = b.channel(s.sensor_channel)
+        disp = np.asarray(s.sensor.volts_to_um(sensor_v), dtype=np.float64)
+        amp = b.channel(s.monitor_channel) / s.monitor_ratio() \
+            if s.monitor_channel is not None else np.full(n, np.nan)
+        if b.ao_v is not None:
+            cmd = np.asarray(b.ao_v, dtype=np.float64).reshape(n, -1)[:, 0] * s.gain_v_per_v()
+        else:
+            cmd = np.full(n, np.nan)
+        contact = s.truth_contact(b.first_sample_index, n) if s.sim else None
+        self.rec.append(b.first_sample_index,
+                        {"command_v": cmd, "amplifier_v": amp, "displacement_um": disp}, contact)
+        self.acquired = b.first_sample_index + n
+
+    # -- analysis ---------------------------------------------------------------------------
+
+    def data(self) -> dict[str, np.ndarray]:
+        keys = ("sample_index", "time_s", "command_v", "amplifier_v", "displacement_um")
+        if not self._chunks:
+            return {k: np.zeros(0) for k in keys}
+        return {k: np.concatenate([c[k] for c in self._chunks]) for k in keys}
+
+    def analyse(self, protocol: Any, offset_mm: float | None, preload: PreloadEstimate | None,
+                status: str) -> dict[str, Any]:
+        results: dict[str, Any] = {
+            "status": status,
+            "samples": int(self.acquired),
+            "detected_separations": self.separations,
+            "gap_samples": self.gap_samples,
+        }
+        if self.memory_truncated:
+            results["analysis_skipped"] = (f"run longer than {self.eng.max_memory_samples} "
+                                           "samples; analyse the file with `stagelab analyze`")
+            return results
+        if status != "complete":
+            return results
+        meta = dict(self.c.metadata)
+        meta.update(
+            protocol=protocol.model_dump(), protocol_name=protocol.label, offset_mm=offset_mm,
+            preload_n=preload.preload_n if preload else None,
+            preload_uncertainty_n=preload.uncertainty_n if preload else None,
+            segments=[(g.start_index, g.end_index, g.label) for g in self.c.segments],
+            detector_events=[_event_dict(e) for e in self.events],
+            stage=self.s.stage_summary(),
+        )
+        try:
+            results.update(self.eng.analyzer(protocol.kind, self.data(), meta))
+        except Exception as exc:  # the analysis is another module: report its failure, go on
+            log.exception("analysis failed")
+            results["analysis_error"] = f"{type(exc).__name__}: {exc}"
+        return results

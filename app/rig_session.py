@@ -1,0 +1,335 @@
+"""A rig session: the four devices (and, on the simulated rig, sim control and ground truth).
+
+`open_rig(rig_config, sim=..., pace=...)` opens one: on the simulated rig it starts the embedded
+simulated rig (sim_device.server.start_embedded — the only place app launches it) and connects
+twin clients to its endpoints; on hardware it connects the configured backends. The engine and
+the console use a session only through its attributes and the small helpers below, so a test can
+build one from in-process fakes.
+
+Ground truth (contact per sample, true preload) is here only for the record's sim group and for
+evaluation; the engine never gives it to the detector or the analysis.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from app.protocols.base import CompiledProtocol
+from app.protocols.checks import CriterionModel, RigLimits
+from drivers.config import RigConfig, load_rig_config
+from drivers.errors import DeviceError
+from drivers.interfaces import Amplifier, Daq, DisplacementSensor, PreloadEstimate, TorqueTool
+from drivers.preload import estimate_preload
+
+log = logging.getLogger(__name__)
+
+
+class SimControl(Protocol):
+    """The simulated rig's operator hands (sim control endpoint)."""
+
+    def set_offset_mm(self, offset_mm: float) -> Any: ...
+    def set_preload_n(self, preload_n: float) -> Any: ...
+    def state(self) -> Any: ...
+
+
+class TruthSource(Protocol):
+    """Ground truth of the simulated rig, by waveform sample index (evaluation only)."""
+
+    def contact(self, first_sample_index: int, n: int) -> np.ndarray | None: ...
+    def true_preload_n(self) -> float | None: ...
+    def close(self) -> None: ...
+
+
+def limits_from_rig_config(cfg: RigConfig, ao_low_v: float, ao_high_v: float) -> RigLimits:
+    """The pre-run check limits from the rig configuration and the AO channel's range."""
+    amp = cfg.amplifier
+    return RigLimits(
+        pzt_min_v=cfg.hal.pzt_min_v,
+        pzt_max_v=cfg.hal.pzt_max_v,
+        amplifier_gain_v_per_v=float(amp.gain_v_per_v),
+        amplifier_out_low_v=float(getattr(amp, "output_low_v", -30.0)),
+        amplifier_out_high_v=float(getattr(amp, "output_high_v", 150.0)),
+        ao_low_v=ao_low_v,
+        ao_high_v=ao_high_v,
+        max_slew_v_per_s=cfg.hal.max_slew_v_per_s,
+        current_limit_a=min(cfg.hal.max_current_a, float(getattr(amp, "current_limit_a", 1e9))),
+        pzt_capacitance_f=float(getattr(amp, "pzt_capacitance_f", 1e-6)),
+        max_sample_rate_hz=cfg.daq.ao_aggregate_max_sps,
+    )
+
+
+class RigSession:
+    """The devices of one rig, opened together.
+
+    daq, amplifier, sensor, torque: the four devices (drivers.interfaces protocols).
+    sim_control, truth: only on the simulated rig. closers: called (in reverse) by close().
+    reopen: rebuilds the devices after a lost link (see reconnect()).
+    """
+
+    def __init__(
+        self,
+        rig_config: RigConfig,
+        *,
+        daq: Daq,
+        amplifier: Amplifier,
+        sensor: DisplacementSensor,
+        torque: TorqueTool,
+        sim_control: SimControl | None = None,
+        truth: TruthSource | None = None,
+        closers: list[Callable[[], None]] | None = None,
+        reopen: Callable[[RigSession], None] | None = None,
+        stage_params_path: Path | None = None,
+        torque_readings: int = 5,
+    ) -> None:
+        self.rig_config = rig_config
+        self.daq = daq
+        self.amplifier = amplifier
+        self.sensor = sensor
+        self.torque = torque
+        self.sim_control = sim_control
+        self.truth = truth
+        self._closers = list(closers or [])
+        self._reopen = reopen
+        self.stage_params_path = stage_params_path
+        self.torque_readings = torque_readings
+        self.last_preload: PreloadEstimate | None = None
+        self._offset_mm: float | None = None
+        self._lock = threading.Lock()
+        daq_cfg = rig_config.daq
+        self.ao_channel = daq_cfg.amplifier_ao_channel
+        self.sensor_channel = rig_config.sensor.ai_channel
+        monitors = [n for n, ch in daq_cfg.ai.items() if ch.source == "amplifier_monitor"]
+        self.monitor_channel: str | None = monitors[0] if monitors else None
+        self.ai_channels = [self.sensor_channel] + ([self.monitor_channel]
+                                                     if self.monitor_channel else [])
+
+    # -- what the engine asks -------------------------------------------------------------------
+
+    @property
+    def sim(self) -> bool:
+        return self.sim_control is not None
+
+    def gain_v_per_v(self) -> float:
+        return float(self.rig_config.amplifier.gain_v_per_v)
+
+    def monitor_ratio(self) -> float:
+        """Monitor output V per amplifier output V (the AI channel reads output × ratio)."""
+        return float(getattr(self.rig_config.amplifier, "monitor_ratio", 1.0 / 30.0))
+
+    def limits(self) -> RigLimits:
+        rng = self.rig_config.daq.ao_range(self.ao_channel)
+        return limits_from_rig_config(self.rig_config, rng.low_v, rng.high_v)
+
+    def criterion_model(self) -> CriterionModel:
+        """The criterion's parameters: the paper's example values (app.protocols.checks)."""
+        return CriterionModel()
+
+    def offset_mm(self) -> float | None:
+        """The offset Δy: from sim control on the sim, else what the operator last set."""
+        if self.sim_control is not None:
+            state = _as_dict(self.sim_control.state())
+            if "offset_mm" in state:
+                return float(state["offset_mm"])
+        return self._offset_mm
+
+    def set_offset_mm(self, offset_mm: float) -> None:
+        """Note the offset the operator set (hardware: the bolt is turned by hand)."""
+        self._offset_mm = float(offset_mm)
+
+    def read_preload(self) -> PreloadEstimate | None:
+        """Read the torque tool `torque_readings` times and estimate the preload (with u)."""
+        readings = self.torque.stream(self.torque_readings)
+        est = estimate_preload(readings, self.rig_config.torque.preload)
+        self.last_preload = est
+        return est
+
+    def sim_truth(self) -> dict[str, Any] | None:
+        """Ground truth for the record's sim group (never for the detector or analysis)."""
+        if self.sim_control is None:
+            return None
+        truth: dict[str, Any] = {}
+        state = _as_dict(self.sim_control.state())
+        for key in ("preload_n", "true_preload_n", "offset_mm", "seed", "pace"):
+            if key in state:
+                truth[key] = state[key]
+        if "true_preload_n" not in truth and "preload_n" in truth:
+            truth["true_preload_n"] = truth["preload_n"]
+        if self.truth is not None:
+            tp = self.truth.true_preload_n()
+            if tp is not None:
+                truth["true_preload_n"] = tp
+        return truth
+
+    def truth_contact(self, first_sample_index: int, n: int) -> np.ndarray:
+        """True contact per sample of a block; missing truth is recorded as False (see log)."""
+        if self.truth is not None:
+            c = self.truth.contact(first_sample_index, n)
+            if c is not None:
+                return np.asarray(c, dtype=bool)
+        log.debug("no ground truth for samples %d..%d", first_sample_index, first_sample_index + n)
+        return np.zeros(n, dtype=bool)
+
+    def stage_summary(self) -> dict[str, Any]:
+        return {"stage_params": str(self.stage_params_path) if self.stage_params_path else ""}
+
+    def record_metadata(self, protocol: Any, compiled: CompiledProtocol, offset_mm: float | None,
+                        preload: PreloadEstimate | None) -> dict[str, Any]:
+        """The metadata every record carries (RunRecorder's `metadata`)."""
+        meta: dict[str, Any] = {
+            "rig_config": self.rig_config.model_dump(mode="json"),
+            "stage_config": _stage_config(self.stage_params_path),
+            "protocol_config": protocol.model_dump(mode="json"),
+            "protocol_kind": protocol.kind,
+            "offset_mm": offset_mm,
+            "segments": [(s.start_index, s.label) for s in compiled.segments],
+            "sim": self.sim,
+            "amplifier_gain_v_per_v": self.gain_v_per_v(),
+        }
+        if preload is not None:
+            meta["preload"] = {
+                "preload_n": preload.preload_n,
+                "uncertainty_n": preload.uncertainty_n,
+                "method": preload.method,
+                "readings_nm": list(preload.readings_nm),
+                "torque_nm": preload.torque_nm,
+            }
+        return meta
+
+    # -- life cycle -----------------------------------------------------------------------------
+
+    def reconnect(self) -> None:
+        """Re-open the devices after a lost link (e.g. the rig process restarted)."""
+        if self._reopen is None:
+            raise DeviceError("session", "reconnect", "this session cannot reconnect",
+                              code="not_available")
+        with self._lock:
+            self._close_devices()
+            self._reopen(self)
+
+    def _close_devices(self) -> None:
+        for dev in (self.daq, self.amplifier, self.torque, self.sensor):
+            try:
+                dev.close()
+            except DeviceError as exc:
+                log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
+        if self.truth is not None:
+            self.truth.close()
+
+    def close(self) -> None:
+        """Close every device, then whatever started them (idempotent)."""
+        with self._lock:
+            self._close_devices()
+            closers, self._closers = self._closers, []
+        for fn in reversed(closers):
+            fn()
+
+    def __enter__(self) -> RigSession:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _as_dict(obj: Any) -> dict[str, Any]:
+    if isinstance(obj, dict):
+        return obj
+    dump = getattr(obj, "model_dump", None)
+    if callable(dump):
+        return dict(dump())
+    return {k: v for k, v in vars(obj).items() if not k.startswith("_")} if obj is not None else {}
+
+
+def _stage_config(path: Path | None) -> dict[str, Any]:
+    """The stage parameter file as a dict, for the record (empty if none is known)."""
+    import tomllib
+
+    p = path
+    if p is None:
+        default = Path(__file__).resolve().parents[1] / "configs" / "stage.toml"
+        p = default if default.is_file() else None
+    if p is None:
+        return {}
+    try:
+        return {"path": str(p), **tomllib.loads(p.read_text())}
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        return {"path": str(p), "error": str(exc)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Opening a session
+# ----------------------------------------------------------------------------------------------
+
+
+def open_rig(rig_config: RigConfig | str | Path | None = None, sim: bool | None = None,
+             pace: str = "fast", *, overrides: list[str] | None = None,
+             sim_offset_mm: float | None = None, sim_preload_n: float | None = None,
+             seed: int | None = None) -> RigSession:
+    """Open a rig session.
+
+    rig_config: a RigConfig, a path to rig.toml, or None for configs/rig.toml.
+    sim: True starts the embedded simulated rig; None means "simulated when every backend is a
+    twin"; False connects the configured backends (hardware). pace: "fast" (credit-based, for
+    scripted runs) or "realtime" (console). sim_offset_mm / sim_preload_n / seed: the sim's
+    scenario at start.
+    """
+    cfg = rig_config if isinstance(rig_config, RigConfig) else load_rig_config(
+        rig_config, overrides or [])
+    if pace not in ("fast", "realtime"):
+        raise ValueError(f"pace of {pace!r} is not one of ('fast', 'realtime')")
+    if sim is None:
+        sim = cfg.backends.daq == "twin"
+    if sim:
+        return _open_sim(cfg, pace, sim_offset_mm, sim_preload_n, seed)
+    return _open_hardware(cfg)
+
+
+def _open_sim(cfg: RigConfig, pace: str, offset_mm: float | None, preload_n: float | None,
+              seed: int | None) -> RigSession:
+    # app may use sim_device.server only here, to launch the embedded rig.
+    from sim_device.server import start_embedded
+
+    sim_update: dict[str, Any] = {"pace": pace}
+    if offset_mm is not None:
+        sim_update["offset_mm"] = float(offset_mm)
+    if preload_n is not None:
+        sim_update["preload_n"] = float(preload_n)
+    if seed is not None:
+        sim_update["seed"] = int(seed)
+    sim_cfg = cfg.sim.model_validate({**cfg.sim.model_dump(), **sim_update})
+    cfg = cfg.model_copy(update={"sim": sim_cfg})
+    rig = start_embedded(cfg)
+    try:
+        session = _connect_twins(rig.config if hasattr(rig, "config") else cfg, sim=True)
+    except BaseException:
+        rig.stop()
+        raise
+    session._closers.append(rig.stop)
+    return session
+
+
+def _connect_twins(cfg: RigConfig, *, sim: bool) -> RigSession:
+    from drivers import clients
+
+    devices = clients.open_devices(cfg, sim=sim)
+
+    def reopen(session: RigSession) -> None:
+        fresh = clients.open_devices(cfg, sim=sim)
+        session.daq, session.amplifier = fresh.daq, fresh.amplifier
+        session.sensor, session.torque = fresh.sensor, fresh.torque
+        session.sim_control, session.truth = fresh.sim_control, fresh.truth
+
+    return RigSession(cfg, daq=devices.daq, amplifier=devices.amplifier, sensor=devices.sensor,
+                      torque=devices.torque, sim_control=devices.sim_control,
+                      truth=devices.truth, reopen=reopen,
+                      stage_params_path=Path(cfg.sim.stage_params) if cfg.sim.stage_params
+                      else None)
+
+
+def _open_hardware(cfg: RigConfig) -> RigSession:
+    return _connect_twins(cfg, sim=False)
