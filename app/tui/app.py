@@ -15,7 +15,7 @@ import concurrent.futures
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 from textual import on
@@ -23,6 +23,7 @@ from textual.app import App, ComposeResult, SystemCommand
 from textual.binding import Binding
 from textual.containers import Grid, Horizontal, Vertical, VerticalScroll
 from textual.screen import Screen
+from textual.widget import Widget
 from textual.widgets import (
     Button,
     DataTable,
@@ -38,6 +39,7 @@ from textual.widgets import (
 )
 from textual.worker import Worker, WorkerState
 
+from app.engine import RunRefused
 from app.tui.backend import ConsoleBackend, RigSnapshot, describe_error
 from app.tui.catalog import (
     CAMPAIGN,
@@ -51,6 +53,8 @@ from app.tui.form import ProtocolForm
 from app.tui.live import LiveBuffer
 from app.tui.liveview import LiveView
 from app.tui.screens import HelpScreen, OperatorStepScreen
+
+WidgetT = TypeVar("WidgetT", bound=Widget)
 
 SIM_FAULTS = (("sensor_unplugged", "Unplug sensor"), ("amplifier_trip", "Trip amplifier"),
               ("stream_stall", "Stall stream"), ("clear", "Clear faults"))
@@ -137,11 +141,11 @@ class ConsoleApp(App[int]):
                 with VerticalScroll(id="form-pane"):
                     options = [(k, k) for k in self.protocols]
                     if self.campaign_model is not None or self.campaign_loader is not None:
-                        options.append(("campaign file", CAMPAIGN))
+                        options.append(("experiment file (.toml)", CAMPAIGN))
                     yield Select(options, value=self._kind, allow_blank=False,
                                  compact=True, id="protocol-select")
                     yield Input(str(DEFAULT_CAMPAIGN), id="campaign-path", compact=True,
-                                placeholder="campaign file (.toml)")
+                                placeholder="experiment or campaign file (.toml)")
                     yield Vertical(id="form-holder")
                 with Vertical(id="control-pane"):
                     yield Static("Press F2 to check the protocol.", id="checks")
@@ -188,14 +192,14 @@ class ConsoleApp(App[int]):
                 yield RichLog(id="log", max_lines=2000, markup=True, wrap=True)
         yield Footer()
 
-    def on_mount(self) -> None:
+    async def on_mount(self) -> None:
         self.title = f"stagelab · {self.backend.label}"
-        table = self.query_one("#devices-table", DataTable)
+        table = self._q("#devices-table", DataTable)
         table.add_columns("device", "name", "backend", "address", "link", "detail")
-        hist = self.query_one("#history-table", DataTable)
+        hist = self._q("#history-table", DataTable)
         hist.add_columns("time", "protocol", "status", "max µm", "hyst %", "FNF Hz", "sep",
                          "file")
-        self._show_form(self._kind)
+        await self._show_form(self._kind)
         self.set_interval(1.0 / self.poll_hz, self._poll_tick)
         self.set_interval(0.1, self._run_tick)
         self._poll_tick()
@@ -203,10 +207,18 @@ class ConsoleApp(App[int]):
         self.log_line(f"console on {self.backend.label}; records in {self.backend.out_dir}")
 
     # -- helpers ---------------------------------------------------------------------------
+    @property
+    def _main(self) -> Screen[Any]:
+        """The console's own screen (queries must not go to a modal dialog on top of it)."""
+        return self.screen_stack[0] if self.screen_stack else self.screen
+
+    def _q(self, selector: str, expect: type[WidgetT] = Widget) -> WidgetT:  # type: ignore[assignment]
+        return self._main.query_one(selector, expect)
+
     def log_line(self, text: str, style: str = "") -> None:
         stamp = time.strftime("%H:%M:%S")
         markup = f"[{style}]{text}[/]" if style else text
-        self.query_one("#log", RichLog).write(f"[dim]{stamp}[/] {markup}")
+        self._q("#log", RichLog).write(f"[dim]{stamp}[/] {markup}")
 
     def error(self, text: str, title: str = "error") -> None:
         """Show an error as a notification (and in the log), never as a traceback."""
@@ -218,24 +230,24 @@ class ConsoleApp(App[int]):
         return self.handle is not None or self._starting
 
     def form(self) -> ProtocolForm | None:
-        forms = self.query(ProtocolForm)
+        forms = self._main.query(ProtocolForm)
         return forms.first() if forms else None
 
-    def _show_form(self, kind: str) -> None:
+    async def _show_form(self, kind: str) -> None:
         self._kind = kind
-        holder = self.query_one("#form-holder", Vertical)
-        holder.remove_children()
+        holder = self._q("#form-holder", Vertical)
+        await holder.remove_children()
         campaign = kind == CAMPAIGN
-        self.query_one("#campaign-path", Input).display = campaign
+        self._q("#campaign-path", Input).display = campaign
         if not campaign:
-            holder.mount(ProtocolForm(kind, self.protocols[kind], id="protocol-form"))
+            await holder.mount(ProtocolForm(kind, self.protocols[kind], id="protocol-form"))
         self.last_check = None
-        self.query_one("#checks", Static).update("Press F2 to check the protocol.")
+        self._q("#checks", Static).update("Press F2 to check the protocol.")
 
     def build_protocol(self) -> Any | None:
         """The protocol in the form (or the campaign file), validated; None if invalid."""
         if self._kind == CAMPAIGN:
-            path = Path(self.query_one("#campaign-path", Input).value.strip())
+            path = Path(self._q("#campaign-path", Input).value.strip())
             try:
                 if self.campaign_loader is not None:
                     return self.campaign_loader(path)
@@ -255,9 +267,9 @@ class ConsoleApp(App[int]):
 
     # -- events ----------------------------------------------------------------------------
     @on(Select.Changed, "#protocol-select")
-    def _protocol_changed(self, event: Select.Changed) -> None:
+    async def _protocol_changed(self, event: Select.Changed) -> None:
         if isinstance(event.value, str) and event.value != self._kind:
-            self._show_form(event.value)
+            await self._show_form(event.value)
 
     @on(Input.Changed, "#protocol-form Input")
     def _field_changed(self) -> None:
@@ -284,6 +296,8 @@ class ConsoleApp(App[int]):
 
     def on_worker_state_changed(self, event: Worker.StateChanged) -> None:
         worker = event.worker
+        if not self.is_running or not self.screen_stack:
+            return  # shutting down: nothing left to show it on
         if event.state == WorkerState.ERROR:
             err = worker.error
             if worker.name == "poll":
@@ -322,7 +336,7 @@ class ConsoleApp(App[int]):
         for err in snap.errors:
             if err not in previous:  # notify each new problem once, not 4 times a second
                 self.error(err, "device")
-        table = self.query_one("#devices-table", DataTable)
+        table = self._q("#devices-table", DataTable)
         table.clear()
         for row in snap.devices:
             table.add_row(row.role, row.name, row.backend, row.address,
@@ -342,10 +356,10 @@ class ConsoleApp(App[int]):
             f"torque         {_fmt(snap.torque_nm, '.4f', ' N·m')}   preload estimate {preload}",
             f"offset Δy      {_fmt(snap.offset_mm, '.2f', ' mm')}",
         ]
-        self.query_one("#live-state", Static).update("\n".join(lines))
+        self._q("#live-state", Static).update("\n".join(lines))
         if self.backend.sim and snap.sim_state:
             state = ", ".join(f"{k}: {v}" for k, v in snap.sim_state.items())
-            self.query_one("#sim-state", Static).update(f"sim state — {state}")
+            self._q("#sim-state", Static).update(f"sim state — {state}")
         self._update_status()
 
     def _update_status(self) -> None:
@@ -362,7 +376,7 @@ class ConsoleApp(App[int]):
         text = (f"{rig} │ {state} │ cmd {_fmt(snap.command_v, '.2f')} V │ amp "
                 f"{_fmt(snap.amplifier_v, '.1f')} V {amp} │ {_fmt(snap.displacement_um, '.1f')}"
                 f" µm │ F12/^E E-STOP")
-        self.query_one("#status", Static).update(text)
+        self._q("#status", Static).update(text)
 
     # -- checks and run control ------------------------------------------------------------
     def action_check(self) -> None:
@@ -370,7 +384,7 @@ class ConsoleApp(App[int]):
         protocol = self.build_protocol()
         if protocol is None:
             return
-        self.query_one("#checks", Static).update("checking…")
+        self._q("#checks", Static).update("checking…")
         self.run_worker(lambda: self.backend.engine.check(protocol), name="check",
                         group="check", thread=True, exit_on_error=False)
 
@@ -380,7 +394,7 @@ class ConsoleApp(App[int]):
         marks = {"ok": "[green]✔[/]", "warning": "[yellow]▲[/]", "error": "[red]✘[/]"}
         head = "[b green]checks passed[/]" if ok else "[b red]checks FAILED — start refused[/]"
         body = "\n".join(f"{marks.get(lv, '•')} {text}" for lv, text in lines)
-        self.query_one("#checks", Static).update(f"{head}\n{body}")
+        self._q("#checks", Static).update(f"{head}\n{body}")
         return ok
 
     def _check_done(self, report: Any) -> None:
@@ -399,9 +413,9 @@ class ConsoleApp(App[int]):
         self._starting = True
         self.live.clear()
         self._run_events = 0
-        self.query_one("#event-log", RichLog).clear()
+        self._q("#event-log", RichLog).clear()
         self._set_banner("starting…", "-idle")
-        self.query_one("#checks", Static).update("checking…")
+        self._q("#checks", Static).update("checking…")
         metadata = {"operator": self.operator, "source": "console"}
 
         def start() -> tuple[Any, Any]:
@@ -409,8 +423,11 @@ class ConsoleApp(App[int]):
             ok, _ = check_lines(report)
             if not ok:
                 return report, None
-            handle = self.backend.engine.start(protocol, operator_step=self._operator_step,
-                                               metadata=metadata)
+            try:
+                handle = self.backend.engine.start(protocol, operator_step=self._operator_step,
+                                                   metadata=metadata)
+            except RunRefused as exc:
+                return exc.report or report, None
             handle.subscribe(self.live.push)
             return report, handle
 
@@ -444,18 +461,18 @@ class ConsoleApp(App[int]):
             end = f"{ev.end_s:.4f}" if ev.end_s is not None else "…"
             text = (f"SEPARATION #{self._run_events} t={ev.start_s:.4f}–{end} s "
                     f"severity {ev.severity:.2f} {ev.detail}")
-            self.query_one("#event-log", RichLog).write(f"[b red]{text}[/]")
+            self._q("#event-log", RichLog).write(f"[b red]{text}[/]")
             self.log_line(text, "red")
         handle = self.handle
         if handle is None:
             return
         p = self._progress()
         if p is not None:
-            self.query_one("#progress", ProgressBar).update(total=1.0, progress=p.fraction)
-            self.query_one("#progress-text", Static).update(
+            self._q("#progress", ProgressBar).update(total=1.0, progress=p.fraction)
+            self._q("#progress-text", Static).update(
                 f"{p.state} · {p.segment}\nelapsed {p.elapsed_s:.1f} s · remaining "
                 f"{p.remaining_s:.1f} s")
-            self.query_one("#btn-pause", Button).label = (
+            self._q("#btn-pause", Button).label = (
                 "Resume F6" if p.state == "paused" else "Pause F6")
         if self._run_events and not self.estop_active:
             last = self.live.snapshot(0.0).events
@@ -477,13 +494,14 @@ class ConsoleApp(App[int]):
             if res is None:
                 continue
             entry = HistoryEntry(when=time.strftime("%H:%M:%S"), protocol=str(res.protocol),
-                                 status=str(res.status), file=str(res.file),
+                                 status=str(res.status),
+                                 file=str(res.file) if res.file is not None else "(no record)",
                                  abort_reason=str(res.abort_reason or ""),
                                  results=dict(res.results or {}),
                                  separations=separation_count(dict(res.results or {}),
                                                               list(res.events or [])))
             self._add_history(entry)
-        self.query_one("#progress-text", Static).update(
+        self._q("#progress-text", Static).update(
             f"finished: {self.history[-1].status}" if self.history else "finished")
         if self.history:
             last = self.history[-1]
@@ -507,14 +525,14 @@ class ConsoleApp(App[int]):
             v = r.get(key)
             return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else "—"
 
-        self.query_one("#history-table", DataTable).add_row(
+        self._q("#history-table", DataTable).add_row(
             entry.when, entry.protocol, entry.status, num("max_displacement_um"),
             num("hysteresis_pct"), num("fnf_hz"), str(entry.separations), entry.file)
         lines = [f"[b]{entry.protocol}[/] — status [b]{entry.status}[/]"
                  + (f" ({entry.abort_reason})" if entry.abort_reason else ""),
                  f"file: {entry.file}", f"separation events: {entry.separations}", ""]
         lines += [f"{label:32} {value}" for label, value in result_lines(r)]
-        self.query_one("#result-summary", Static).update("\n".join(lines))
+        self._q("#result-summary", Static).update("\n".join(lines))
         self.log_line(f"run {entry.status}: {entry.protocol} → {entry.file}", "bold")
 
     def action_pause_resume(self) -> None:
@@ -544,7 +562,7 @@ class ConsoleApp(App[int]):
         answer: concurrent.futures.Future[bool] = concurrent.futures.Future()
 
         def show() -> None:
-            self.push_screen(OperatorStepScreen(step),
+            self.push_screen(OperatorStepScreen(step, sim=self.backend.sim),
                              callback=lambda ok: answer.set_result(bool(ok)))
 
         self.call_from_thread(show)
@@ -576,14 +594,14 @@ class ConsoleApp(App[int]):
         self._poll_tick()
 
     def _set_banner(self, text: str, cls: str) -> None:
-        banner = self.query_one("#sep-banner", Static)
+        banner = self._q("#sep-banner", Static)
         banner.update(text)
         for c in ("-idle", "-ok", "-separated", "-estop"):
             banner.set_class(c == cls, c)
 
     # -- sim and amplifier -----------------------------------------------------------------
     def _number(self, input_id: str, name: str) -> float | None:
-        text = self.query_one(input_id, Input).value.strip()
+        text = self._q(input_id, Input).value.strip()
         try:
             return float(text)
         except ValueError:
@@ -635,7 +653,7 @@ class ConsoleApp(App[int]):
 
     # -- navigation, help, palette, quit ---------------------------------------------------
     def action_tab(self, tab: str) -> None:
-        self.query_one("#tabs", TabbedContent).active = tab
+        self._q("#tabs", TabbedContent).active = tab
 
     def action_help(self) -> None:
         if not isinstance(self.screen, HelpScreen):

@@ -93,19 +93,17 @@ class ConsoleBackend:
     engine: a RunEngine (check, start, emergency_stop).
     sim: True when the rig is the simulated twin (enables the sim-control tab).
     close: called once by `close()` (e.g. to stop the embedded simulated rig).
-    preload_estimator: readings_nm -> PreloadEstimate, or None to show torque only.
     """
 
     def __init__(self, session: Any, engine: Any, *, sim: bool, label: str, out_dir: Path,
-                 close: Callable[[], None] | None = None,
-                 preload_estimator: Callable[[list[float]], Any] | None = None) -> None:
+                 close: Callable[[], None] | None = None) -> None:
         self.session = session
         self.engine = engine
         self.sim = sim
         self.label = label
         self.out_dir = out_dir
         self._close = close
-        self._preload_estimator = preload_estimator
+        self._preload: Any = None  # the last PreloadEstimate read
         self._torque_readings_nm: list[float] = []
         self._torque_every = 4  # read the torque tool every 4th poll (serial is slow)
         self._polls = 0
@@ -207,7 +205,8 @@ class ConsoleBackend:
             if not running:
                 daq = getattr(self.session, "daq", None)
                 if daq is not None:
-                    disp = float(sensor.volts_to_um(daq.read_ai_v(SENSOR_CHANNEL)))
+                    channel = getattr(self.session, "sensor_channel", SENSOR_CHANNEL)
+                    disp = float(sensor.volts_to_um(daq.read_ai_v(channel)))
             snap.displacement_um = disp
             if disp is not None and hi_um > lo_um:
                 # Range use: where the reading sits in the sensor's measuring range, %.
@@ -219,22 +218,30 @@ class ConsoleBackend:
         torque = getattr(self.session, "torque", None)
         if torque is None:
             return
-        if self._polls % self._torque_every == 1 or not self._torque_readings_nm:
+        due = self._polls % self._torque_every == 1 or (self._preload is None
+                                                         and not self._torque_readings_nm)
+        if due:
             try:
-                reading = torque.read_torque()
-                self._torque_readings_nm = ([*self._torque_readings_nm, reading.torque_nm])[-5:]
-                rows["torque"].detail = f"last reply {reading.raw.strip()!r}"
+                read_preload = getattr(self.session, "read_preload", None)
+                if callable(read_preload):
+                    # RigSession.read_preload: several torque readings -> PreloadEstimate (± u).
+                    est = read_preload()
+                    if est is not None:
+                        self._preload = est
+                        self._torque_readings_nm = list(est.readings_nm) or [est.torque_nm]
+                else:
+                    reading = torque.read_torque()
+                    self._torque_readings_nm = [*self._torque_readings_nm,
+                                                reading.torque_nm][-5:]
+                rows["torque"].detail = f"{len(self._torque_readings_nm)} reading(s)"
             except DeviceError as exc:
                 self._fail(snap, rows, "torque", exc)
         if self._torque_readings_nm:
-            snap.torque_nm = self._torque_readings_nm[-1]
-            if self._preload_estimator is not None:
-                try:
-                    est = self._preload_estimator(list(self._torque_readings_nm))
-                    snap.preload_n = float(est.preload_n)
-                    snap.preload_uncertainty_n = float(est.uncertainty_n)
-                except (ValueError, DeviceError) as exc:
-                    snap.errors.append(f"preload estimate: {exc}")
+            snap.torque_nm = float(self._torque_readings_nm[-1])
+        if self._preload is not None:
+            snap.preload_n = float(self._preload.preload_n)
+            snap.preload_uncertainty_n = float(self._preload.uncertainty_n)
+            rows["torque"].detail += f" · {self._preload.method}"
 
     def _poll_sim(self, snap: RigSnapshot, rows: dict[str, DeviceRow]) -> None:
         ctl = getattr(self.session, "sim_control", None)

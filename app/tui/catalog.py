@@ -148,10 +148,11 @@ def check_lines(report: Any) -> tuple[bool, list[tuple[str, str]]]:
                 text = str(_get(item, "message", _get(item, "text", _get(item, "detail", item))))
                 lines.append((level, f"{name}: {text}" if name else text))
             break
-    for attr, level in (("errors", "error"), ("warnings", "warning")):
-        items = _get(report, attr)
-        if isinstance(items, (list, tuple)):
-            lines.extend((level, str(i)) for i in items)
+    if not lines:
+        for attr, level in (("errors", "error"), ("warnings", "warning")):
+            items = _get(report, attr)
+            if isinstance(items, (list, tuple)):
+                lines.extend((level, str(_get(i, "message", i))) for i in items)
     min_preload = _get(report, "min_preload_n")
     if isinstance(min_preload, (int, float)) and math.isfinite(min_preload):
         have = _get(report, "preload_estimate_n", _get(report, "preload_n"))

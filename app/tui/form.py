@@ -112,6 +112,14 @@ def _spec(name: str, info: FieldInfo) -> FieldSpec:
         kind, choices = "choice", tuple(m.value for m in ann)
     spec = FieldSpec(name=name, kind=kind, default=default, required=info.is_required(),
                      unit=unit_of(name), choices=choices, description=info.description or "")
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    # app.protocols publishes its ranges this way (base.ranged): minimum, maximum, unit.
+    if isinstance(extra.get("minimum"), (int, float)):
+        spec.low = float(extra["minimum"])  # type: ignore[arg-type]
+    if isinstance(extra.get("maximum"), (int, float)):
+        spec.high = float(extra["maximum"])  # type: ignore[arg-type]
+    if isinstance(extra.get("unit"), str) and extra["unit"]:
+        spec.unit = str(extra["unit"])
     for meta in info.metadata:
         if isinstance(meta, annotated_types.Ge):
             spec.low, spec.low_open = float(meta.ge), False  # type: ignore[arg-type]
@@ -140,7 +148,7 @@ def format_error(spec: FieldSpec | None, error: dict[str, Any]) -> str:
     bound_errors = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
     if spec is not None and kind in bound_errors and spec.range_text():
         return f"Value of {value} is not in range {spec.range_text()}"
-    msg = str(error.get("msg", "invalid"))
+    msg = str(error.get("msg", "invalid")).removeprefix("Value error, ")
     if spec is not None and spec.range_text() and kind.endswith("parsing"):
         return f"{msg} (got {value!r}; allowed {spec.range_text()})"
     return msg
@@ -237,7 +245,7 @@ class ProtocolForm(Widget):
                 if name in specs:
                     self._show_error(name, format_error(specs[name], dict(err)))
                 else:
-                    general.append(str(err.get("msg", "invalid")))
+                    general.append(format_error(None, dict(err)))
             form_error.update("\n".join(general))
             return None
 

@@ -61,7 +61,12 @@ class HelpScreen(ModalScreen[None]):
 
 
 def describe_step(step: Any) -> tuple[str, str]:
-    """(title, body) for an operator step of a campaign (any object or dict)."""
+    """(title, body) for an operator step of a campaign (app.protocols SetOffset, SetPreload,
+    Message — which describe() themselves — or any object or dict)."""
+    describe = getattr(step, "describe", None)
+    if callable(describe):
+        kind = str(getattr(step, "kind", "operator step"))
+        return kind.replace("_", " "), str(describe())
     if isinstance(step, dict):
         get = step.get
     else:
@@ -97,16 +102,19 @@ class OperatorStepScreen(ModalScreen[bool]):
     OperatorStepScreen Button { margin-right: 2; }
     """
 
-    def __init__(self, step: Any) -> None:
+    def __init__(self, step: Any, *, sim: bool = False) -> None:
         super().__init__()
         self.step = step
+        self.sim = sim
 
     def compose(self) -> ComposeResult:
         title, body = describe_step(self.step)
         with Vertical():
             yield Label(f"Operator step: {title}", id="step-title")
             yield Static(body, id="step-body")
-            yield Static("Carry it out, then confirm. Cancel stops the campaign.")
+            yield Static("The simulated rig has carried it out; confirm to go on. Cancel stops "
+                         "the campaign." if self.sim else
+                         "Carry it out on the rig, then confirm. Cancel stops the campaign.")
             with Horizontal():
                 yield Button("Done (y)", id="step-ok", variant="success")
                 yield Button("Cancel (n)", id="step-cancel", variant="error")

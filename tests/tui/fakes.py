@@ -12,32 +12,12 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel
 
 from drivers.interfaces import AmplifierState, DaqStatus, SensorState, TorqueReading
-
-
-class Staircase(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    kind: Literal["staircase"] = "staircase"
-    v_max_v: float = Field(100.0, ge=0, le=100)
-    step_v: float = Field(10.0, gt=0, le=100)
-    dwell_s: float = Field(0.2, gt=0, le=60)
-    cycles: int = Field(1, ge=1, le=100)
-    sample_rate_hz: float = Field(100_000.0, gt=0, le=250_000)
-
-
-class Square(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    kind: Literal["square"] = "square"
-    low_v: float = Field(0.0, ge=0, le=100)
-    high_v: float = Field(100.0, ge=0, le=100)
-    frequency_hz: float = Field(20.0, gt=0, le=2000)
-    cycles: int = Field(5, ge=1, le=10_000)
-    sample_rate_hz: float = Field(100_000.0, gt=0, le=250_000)
 
 
 @dataclass
@@ -186,16 +166,9 @@ class FakeSession:
 
 
 def _waveform(protocol: BaseModel) -> np.ndarray:
+    """The PZT waveform, compiled by the real protocol model."""
     p: Any = protocol
-    fs = p.sample_rate_hz
-    if isinstance(p, Staircase):
-        levels = np.arange(0.0, p.v_max_v + 1e-9, p.step_v)
-        levels = np.concatenate([levels, levels[::-1][1:]])
-        one = np.repeat(levels, int(p.dwell_s * fs))
-        return np.tile(one, p.cycles)
-    n = int(fs / p.frequency_hz)
-    one = np.where(np.arange(n) < n // 2, p.high_v, p.low_v)
-    return np.tile(one, p.cycles).astype(float)
+    return np.asarray(p.compile(p.sample_rate_hz).pzt_v, dtype=float)
 
 
 class FakeHandle:
@@ -304,6 +277,7 @@ class FakeEngine:
     def start(self, protocol: BaseModel, *, operator_step: Any = None,
               metadata: dict[str, Any] | None = None) -> FakeHandle:
         self.runs += 1
+        self.session.amplifier.enable()
         h = FakeHandle(self, protocol, operator_step)
         self.handles.append(h)
         return h
