@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Protocol
+from types import SimpleNamespace
+from typing import Any, Protocol
 
+import numpy as np
 import pytest
 
 from drivers.amplifier import AmplifierConfig, SerialAmplifier
@@ -194,3 +196,80 @@ def test_the_contract_catches_a_broken_backend() -> None:
     amp.connect()
     with pytest.raises(pytest.fail.Exception):
         AmplifierContract().test_trip_blocks_enable_until_reset((amp, FakeHarness(amp)))
+
+
+# ---------------------------------------------------------------- over a real STREAM socket
+
+
+class _StillPlant:
+    """A stand-in plant for the served rig, so the server starts without compiling the model."""
+
+    amplifier_enabled = True
+
+    def set_offset_mm(self, offset_mm: float) -> None:
+        self.offset_mm = offset_mm
+
+    def set_preload_n(self, preload_n: float) -> None:
+        self.preload_n = preload_n
+
+    def advance(self, amp_input_v: np.ndarray) -> SimpleNamespace:
+        """A still stage: every output zero, in contact (the serial tests play no waveform)."""
+        n = len(amp_input_v)
+        zeros = np.zeros(n)
+        return SimpleNamespace(amplifier_v=zeros, pzt_um=zeros, displacement_um=zeros,
+                               sensor_um=zeros, contact=np.ones(n, dtype=bool),
+                               contact_force_n=zeros, amplifier_current_a=zeros)
+
+
+def still_plant(rate_hz: float, offset_mm: float, preload_n: float, seed: int) -> _StillPlant:
+    return _StillPlant()
+
+
+@dataclass
+class ServedHarness:
+    """Drives the twin inside the served rig (same process, server thread)."""
+
+    twin: AmplifierTwin
+
+    def trip(self, reason: str) -> None:
+        self.twin.trip(reason)
+
+    def set_output_v(self, output_v: float) -> None:
+        self.twin.output_v = output_v
+
+
+class TestSerialDriverOverStreamSocket(AmplifierContract):
+    """The unchanged driver through pyserial socket:// to the rig server's ZeroMQ STREAM socket.
+
+    One served rig per class (starting and stopping a server costs ~0.3 s); one connection per
+    class (re-opened after the close test), the twin power-cycled before each test.
+    """
+
+    @pytest.fixture(scope="class")
+    def served(self) -> Iterator[Any]:
+        from drivers.config import RigConfig
+        from sim_device.server import ThreadedRig
+
+        rig = ThreadedRig(RigConfig(), "fast", plant_factory=still_plant)  # type: ignore[arg-type]
+        yield rig
+        rig.stop(timeout_s=5.0)
+
+    @pytest.fixture(scope="class")
+    def served_amp(self, served: Any) -> Iterator[SerialAmplifier]:
+        port = served.endpoints.amplifier_port
+        cfg = served.rig.config.amplifier.model_copy(
+            update={"url": f"socket://127.0.0.1:{port}", "timeout_s": 1.0})
+        amp = SerialAmplifier(cfg)  # one connection per class: pyserial's socket close sleeps 0.3 s
+        yield amp
+        amp.close()
+
+    @pytest.fixture
+    def amp_rig(self, served: Any, served_amp: SerialAmplifier
+                ) -> Iterator[tuple[Amplifier, AmpHarness]]:
+        twin = served.rig.amplifier
+        assert isinstance(twin, AmplifierTwin)
+        twin.reset()
+        twin.enabled, twin.output_v = True, 0.0  # power-cycle the box
+        if not served_amp.link.is_open:
+            served_amp.connect()
+        yield served_amp, ServedHarness(twin)

@@ -11,7 +11,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Protocol
+from types import SimpleNamespace
+from typing import Any, Protocol
 
 import numpy as np
 import pytest
@@ -197,3 +198,81 @@ def test_the_contract_catches_a_tool_reading_the_wrong_unit() -> None:
     with pytest.raises(AssertionError):
         TorqueToolContract().test_readings_follow_the_true_preload(
             (tool, FakeHarness(tool, pre, 0.03)), 10.0)
+
+
+# ---------------------------------------------------------------- over a real STREAM socket
+
+
+class _StillPlant:
+    """A stand-in plant for the served rig, so the server starts without compiling the model."""
+
+    amplifier_enabled = True
+
+    def set_offset_mm(self, offset_mm: float) -> None:
+        self.offset_mm = offset_mm
+
+    def set_preload_n(self, preload_n: float) -> None:
+        self.preload_n = preload_n
+
+    def advance(self, amp_input_v: np.ndarray) -> SimpleNamespace:
+        """A still stage: every output zero, in contact (the serial tests play no waveform)."""
+        n = len(amp_input_v)
+        zeros = np.zeros(n)
+        return SimpleNamespace(amplifier_v=zeros, pzt_um=zeros, displacement_um=zeros,
+                               sensor_um=zeros, contact=np.ones(n, dtype=bool),
+                               contact_force_n=zeros, amplifier_current_a=zeros)
+
+
+def still_plant(rate_hz: float, offset_mm: float, preload_n: float, seed: int) -> _StillPlant:
+    return _StillPlant()
+
+
+class TestSerialDriverOverStreamSocket(TorqueToolContract):
+    """The unchanged driver through pyserial socket:// to the rig server's ZeroMQ STREAM socket;
+    the screw is tightened through the rig (SimRig.set_preload_n), as sim control does.
+    One served rig and one connection per preset (re-opened after the close test)."""
+
+    @pytest.fixture(scope="class", params=["mark10", "imada"])
+    def served(self, request: pytest.FixtureRequest) -> Iterator[Any]:
+        from drivers.config import RigConfig
+        from sim_device.server import ThreadedRig
+
+        config = RigConfig(torque=TorqueToolConfig(preset=request.param))
+        rig = ThreadedRig(config, "fast", plant_factory=still_plant)  # type: ignore[arg-type]
+        yield rig
+        rig.stop(timeout_s=5.0)
+
+    @pytest.fixture(scope="class")
+    def served_tool(self, served: Any) -> Iterator[SerialTorqueTool]:
+        port = served.endpoints.torque_port
+        cfg = served.rig.config.torque.model_copy(
+            update={"url": f"socket://127.0.0.1:{port}", "timeout_s": 1.0})
+        tool = SerialTorqueTool(cfg)  # one connection per preset: pyserial's close sleeps 0.3 s
+        yield tool
+        tool.close()
+
+    @pytest.fixture
+    def torque_rig(self, served: Any, served_tool: SerialTorqueTool
+                   ) -> Iterator[tuple[TorqueTool, TorqueHarness]]:
+        if not served_tool.link.is_open:
+            served_tool.connect()
+        twin = served.rig.torque
+        assert isinstance(twin, TorqueToolTwin)
+        cfg = served_tool.config
+        yield served_tool, RigHarness(served.rig, twin, cfg.preload,
+                                      cfg.sim.reading_rel_scatter, 0.5e-5)
+
+
+@dataclass
+class RigHarness:
+    rig: object
+    twin: TorqueToolTwin
+    preload: PreloadConfig
+    rel_scatter: float
+    resolution_nm: float
+
+    def tighten_to_n(self, preload_n: float) -> None:
+        self.rig.set_preload_n(preload_n)  # type: ignore[attr-defined]
+
+    def true_torque_nm(self) -> float:
+        return self.twin.true_torque_nm()
