@@ -1,0 +1,90 @@
+"""Modal analysis: tangent stiffness and the first natural frequency (FNF) about an operating point.
+
+The chain linearised about the static equilibrium (statics.py) is a 2-DOF system (relation 4 with
+the stiffnesses and masses of each body; relation 5 for the stage's tangent stiffness):
+
+    m_p·ü_p + k_p·u_p + k_c·(u_p − u_s) = k_p·x0(V)
+    M·ü_s  + K_t·u_s − k_c·(u_p − u_s) = 0
+
+with K_t = dF_s/du at the operating point and k_c = 1.5·κ^(2/3)·F^(1/3) the Hertz contact
+stiffness at the static contact force F. The FNF is the lower eigenfrequency
+f = sqrt(λ_min)/2π of M⁻¹K. With no contact force (F = 0) the bodies are uncoupled (k_c = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_device.model.mechanics import contact_stiffness_n_per_um, stage_coefficients
+from sim_device.model.params import ChainParams, StageParams
+from sim_device.model.statics import check_preload, static_state
+
+
+@dataclass(frozen=True)
+class ModalResult:
+    offset_mm: float
+    preload_n: float
+    voltage_v: float
+    fnf_hz: float  # first natural frequency of the coupled chain
+    second_hz: float  # second natural frequency
+    stage_alone_hz: float  # sqrt(K_t/M)/2π: the structure without the PZT, at its operating point
+    tangent_stiffness_n_per_um: float  # K_t of the NSM at the operating point
+    contact_stiffness_n_per_um: float
+    contact_force_n: float
+
+
+def coupled_frequencies_hz(
+    m_p_kg: float, m_s_kg: float, k_p_n_per_um: float, k_c_n_per_um: float, k_t_n_per_um: float
+) -> tuple[float, float]:
+    """Eigenfrequencies (Hz, ascending) of the 2-DOF PZT/contact/stage chain."""
+    kp, kc, kt = k_p_n_per_um * 1e6, k_c_n_per_um * 1e6, k_t_n_per_um * 1e6
+    # det(K − ω²M) = 0: a·λ² + b·λ + c = 0 with λ = ω².
+    a = m_p_kg * m_s_kg
+    b = -(m_p_kg * (kt + kc) + m_s_kg * (kp + kc))
+    c = (kp + kc) * (kt + kc) - kc * kc
+    disc = math.sqrt(max(b * b - 4.0 * a * c, 0.0))
+    lam1 = (-b - disc) / (2.0 * a)
+    lam2 = (-b + disc) / (2.0 * a)
+    return math.sqrt(max(lam1, 0.0)) / (2 * math.pi), math.sqrt(max(lam2, 0.0)) / (2 * math.pi)
+
+
+def modal(
+    stage: StageParams,
+    chain: ChainParams,
+    offset_mm: float,
+    preload_n: float,
+    voltage_v: float = 0.0,
+) -> ModalResult:
+    """Linearise about the static state at (Δy, F_p, V) and return the coupled frequencies."""
+    check_preload(stage, preload_n)
+    st = static_state(stage, chain, offset_mm, preload_n, voltage_v)
+    coeff = stage_coefficients(stage, offset_mm)
+    kt = coeff.tangent_n_per_um(st.stage_um)
+    kc = contact_stiffness_n_per_um(stage, st.contact_force_n)
+    f1, f2 = coupled_frequencies_hz(
+        stage.pzt_mass_kg, stage.stage_mass_kg, stage.pzt_stiffness_n_per_um, kc, kt
+    )
+    if kc == 0.0:
+        # Uncoupled: the "FNF" seen from the drive is the PZT branch's own frequency.
+        f_pzt = math.sqrt(stage.pzt_stiffness_n_per_um * 1e6 / stage.pzt_mass_kg) / (2 * math.pi)
+        f1 = f2 = f_pzt
+    f_stage = math.sqrt(kt * 1e6 / stage.stage_mass_kg) / (2 * math.pi)
+    return ModalResult(offset_mm, preload_n, voltage_v, f1, f2, f_stage, kt, kc,
+                       st.contact_force_n)
+
+
+def fnf_hz(
+    stage: StageParams, chain: ChainParams, offset_mm: float, preload_n: float
+) -> float:
+    """First natural frequency (Hz) at the 0 V operating point of (Δy, F_p)."""
+    return modal(stage, chain, offset_mm, preload_n).fnf_hz
+
+
+def fnf_curve_hz(
+    stage: StageParams, chain: ChainParams, offset_mm: float, preloads_n: np.ndarray
+) -> np.ndarray:
+    """FNF (Hz) for each preload, at the 0 V operating point."""
+    return np.array([fnf_hz(stage, chain, offset_mm, float(f)) for f in preloads_n])

@@ -1,0 +1,281 @@
+"""The model's parameters: pydantic models loaded from configs/stage.toml.
+
+Coordinates and units
+---------------------
+Every mechanical quantity of the lumped model lives in the *interface coordinate* u: the motion of
+the PZT/stage contact along the drive axis, in µm. The stage output (what the capacitive sensor
+sees on the NSM platform) is ``lever_ratio · u`` (×10.8, the bridge-plus-lever amplification).
+Forces are in N, stiffnesses in N/µm, masses in kg, times in s, voltages in V.
+
+Two groups of parameters:
+- ``StageParams``: the mechanics (stage, NSM, PZT branch, contact). The *fitted* ones are produced
+  by ``stagelab model calibrate`` from the measured tables (docs/model.md); the others are
+  documented modelling choices, written to the same file with their value.
+- ``ChainParams``: the electrical chain and the sensor (amplifier, PZT capacitance, hysteresis,
+  sensor bandwidth and noise) and the integrator step: device-data defaults (rig-hardware.md).
+
+Bad values are refused with the file, the field, the value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+#: The three offsets Δy at which the paper measured the stage (mm); the stiffness coefficients
+#: are given at these and interpolated monotonically in between.
+TESTED_OFFSETS_MM: tuple[float, float, float] = (0.0, 3.5, 7.0)
+
+#: The admissible offset range of the NSM bolt, mm.
+OFFSET_MIN_MM = 0.0
+OFFSET_MAX_MM = 7.0
+
+
+def default_stage_config_path() -> Path:
+    """Return configs/stage.toml at the repository root."""
+    return Path(__file__).resolve().parents[2] / "configs" / "stage.toml"
+
+
+class ModelConfigError(ValueError):
+    """A configuration value outside its allowed range, or a missing/unreadable file."""
+
+
+def _increasing3(name: str, values: list[float]) -> list[float]:
+    if len(values) != 3:
+        raise ValueError(f"{name} needs 3 values (at Δy = 0, 3.5, 7 mm), got {len(values)}")
+    for v in values:
+        if not (v > 0.0):
+            raise ValueError(f"{name} value {v!r} is not in range (0, inf)")
+    if not (values[0] <= values[1] <= values[2]):
+        raise ValueError(
+            f"{name} = {values} must be non-decreasing with Δy (a larger offset stiffens the NSM)"
+        )
+    return values
+
+
+class StageParams(BaseModel):
+    """Mechanical parameters of the lumped model, in the interface coordinate (µm at the contact)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    lever_ratio: float = Field(
+        default=10.8, gt=1.0, le=100.0,
+        description="Output/interface amplification of the bridge+lever flexure (paper: 10.8).",
+    )
+    stage_mass_kg: float = Field(
+        gt=0.0, le=10.0,
+        description="Effective stage mass at the interface; fitted: fixed by the paper's criterion "
+        "example (227.64 Hz, 500 Hz, 10 µm -> 7.31 N) through F = M·A·(ωd² − ωn²).",
+    )
+    stage_linear_stiffness_n_per_um: list[float] = Field(
+        description="Linear term k1 of the NSM restoring force F_s = k1·u + k3·u³ at Δy = 0, 3.5, "
+        "7 mm; k1(0) fitted from the criterion example (M·(2π·227.64 Hz)²), the others by the "
+        "static/modal tables.",
+    )
+    stage_cubic_stiffness_n_per_um3: list[float] = Field(
+        description="Cubic (hardening) term k3 of F_s at Δy = 0, 3.5, 7 mm; fitted to the tables.",
+    )
+    stage_damping_ratio: float = Field(
+        default=0.02, gt=0.0, lt=1.0,
+        description="Viscous damping ratio of the stage alone at Δy = 0 (choice: lightly damped "
+        "aluminium flexure, 1–3 %); c_s = 2ζ·sqrt(k1(0)·M).",
+    )
+    stage_friction_n: float = Field(
+        default=0.15, ge=0.0, le=5.0,
+        description="Coulomb friction in the stage/preload path (choice; explains the separation "
+        "near the bottom of a slow triangle at ~zero preload, spec modelling notes).",
+    )
+    friction_smoothing_um_per_s: float = Field(
+        default=10.0, gt=0.0, le=1e4,
+        description="Velocity scale of the smoothed friction law F_f·tanh(v/v_s) (numerical choice).",
+    )
+    pzt_free_stroke_um_per_v: float = Field(
+        gt=0.0, le=10.0,
+        description="Effective free stroke d_eff of the PZT branch per amplifier volt on the rising "
+        "branch (x0 = d_eff·H(V)); fitted to the static table.",
+    )
+    pzt_stiffness_n_per_um: float = Field(
+        gt=0.0, le=1e4,
+        description="Effective stiffness of the PZT branch at the interface (stack + preload path "
+        "compliance, seen through the lever); fitted.",
+    )
+    pzt_mass_kg: float = Field(
+        gt=0.0, le=10.0,
+        description="Effective mass of the PZT branch at the interface; fitted (the coupled FNF at "
+        "Δy = 0, 10 N is below the structure-alone 227.64 Hz, so the branch adds mass).",
+    )
+    pzt_damping_ratio: float = Field(
+        default=0.05, gt=0.0, lt=1.0,
+        description="Viscous damping ratio of the PZT branch alone (choice); c_p = 2ζ·sqrt(k_p·m_p).",
+    )
+    contact_hertz_n_per_um1p5: float = Field(
+        gt=0.0, le=1e6,
+        description="Hertz coefficient κ of the PZT/stage contact, F_c = κ·δ^1.5 (δ in µm), so "
+        "k_c = 1.5·κ^(2/3)·F^(1/3); fitted (gives the steep-then-flat FNF rise with preload).",
+    )
+    contact_damping_s_per_m: float = Field(
+        default=0.5, ge=0.0, le=100.0,
+        description="Hunt–Crossley contact damping α: F_c = κ·δ^1.5·(1 + α·δ̇) (choice; sets the "
+        "restitution of impacts, e ≈ 1 − (2/3)·α·v_impact).",
+    )
+    max_preload_n: float = Field(
+        default=50.0, gt=0.0, le=1000.0,
+        description="Largest preload the screw may be set to (choice: well above the 10 N tested).",
+    )
+
+    @field_validator("stage_linear_stiffness_n_per_um")
+    @classmethod
+    def _k1_ok(cls, v: list[float]) -> list[float]:
+        return _increasing3("stage_linear_stiffness_n_per_um", v)
+
+    @field_validator("stage_cubic_stiffness_n_per_um3")
+    @classmethod
+    def _k3_ok(cls, v: list[float]) -> list[float]:
+        return _increasing3("stage_cubic_stiffness_n_per_um3", v)
+
+
+class ChainParams(BaseModel):
+    """Amplifier, PZT electrical side, hysteresis, sensor and integrator settings."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    gain_v_per_v: float = Field(
+        default=20.0, gt=0.0, le=1000.0,
+        description="Amplifier voltage gain (PiezoDrive PDu150-like: 20, so 0–5 V AO -> 0–100 V).",
+    )
+    output_low_v: float = Field(default=-30.0, ge=-1000.0, le=0.0,
+                                description="Amplifier output rail, low (PDu150: −30 V).")
+    output_high_v: float = Field(default=150.0, gt=0.0, le=1000.0,
+                                 description="Amplifier output rail, high (PDu150: +150 V).")
+    current_limit_a: float = Field(
+        default=0.3, gt=0.0, le=100.0,
+        description="Amplifier peak current; slew limit into the PZT is I_max/C (PDu150: 300 mA).",
+    )
+    bandwidth_hz: float = Field(
+        default=20_000.0, gt=0.0, le=1e6,
+        description="Amplifier small-signal bandwidth, first-order (typical: tens of kHz).",
+    )
+    pzt_capacitance_f: float = Field(
+        default=1.0e-6, gt=0.0, le=1e-3,
+        description="PZT stack capacitance (a 10 mm stack: 0.3–1.8 µF).",
+    )
+    hysteresis_fraction: float = Field(
+        default=0.12, ge=0.0, le=0.3,
+        description="Open-loop hysteresis: widest loop gap over span for a 0→100→0 V cycle "
+        "(typical stacks 10–15 %).",
+    )
+    hysteresis_plays: int = Field(
+        default=6, ge=1, le=32, description="Number of play operators of the Prandtl–Ishlinskii model."
+    )
+    hysteresis_span_v: float = Field(
+        default=100.0, gt=0.0, le=1000.0,
+        description="Voltage span the hysteresis is normalised to (the rig's 0–100 V).",
+    )
+    sensor_bandwidth_hz: float = Field(
+        default=10_000.0, gt=0.0, le=1e6,
+        description="Capacitive sensor −3 dB bandwidth, first-order (several kHz to 15 kHz).",
+    )
+    sensor_noise_um_rms: float = Field(
+        default=0.015, ge=0.0, le=10.0,
+        description="Sensor white noise at the output, µm rms (0.004 % FS at 15 kHz of ~400 µm).",
+    )
+    max_step_s: float = Field(
+        default=1.0e-5, gt=0.0, le=1e-3,
+        description="Largest internal integration step; each sample is split into "
+        "ceil(1/(rate·max_step)) equal sub-steps (numerical choice, stable for the contact).",
+    )
+
+    @model_validator(mode="after")
+    def _rails_ordered(self) -> ChainParams:
+        if not self.output_low_v < self.output_high_v:
+            raise ValueError(
+                f"output_low_v ({self.output_low_v:g} V) must be below output_high_v "
+                f"({self.output_high_v:g} V)"
+            )
+        return self
+
+
+def _format_validation_error(path: Path | str, section: str, err: ValidationError) -> str:
+    parts = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e["loc"])
+        value = e.get("input")
+        msg = e["msg"]
+        ctx = e.get("ctx") or {}
+        bounds = []
+        for key, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
+            if key in ctx:
+                bounds.append(f"{sym} {ctx[key]}")
+        rng = f" (allowed: {', '.join(bounds)})" if bounds else ""
+        parts.append(f"{path}: [{section}] {loc}: value {value!r}: {msg}{rng}")
+    return "; ".join(parts)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise ModelConfigError(
+            f"{path}: no such file (create it with `stagelab model calibrate`)"
+        )
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelConfigError(f"{path}: not valid TOML: {exc}") from exc
+
+
+def _section(path: Path, data: dict[str, Any], name: str) -> dict[str, Any]:
+    sec = data.get(name)
+    if sec is None:
+        raise ModelConfigError(f"{path}: missing section [{name}]")
+    if not isinstance(sec, dict):
+        raise ModelConfigError(f"{path}: [{name}] must be a table")
+    return sec
+
+
+def load_stage_params(path: str | Path | None = None) -> StageParams:
+    """Load the [stage] section of configs/stage.toml (or `path`) into StageParams.
+
+    Raises ModelConfigError naming the file, the field, the value and the allowed range.
+    """
+    p = Path(path) if path is not None else default_stage_config_path()
+    data = _read_toml(p)
+    try:
+        return StageParams.model_validate(_section(p, data, "stage"))
+    except ValidationError as exc:
+        raise ModelConfigError(_format_validation_error(p, "stage", exc)) from exc
+
+
+def load_chain_params(path: str | Path | None = None) -> ChainParams:
+    """Load the [chain] section of configs/stage.toml (or `path`); defaults if it is absent."""
+    p = Path(path) if path is not None else default_stage_config_path()
+    data = _read_toml(p)
+    sec = data.get("chain", {})
+    if not isinstance(sec, dict):
+        raise ModelConfigError(f"{p}: [chain] must be a table")
+    try:
+        return ChainParams.model_validate(sec)
+    except ValidationError as exc:
+        raise ModelConfigError(_format_validation_error(p, "chain", exc)) from exc
+
+
+def load_model_params(path: str | Path | None = None) -> tuple[StageParams, ChainParams]:
+    """Load both sections of the model's config file."""
+    return load_stage_params(path), load_chain_params(path)
+
+
+def check_range(name: str, value: float, low: float, high: float, unit: str = "") -> float:
+    """Return value if low <= value <= high (NaN refused), else raise ValueError naming both."""
+    if not (low <= value <= high):
+        u = f" {unit}" if unit else ""
+        raise ValueError(f"{name}: value of {value:g}{u} is not in range [{low:g}, {high:g}]{u}")
+    return float(value)
