@@ -1,0 +1,484 @@
+"""``TwinDaq``: the Daq interface over ZeroMQ to the DAQ twin (or to a myRIO service that speaks
+the same wire protocol: swapping twin for hardware is a change of address).
+
+Also :class:`TwinLink`, the request/reply link every twin client uses: a DEALER socket (so a lost
+reply never wedges it), request ids matched to replies, bounded waits, typed errors, the
+session token that identifies this client's control lease, and a background heartbeat on its own
+socket. Thread-safety: a link serialises its requests with a lock; the heartbeat thread never
+touches the request socket.
+"""
+
+from __future__ import annotations
+
+import itertools
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+import zmq.auth
+
+from drivers import wire
+from drivers.config import EndpointsConfig, HalLimits, RigConfig
+from drivers.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    LimitError,
+    NotConnected,
+    NotController,
+    ProtocolError,
+    StreamError,
+)
+from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, DaqStatus
+
+#: Samples per waveform upload message (chunked so no message nears MAX_MESSAGE_BYTES).
+UPLOAD_CHUNK_SAMPLES = 262_144
+#: Blocks of credit granted at start in fast pace (the window the rig may run ahead).
+CREDIT_WINDOW_BLOCKS = 16
+
+
+@dataclass(frozen=True)
+class CurveClientKeys:
+    """CurveZMQ keys of a client: the server's public key and this client's key pair (z85)."""
+
+    server_public: bytes
+    public: bytes
+    secret: bytes
+
+    @classmethod
+    def from_config(cls, config: RigConfig) -> CurveClientKeys | None:
+        """Load keys named in [security] (None when keys_dir is empty)."""
+        d = config.security.keys_path()
+        if d is None:
+            return None
+        server_pub, _ = zmq.auth.load_certificate(str(d / f"{config.security.server_key}.key"))
+        pub, sec = zmq.auth.load_certificate(str(d / f"{config.security.client_key}.key_secret"))
+        if sec is None:
+            raise ValueError(f"{d}: {config.security.client_key}.key_secret holds no secret key")
+        return cls(server_pub, pub, sec)
+
+    @classmethod
+    def from_files(cls, keys_dir: str | Path, server: str = "server", client: str = "client") -> CurveClientKeys:
+        d = Path(keys_dir)
+        server_pub, _ = zmq.auth.load_certificate(str(d / f"{server}.key"))
+        pub, sec = zmq.auth.load_certificate(str(d / f"{client}.key_secret"))
+        assert sec is not None
+        return cls(server_pub, pub, sec)
+
+    def apply(self, s: zmq.Socket[Any]) -> None:
+        s.curve_serverkey = self.server_public
+        s.curve_publickey = self.public
+        s.curve_secretkey = self.secret
+
+
+def _error_from(device: str, request: str, code: str, message: str) -> DeviceError:
+    """The typed exception for an ``error`` reply's code."""
+    if code == wire.E_LIMIT:
+        return LimitError(device, request, message)
+    if code == wire.E_NOT_CONTROLLER:
+        return NotController(device, request, message)
+    if code in (wire.E_MALFORMED, wire.E_VERSION, wire.E_UNKNOWN, wire.E_OVERSIZED):
+        return ProtocolError(device, request, f"{code}: {message}")
+    if code == wire.E_FAULT:
+        return DeviceFault(device, request, message)
+    if code == "stream":
+        return StreamError(device, request, message)
+    return DeviceError(device, request, message, code=code)
+
+
+class TwinLink:
+    """Request/reply over a DEALER socket to one twin endpoint, with an optional heartbeat."""
+
+    def __init__(self, device: str, address: str, *, session: str | None = None,
+                 timeout_s: float = 5.0, curve: CurveClientKeys | None = None,
+                 context: zmq.Context[Any] | None = None, client: str = "stagelab") -> None:
+        self.device = device
+        self.address = address
+        self.session = session or secrets.token_hex(16)
+        self.timeout_s = timeout_s
+        self.curve = curve
+        self.client = client
+        self._ctx = context or zmq.Context.instance()
+        self._sock: zmq.Socket[Any] | None = None
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+        self._hb_thread: threading.Thread | None = None
+        self._hb_stop = threading.Event()
+        self.hello: dict[str, Any] = {}
+        #: heartbeat state: last reply time (monotonic), consecutive misses, controller flag
+        self.last_heartbeat_ok = 0.0
+        self.heartbeat_misses = 0
+        self.controller = False
+        self.link_lost = False
+
+    def socket(self) -> zmq.Socket[Any]:
+        s = self._ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
+        if self.curve is not None:
+            self.curve.apply(s)
+        s.connect(self.address)
+        return s
+
+    def open(self, want_control: bool = True) -> dict[str, Any]:
+        """Connect and say hello; return the hello result (device, pace, controller, ...)."""
+        if self._sock is None:
+            self._sock = self.socket()
+        self.link_lost = False
+        self.hello = self.request(wire.Hello(id=0, client=self.client, want_control=want_control))
+        self.controller = bool(self.hello.get("controller"))
+        return self.hello
+
+    def close(self, release: bool = True) -> None:
+        """Stop the heartbeat, release the lease (if asked) and close the socket."""
+        self.stop_heartbeat()
+        if self._sock is not None:
+            if release and not self.link_lost:
+                try:
+                    self.request(wire.Release(id=0), timeout_s=0.5)
+                except (DeviceTimeout, NotConnected):
+                    pass  # closing anyway: the lease then expires by itself
+            self._sock.close(linger=0)
+            self._sock = None
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def request(self, msg: wire.Request, arrays: list[np.ndarray] | None = None,
+                timeout_s: float | None = None) -> dict[str, Any]:
+        """Send one request and return the ok result; raise the typed error of an error reply."""
+        return self.request_full(msg, arrays, timeout_s)[0]
+
+    def request_full(self, msg: wire.Request, arrays: list[np.ndarray] | None = None,
+                     timeout_s: float | None = None) -> tuple[dict[str, Any], list[np.ndarray]]:
+        name = wire.TYPE_OF[type(msg)]
+        if self._sock is None:
+            raise NotConnected(self.device, name)
+        arrs = arrays or []
+        with self._lock:
+            rid = next(self._ids)
+            upd: dict[str, Any] = {"id": rid, "session": self.session,
+                                   "arrays": tuple(wire.array_meta(a) for a in arrs)}
+            frames = wire.encode(msg.model_copy(update=upd), arrs)
+            self._sock.send_multipart(frames, copy=len(frames) <= 2)
+            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+            while True:
+                left_ms = int((deadline - time.monotonic()) * 1000)
+                if left_ms <= 0 or not self._sock.poll(left_ms, zmq.POLLIN):
+                    raise DeviceTimeout(self.device, name, f"no reply from {self.address} within "
+                                        f"{self.timeout_s if timeout_s is None else timeout_s:g} s")
+                reply = self._sock.recv_multipart()
+                try:
+                    rtype, header, rarrays = wire.decode(reply)
+                except wire.WireError as err:
+                    raise ProtocolError(self.device, name, str(err)) from None
+                rh_id = getattr(header, "id", None)
+                if rh_id != rid:
+                    continue  # a late reply to an earlier, timed-out request: skip it
+                if isinstance(header, wire.Error):
+                    raise _error_from(self.device, name, header.code, header.message)
+                if not isinstance(header, wire.Ok):
+                    raise ProtocolError(self.device, name, f"unexpected reply type {rtype}")
+                return dict(header.result), [np.array(a) for a in rarrays]
+
+    # -- heartbeat
+    def start_heartbeat(self, period_s: float, miss_limit: int = 3) -> None:
+        """Heartbeat every period_s on a socket of its own; miss_limit misses → link_lost."""
+        if self._hb_thread is not None:
+            return
+        self._hb_stop.clear()
+        self._hb_thread = threading.Thread(target=self._heartbeat, args=(period_s, miss_limit),
+                                           name=f"{self.device}-heartbeat", daemon=True)
+        self._hb_thread.start()
+
+    def stop_heartbeat(self) -> None:
+        if self._hb_thread is not None:
+            self._hb_stop.set()
+            self._hb_thread.join(5.0)
+            self._hb_thread = None
+
+    def _heartbeat(self, period_s: float, miss_limit: int) -> None:
+        s = self.socket()
+        try:
+            rid = 0
+            while not self._hb_stop.wait(period_s):
+                rid += 1
+                s.send_multipart(wire.encode(wire.Heartbeat(id=rid, session=self.session)))
+                got = False
+                deadline = time.monotonic() + period_s
+                while (left := deadline - time.monotonic()) > 0 and s.poll(int(left * 1000) + 1):
+                    try:
+                        _, header, _ = wire.decode(s.recv_multipart())
+                    except wire.WireError:
+                        continue  # a garbled heartbeat reply counts as a miss
+                    if isinstance(header, wire.Ok) and header.id == rid:
+                        got = True
+                        self.controller = bool(header.result.get("controller"))
+                        break
+                if got:
+                    self.heartbeat_misses = 0
+                    self.last_heartbeat_ok = time.monotonic()
+                else:
+                    self.heartbeat_misses += 1
+                    if self.heartbeat_misses >= miss_limit:
+                        self.link_lost = True
+        finally:
+            s.close(linger=0)
+
+
+class TwinDaq:
+    """The Daq interface (drivers/interfaces.py) over ZeroMQ to the DAQ twin.
+
+    Parameters: endpoints (the rig's), config (for the HAL limits, the amplifier gain and the
+    heartbeat period; default configs' values), name, timeout_s (request timeout), curve keys.
+    The HAL checks every AO command against [hal] (PZT voltage = AO × gain, slew) before it is
+    sent; the twin then checks it again against the DAQ's own ranges.
+    """
+
+    def __init__(self, endpoints: EndpointsConfig, config: RigConfig | None = None, *,
+                 name: str = "daq", timeout_s: float = 5.0, curve: CurveClientKeys | None = None,
+                 session: str | None = None, context: zmq.Context[Any] | None = None) -> None:
+        self.name = name
+        self.config = config or RigConfig()
+        self.endpoints = endpoints
+        self._ctx = context or zmq.Context.instance()
+        self.link = TwinLink(name, f"tcp://{endpoints.host}:{endpoints.daq_port}", session=session,
+                             timeout_s=timeout_s, curve=curve, context=self._ctx)
+        self._stream: zmq.Socket[Any] | None = None
+        self.acq = AcquisitionConfig(sample_rate_hz=self.config.sim.sample_rate_hz,
+                                     block_samples=self.config.sim.block_samples)
+        self.pace = "realtime"
+        self._ranges: dict[tuple[str, str], ChannelRange] = {}
+        self._expect_seq = 0
+        self._expect_index = 0
+        self._ended = True
+        self._last_ao_v: np.ndarray | None = None
+        #: stream counters since connect: samples received, lost (gaps), duplicated
+        self.received_samples = 0
+        self.lost_samples = 0
+        self.duplicated_samples = 0
+
+    # ------------------------------------------------------------ lifecycle -------------------
+    def connect(self) -> None:
+        hello = self.link.open(want_control=True)
+        self.pace = str(hello.get("pace", "realtime"))
+        if not self.link.controller:
+            self.link.close(release=False)
+            raise NotController(self.name, "connect")
+        self.acq = AcquisitionConfig(float(hello["sample_rate_hz"]), tuple(hello["ao_channels"]),
+                                     tuple(hello["ai_channels"]), int(hello["block_samples"]))
+        s = self._ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.RCVHWM, 0)
+        s.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
+        if self.link.curve is not None:
+            self.link.curve.apply(s)
+        s.connect(f"tcp://{self.endpoints.host}:{self.endpoints.daq_stream_port}")
+        self._stream = s
+        self._grant(0)  # registers this socket as the stream's consumer
+        self.link.start_heartbeat(self.config.watchdog.heartbeat_period_s)
+
+    def close(self) -> None:
+        """Stop a running waveform safely, release control and close the sockets."""
+        if self.link.connected and not self.link.link_lost:
+            try:
+                if self.status().running:
+                    self.safe_stop()
+            except DeviceError:
+                pass  # the rig is gone or refuses: its watchdog ramps the output anyway
+        self.link.close()
+        if self._stream is not None:
+            self._stream.close(linger=0)
+            self._stream = None
+
+    def __enter__(self) -> TwinDaq:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def abandon(self) -> None:
+        """Drop the link without releasing control (tests: a client that crashed)."""
+        self.link.close(release=False)
+        if self._stream is not None:
+            self._stream.close(linger=0)
+            self._stream = None
+
+    # ------------------------------------------------------------ ranges and config -----------
+    def _range(self, direction: str, channel: str) -> ChannelRange:
+        key = (direction, channel)
+        if key not in self._ranges:
+            r = self.link.request(wire.DaqRange(id=0, channel=channel, direction=direction))  # type: ignore[arg-type]
+            self._ranges[key] = ChannelRange(float(r["low_v"]), float(r["high_v"]), int(r["bits"]))
+        return self._ranges[key]
+
+    def ai_range(self, channel: str) -> ChannelRange:
+        return self._range("ai", channel)
+
+    def ao_range(self, channel: str) -> ChannelRange:
+        return self._range("ao", channel)
+
+    def configure(self, config: AcquisitionConfig) -> None:
+        self.link.request(wire.DaqConfigure(id=0, sample_rate_hz=config.sample_rate_hz,
+                                            ao_channels=config.ao_channels,
+                                            ai_channels=config.ai_channels,
+                                            block_samples=config.block_samples))
+        self.acq = config
+
+    # ------------------------------------------------------------ HAL limits ------------------
+    def _hal_check(self, request: str, ao_v: np.ndarray) -> None:
+        """PZT voltage = AO × gain must stay in [pzt_min_v, pzt_max_v]; slew ≤ max_slew_v_per_s."""
+        hal: HalLimits = self.config.hal
+        amp_col = (self.acq.ao_channels.index(self.config.daq.amplifier_ao_channel)
+                   if self.config.daq.amplifier_ao_channel in self.acq.ao_channels else -1)
+        if amp_col < 0:
+            return
+        gain = float(getattr(self.config.amplifier, "gain_v_per_v", 20.0))
+        pzt_v = ao_v[:, amp_col] * gain
+        if not np.all(np.isfinite(pzt_v)):
+            raise LimitError(self.name, request, "waveform holds non-finite samples")
+        lo, hi = float(pzt_v.min()), float(pzt_v.max())
+        if lo < hal.pzt_min_v or hi > hal.pzt_max_v:
+            bad = lo if lo < hal.pzt_min_v else hi
+            raise LimitError(self.name, request, f"PZT voltage of {bad:g} V (AO × {gain:g}) is not "
+                             f"in range [{hal.pzt_min_v:g}, {hal.pzt_max_v:g}] V (hal limits)")
+        prev = self._last_ao_v
+        seq = pzt_v if prev is None else np.concatenate([[prev[amp_col] * gain], pzt_v])
+        if seq.shape[0] > 1:
+            slew = float(np.max(np.abs(np.diff(seq)))) * self.acq.sample_rate_hz
+            if slew > hal.max_slew_v_per_s:
+                raise LimitError(self.name, request, f"PZT slew of {slew:.3g} V/s is not in range "
+                                 f"[0, {hal.max_slew_v_per_s:.3g}] V/s (hal limits)")
+
+    # ------------------------------------------------------------ single point ----------------
+    def read_ai_v(self, channel: str) -> float:
+        return float(self.link.request(wire.DaqReadAi(id=0, channel=channel))["voltage_v"])
+
+    def write_ao_v(self, channel: str, voltage_v: float) -> None:
+        if channel in self.acq.ao_channels:
+            row = np.zeros((1, len(self.acq.ao_channels)))
+            row[0, self.acq.ao_channels.index(channel)] = voltage_v
+            self._hal_check("write_ao", row)
+        self.link.request(wire.DaqWriteAo(id=0, channel=channel, voltage_v=voltage_v))
+
+    # ------------------------------------------------------------ waveform --------------------
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+        arr = np.ascontiguousarray(ao_v, dtype=np.float64)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        if arr.ndim != 2 or arr.shape[1] != len(self.acq.ao_channels):
+            raise LimitError(self.name, "load_waveform", f"waveform of shape {np.shape(ao_v)} does "
+                             f"not match (n, {len(self.acq.ao_channels)} AO channels)")
+        if not append:
+            self._last_ao_v = None
+        self._hal_check("load_waveform", arr)
+        for i in range(0, arr.shape[0], UPLOAD_CHUNK_SAMPLES):
+            chunk = np.ascontiguousarray(arr[i:i + UPLOAD_CHUNK_SAMPLES])
+            self.link.request(wire.DaqLoadWaveform(id=0, append=append or i > 0), [chunk])
+        self._last_ao_v = arr[-1].copy()
+
+    def start(self, start_sample_index: int = 0) -> None:
+        self._drain_stream()
+        self.link.request(wire.DaqStart(id=0, start_sample_index=start_sample_index))
+        self._expect_seq = 0
+        self._expect_index = start_sample_index
+        self._ended = False
+        if self.pace == "fast":
+            self._grant(CREDIT_WINDOW_BLOCKS)
+
+    def _grant(self, blocks: int) -> None:
+        if self._stream is None:
+            raise NotConnected(self.name, "credit")
+        self._stream.send_multipart(wire.encode(wire.StreamCredit(session=self.link.session,
+                                                                  blocks=blocks)))
+
+    def _drain_stream(self) -> None:
+        """Discard what is left of a previous waveform's stream (and idle heartbeats)."""
+        if self._stream is None:
+            raise NotConnected(self.name, "start")
+        while self._stream.poll(0):
+            self._stream.recv_multipart()
+
+    def read_block(self, timeout_s: float = 1.0) -> AiBlock | None:
+        """The next AI block; None once the waveform has ended. Gaps → lost_samples; duplicates
+        or out-of-order blocks → StreamError; no block within timeout_s → StreamError."""
+        if self._stream is None:
+            raise NotConnected(self.name, "read_block")
+        if self._ended:
+            return None
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._stream.poll(int(left * 1000) + 1):
+                if self.link.link_lost:
+                    raise NotConnected(self.name, "read_block", "heartbeat lost: the rig does not answer")
+                raise StreamError(self.name, "read_block", f"no AI block within {timeout_s:g} s "
+                                  "(stream stalled)")
+            frames = self._stream.recv_multipart(copy=False)
+            try:
+                mtype, header, arrays = wire.decode([f.buffer for f in frames])
+            except wire.WireError as err:
+                raise ProtocolError(self.name, "read_block", str(err)) from None
+            if isinstance(header, wire.StreamHeartbeat):
+                continue
+            if isinstance(header, wire.Error):
+                raise _error_from(self.name, "read_block", header.code, header.message)
+            if not isinstance(header, wire.AiBlockHeader):
+                raise ProtocolError(self.name, "read_block", f"unexpected {mtype} on the stream")
+            return self._accept(header, arrays)
+
+    def _accept(self, h: wire.AiBlockHeader, arrays: list[np.ndarray]) -> AiBlock | None:
+        if h.seq < self._expect_seq or h.first_sample_index < self._expect_index:
+            self.duplicated_samples += h.n_samples
+            raise StreamError(self.name, "read_block", f"duplicate or out-of-order block: seq "
+                              f"{h.seq} (expected {self._expect_seq}), index {h.first_sample_index} "
+                              f"(expected {self._expect_index})")
+        lost = h.first_sample_index - self._expect_index
+        self.lost_samples += lost
+        self.received_samples += h.n_samples
+        self._expect_seq = h.seq + 1
+        self._expect_index = h.first_sample_index + h.n_samples
+        if self.pace == "fast" and not h.end:
+            self._grant(1)
+        if h.end:
+            self._ended = True
+            if h.n_samples == 0 and lost == 0:
+                return None
+        ai_codes, ao_codes = arrays
+        data_v = wire.codes_to_volts_2d(ai_codes, h.ai_low_v, h.ai_lsb_v)
+        ao_v = wire.codes_to_volts_2d(ao_codes, h.ao_low_v, h.ao_lsb_v)
+        return AiBlock(first_sample_index=h.first_sample_index, seq=h.seq, data_v=data_v,
+                       channels=h.ai_channels, lost_samples=lost, overflow=h.overflow or lost > 0,
+                       underflow=h.underflow, ao_v=ao_v)
+
+    def stop(self) -> None:
+        self.link.request(wire.DaqStop(id=0))
+        self._ended = True
+
+    def safe_stop(self, ramp_s: float = 0.05) -> None:
+        self.link.request(wire.DaqSafeStop(id=0, ramp_s=ramp_s))
+        self._ended = True
+        self._last_ao_v = None
+
+    def status(self) -> DaqStatus:
+        r = self.link.request(wire.DaqStatus(id=0))
+        detail = "link lost" if self.link.link_lost else ""
+        wd = r.get("watchdog", {})
+        if wd.get("trips"):
+            detail = (detail + "; " if detail else "") + f"watchdog tripped {wd['trips']}×"
+        return DaqStatus(running=bool(r["running"]), samples_played=int(r["samples_played"]),
+                         samples_acquired=int(r["samples_acquired"]),
+                         underflow=bool(r["underflow"]), overflow=bool(r["overflow"]),
+                         ao_v={k: float(v) for k, v in r["ao_v"].items()},
+                         controller=self.link.controller, detail=detail)
+
+    def raw_status(self) -> dict[str, Any]:
+        """The twin's full status reply (includes the watchdog record)."""
+        return self.link.request(wire.DaqStatus(id=0))
