@@ -51,6 +51,8 @@ from drivers.interfaces import AcquisitionConfig, AiBlock, PreloadEstimate
 log = logging.getLogger(__name__)
 
 STATES = ("idle", "checking", "running", "paused", "aborting", "complete", "aborted", "failed")
+#: Blocks a DAQ may play ahead of the reader (the twin's fast-pace credit window is 16).
+RUN_AHEAD_BLOCKS = 24
 #: Channels (name -> unit) of every record.
 CHANNELS = {"command_v": "V", "amplifier_v": "V", "displacement_um": "um"}
 
@@ -279,6 +281,11 @@ class RunEngine:
         """Run the pre-run checks with the rig's limits and the session's preload estimate."""
         if preload_estimate is None:
             preload_estimate = self.session.last_preload
+        if preload_estimate is None:
+            try:
+                preload_estimate = self.session.read_preload()
+            except DeviceError as exc:
+                log.warning("no preload estimate for the checks: %s", exc)
         return check(protocol, self.session.limits(), preload_estimate, self.criterion_model,
                      criterion_policy=self.criterion_policy)  # type: ignore[arg-type]
 
@@ -600,7 +607,13 @@ class _Streamer:
     # -- AO loading -------------------------------------------------------------------------
 
     def _lead(self) -> int:
-        return max(int(self.eng.lead_s * self.rate), 4 * self.eng.block_samples)
+        """AO samples kept loaded ahead of acquisition.
+
+        At least `lead_s` of samples and more than the blocks a fast-paced twin may run ahead
+        on credit (RUN_AHEAD_BLOCKS), so playback never reaches the end of the loaded part
+        unless the engine means it to (a pause at a segment boundary).
+        """
+        return max(int(self.eng.lead_s * self.rate), RUN_AHEAD_BLOCKS * self.eng.block_samples)
 
     def _load_more(self) -> None:
         target = min(self.limit, self.acquired + 2 * self._lead())
@@ -665,6 +678,10 @@ class _Streamer:
                 elif self.limit < self.n and self.loaded < self.limit:
                     self.limit = self.n  # resumed before the boundary was reached
                 self._load_more()
+            st = s.amplifier.state()  # a trip in the last poll interval must not pass unseen
+            if st.tripped:
+                raise _Stop("aborted", "amplifier tripped during the run"
+                            + (f": {st.detail}" if st.detail else ""))
             self._finish_detector()
             return "complete", ""
         except _Stop as stop:
@@ -744,12 +761,12 @@ class _Streamer:
         self._keep(columns, idx)
         self.acquired = first + n
         self.last_command_v = float(command_v[-1])
+        self._progress()
         live = LiveBlock(first, time_s, command_v, amplifier_v, displacement_um, new_events)
         with self.h._lock:
             subs = list(self.h._subscribers)
         for cb in subs:
             cb(live)
-        self._progress()
         if over.any():
             k = int(np.argmax(over))
             raise _Stop("aborted", f"sensor over range at t = {(first + k) / self.rate:.4f} s "
@@ -762,9 +779,13 @@ class _Streamer:
     def _gap(self, what: str, first: int) -> None:
         self.gap_samples += max(0, first - self.acquired)
         t = first / self.rate
-        if first <= self.acquired:  # the recorder logs index jumps itself; flags only here
-            self.rec.add_event("gap", t, t, 0.0, what)
-        if self.eng.on_stream_gap == "abort":
+        abort = self.eng.on_stream_gap == "abort"
+        if abort or first <= self.acquired:
+            # The recorder logs an index jump itself when the block is appended; a block that
+            # will not be appended (abort) or a flag without a jump is logged here.
+            self.rec.add_event("gap", self.acquired / self.rate, t,
+                               float(max(0, first - self.acquired)), what)
+        if abort:
             raise _Stop("aborted", f"stream gap: {what}")
         log.warning("stream gap: %s", what)
 
