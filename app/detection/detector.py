@@ -1,0 +1,292 @@
+"""The streaming separation detector: fed block by block, reports events as soon as it is sure.
+
+    det = make_detector(sample_rate_hz, DetectorContext(...))
+    for block in blocks:
+        events = det.feed(first_sample_index, command_v, displacement_um, amplifier_v)
+    events += det.finish()
+
+It uses only the measured signals (amplifier monitor, or the command × gain when the monitor is
+missing, and the measured displacement) — never the simulated rig's ground truth. The work per
+block is one compiled pass (app/detection/kernel.py); see docs/detection.md for the method.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.detection import kernel as K
+from app.detection.events import DetectorContext, SeparationEvent
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """What the run engine feeds (names fixed by the engine's contract)."""
+
+    def feed(
+        self,
+        first_sample_index: int,
+        command_v: np.ndarray,
+        displacement_um: np.ndarray,
+        amplifier_v: np.ndarray,
+    ) -> list[SeparationEvent]: ...
+
+    def finish(self) -> list[SeparationEvent]: ...
+
+
+class DetectorConfig(BaseModel):
+    """The detector's tuning, with the range each value may take (validated, never clipped)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    decimated_rate_hz: float = Field(
+        20_000.0, ge=2_000.0, le=100_000.0,
+        description="rate the contact model runs at after boxcar decimation, Hz",
+    )
+    ar_order: int = Field(3, ge=2, le=6, description="ARX output lags")
+    input_lags: int = Field(3, ge=1, le=6, description="ARX amplifier-voltage lags")
+    play_radii_fraction: tuple[float, ...] = Field(
+        (0.1, 0.3), description="play-operator radii as fractions of the drive's peak-to-peak V"
+    )
+    rls_memory_s: float = Field(0.2, ge=0.005, le=100.0, description="RLS forgetting time, s")
+    evidence_tau_s: float = Field(
+        0.25e-3, ge=2e-5, le=0.05, description="leak time of the v/g evidence integrators, s"
+    )
+    stats_tau_s: float = Field(0.02, ge=1e-3, le=10.0, description="noise statistics memory, s")
+    onset_threshold: float = Field(6.0, ge=1.0, le=100.0, description="score that raises an alarm")
+    end_threshold: float = Field(3.0, ge=0.5, le=100.0, description="|ε| below this is quiet")
+    quiet_s: float = Field(0.3e-3, ge=2e-5, le=0.1, description="quiet time that ends an event, s")
+    learn_gate: float = Field(4.0, ge=1.0, le=100.0, description="|ε| above this is not learned")
+    one_step_scale: float = Field(1.5, ge=0.1, le=100.0, description="ε / this joins the score")
+    warmup_s: float = Field(5e-3, ge=0.0, le=10.0, description="no alarm before this, s")
+    excitation_v_per_s: float = Field(
+        600.0, gt=0.0, le=1e7, description="mean |dV/dt| above which the input teaches the model"
+    )
+    excitation_hold_s: float = Field(
+        5e-3, ge=0.0, le=1.0, description="learning continues this long after the input stops, s"
+    )
+    mature_s: float = Field(2e-3, ge=0.0, le=1.0, description="excited learning before alarms, s")
+    event_learning_weight: float = Field(
+        0.1, ge=0.0, le=1.0, description="learning weight inside events (a false alarm must not "
+        "freeze the model that caused it)"
+    )
+    max_event_s: float = Field(0.05, ge=1e-3, le=10.0, description="longest event, s")
+    cooldown_s: float = Field(2e-3, ge=0.0, le=1.0, description="no learning after an event, s")
+    noise_floor_um: float = Field(0.01, ge=1e-5, le=10.0, description="floor of the innovation σ, µm")
+    prior_weight: float = Field(
+        0.15, ge=0.0, le=0.5,
+        description="how much the criterion's prior moves the onset threshold (fraction)",
+    )
+    default_span_v: float = Field(100.0, gt=0.0, le=200.0, description="span used without context, V")
+
+
+def _span_v(context: DetectorContext, cfg: DetectorConfig) -> float:
+    if context.amplitude_v is not None and context.amplitude_v > 0:
+        return 2.0 * context.amplitude_v
+    return cfg.default_span_v
+
+
+class StreamingDetector:
+    """Online contact model + one-sided residual evidence + onset/end state machine."""
+
+    def __init__(self, sample_rate_hz: float, context: DetectorContext,
+                 config: DetectorConfig | None = None, prior_factor: float = 1.0):
+        if not (1_000.0 <= sample_rate_hz <= 2_000_000.0) or math.isnan(sample_rate_hz):
+            raise ValueError(
+                f"sample_rate_hz: Value of {sample_rate_hz:g} Hz is not in range [1000, 2e+06] Hz"
+            )
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.context = context
+        self.config = cfg = config or DetectorConfig()
+        self.decimation = d = max(1, int(round(sample_rate_hz / cfg.decimated_rate_hz)))
+        fs_d = sample_rate_hz / d
+        self.decimated_rate_hz = fs_d
+        na, nb = cfg.ar_order, cfg.input_lags
+        span = _span_v(context, cfg)
+        self.radii_v = np.array([f * span for f in cfg.play_radii_fraction], dtype=np.float64)
+        npl = len(self.radii_v)
+        npar = na + nb + npl
+        leak = math.exp(-1.0 / (cfg.evidence_tau_s * fs_d))
+        c = np.zeros(K.N_CFG)
+        c[K.C_D] = d
+        c[K.C_LAMBDA] = math.exp(-1.0 / (cfg.rls_memory_s * fs_d))
+        c[K.C_LEAK] = leak
+        c[K.C_STAT_ALPHA] = min(1.0, 1.0 / (cfg.stats_tau_s * fs_d))
+        c[K.C_H_ON] = cfg.onset_threshold * prior_factor
+        c[K.C_H_END] = cfg.end_threshold
+        c[K.C_QUIET] = max(1.0, round(cfg.quiet_s * fs_d))
+        c[K.C_GATE] = cfg.learn_gate
+        c[K.C_WARM] = round(cfg.warmup_s * fs_d)
+        c[K.C_EPS_SCALE] = cfg.one_step_scale
+        c[K.C_S2_FLOOR] = cfg.noise_floor_um**2
+        c[K.C_P_TRACE_MAX] = 1e8
+        c[K.C_NA] = na
+        c[K.C_NB] = nb
+        c[K.C_NPLAY] = npl
+        c[K.C_COOLDOWN] = round(cfg.cooldown_s * fs_d)
+        c[K.C_MAX_EVENT] = max(2.0, round(cfg.max_event_s * fs_d))
+        c[K.C_EXC_DV] = cfg.excitation_v_per_s / fs_d
+        c[K.C_EXC_HOLD] = round(cfg.excitation_hold_s * fs_d)
+        c[K.C_MATURE] = round(cfg.mature_s * fs_d)
+        c[K.C_EXC_ALPHA] = min(1.0, 1.0 / (1e-3 * fs_d))
+        c[K.C_EVENT_WEIGHT] = cfg.event_learning_weight
+        st_last_excited = -1e9
+        self._cfg = c
+        st = np.zeros(K.N_STATE)
+        st[K.S_S2] = 0.05**2
+        st[K.S_LAST_EXCITED] = st_last_excited
+        # Start the evidence RMS at their values for white unit-variance ε:
+        # var(v) = 1/(1−λ²); var(g) = Σ(j+1)²λ^{2j} = (1+λ²)/(1−λ²)³.
+        lam2 = leak * leak
+        st[K.S_SV2] = 1.0 / (1.0 - lam2)
+        st[K.S_SG2] = (1.0 + lam2) / (1.0 - lam2) ** 3
+        self._st = st
+        self._yh = np.zeros(na)
+        self._vh = np.zeros(max(1, nb - 1))
+        self._play = np.zeros(npl)
+        self._theta = np.zeros(npar)
+        self._p = np.eye(npar) * 1e3
+        self._primed = False
+        self._next_index: int | None = None
+        self._event_id = 0
+        self._open: SeparationEvent | None = None
+        self.events: list[SeparationEvent] = []  # completed events, in order
+        #: diagnostics: per decimated step (e µm, ε, v/σ_v, g/σ_g, y µm, ŷ µm) when enabled
+        self.keep_trace = False
+        self.trace: list[np.ndarray] = []
+        self._trace_k = 0
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _time_of_step(self, k: float) -> float:
+        return k * self.decimation / self.sample_rate_hz
+
+    def _input_v(self, command_v: np.ndarray, amplifier_v: np.ndarray) -> np.ndarray:
+        amp = np.asarray(amplifier_v, dtype=np.float64)
+        if amp.size and np.isfinite(amp).all():
+            return amp
+        # No usable monitor: the command (AO volts) through the amplifier's gain.
+        gain = self.context.amplifier_gain_v_per_v or 1.0
+        return np.asarray(command_v, dtype=np.float64) * gain
+
+    def _prime(self, y0: float, v0: float) -> None:
+        # Start the histories at the first sample so the first predictions are not wild.
+        self._st[K.S_Y_PREV] = y0
+        self._st[K.S_V_PREV] = v0
+        self._play[:] = v0
+        self._primed = True
+
+    # -- the contract ----------------------------------------------------------------------
+    def feed(self, first_sample_index: int, command_v: np.ndarray, displacement_um: np.ndarray,
+             amplifier_v: np.ndarray) -> list[SeparationEvent]:
+        """Process one block; return the events that became certain (onsets and completions).
+
+        first_sample_index: index of the block's first sample from the run's start; blocks must
+        be contiguous (a gap raises ValueError — the engine reports lost samples itself).
+        command_v (AO V), displacement_um (µm), amplifier_v (V at the PZT): same length.
+        """
+        y = np.asarray(displacement_um, dtype=np.float64)
+        n = y.shape[0]
+        if np.asarray(command_v).shape[0] != n or np.asarray(amplifier_v).shape[0] != n:
+            raise ValueError("command_v, displacement_um and amplifier_v must have the same length")
+        if self._next_index is not None and first_sample_index != self._next_index:
+            raise ValueError(
+                f"first_sample_index {first_sample_index} does not follow the previous block "
+                f"(expected {self._next_index}): the detector needs a contiguous stream"
+            )
+        self._next_index = first_sample_index + n
+        if n == 0:
+            return []
+        v = self._input_v(command_v, amplifier_v)
+        if not np.isfinite(y).all():
+            raise ValueError("displacement_um contains NaN or inf")
+        if not self._primed:
+            self._prime(float(y[0]), float(v[0]))
+        n_steps = n // self.decimation + 2
+        out = np.zeros((n_steps, K.N_OUT))
+        trace = np.zeros((n_steps if self.keep_trace else 0, 6))
+        n_out = K.run_block(y, v, self._st, self._cfg, self._yh, self._vh, self.radii_v,
+                            self._play, self._theta, self._p, out, trace)
+        if self.keep_trace:
+            done = int(self._st[K.S_K]) - self._trace_k
+            self._trace_k += done
+            self.trace.append(trace[:done].copy())
+        return self._to_events(out[:n_out], first_sample_index + n)
+
+    def finish(self) -> list[SeparationEvent]:
+        """Close an event still open at the end of the stream and return it (completed)."""
+        if self._open is None:
+            return []
+        ev = self._open
+        end_k = float(self._st[K.S_EV_LAST_ACTIVE])
+        done = SeparationEvent(
+            start_s=ev.start_s, end_s=self._time_of_step(end_k + 1), severity=float(
+                max(self._st[K.S_EV_MAX_GAP], 0.0)),
+            evidence={**ev.evidence, "closed_by": "end of stream"},
+            detected_at_sample=ev.detected_at_sample, event_id=ev.event_id,
+            start_sample=ev.start_sample, end_sample=int((end_k + 1) * self.decimation),
+        )
+        self._open = None
+        self._st[K.S_IN_EVENT] = 0.0
+        self.events.append(done)
+        return [done]
+
+    def _to_events(self, rows: np.ndarray, block_end_index: int) -> list[SeparationEvent]:
+        new: list[SeparationEvent] = []
+        for row in rows:
+            start_k = float(row[K.O_START_K])
+            start_sample = int(start_k * self.decimation)
+            evidence: dict[str, float | str] = {
+                "score": float(row[K.O_PEAK_SCORE]),
+                "max_innovation": float(row[K.O_MAX_EPS]),
+                "alarm_s": self._time_of_step(float(row[K.O_ALARM_K]) + 1),
+            }
+            if row[K.O_KIND] == 1.0:
+                self._event_id += 1
+                ev = SeparationEvent(
+                    start_s=self._time_of_step(start_k), end_s=None,
+                    severity=float(row[K.O_GAP_UM]), evidence=evidence,
+                    detected_at_sample=block_end_index, event_id=self._event_id,
+                    start_sample=start_sample,
+                )
+                self._open = ev
+            else:
+                end_k = float(row[K.O_END_K]) + 1
+                # An impact at re-contact shows as a strongly negative innovation.
+                evidence["impact_innovation"] = float(row[K.O_MIN_EPS])
+                opened = self._open
+                ev = SeparationEvent(
+                    start_s=self._time_of_step(start_k), end_s=self._time_of_step(end_k),
+                    severity=float(row[K.O_GAP_UM]), evidence=evidence,
+                    detected_at_sample=(opened.detected_at_sample if opened is not None
+                                        else block_end_index),
+                    event_id=opened.event_id if opened is not None else self._event_id,
+                    start_sample=start_sample, end_sample=int(end_k * self.decimation),
+                )
+                self._open = None
+                self.events.append(ev)
+            new.append(ev)
+        return new
+
+
+def make_detector(sample_rate_hz: float, context: DetectorContext | None = None,
+                  config: DetectorConfig | None = None) -> StreamingDetector:
+    """Build the detector for a run (the engine's entry point).
+
+    sample_rate_hz: the DAQ's sample rate, Hz, [1e3, 2e6]. context: what is known before the run
+    (all optional). The criterion's prediction for this drive and preload estimate moves the
+    onset threshold a little (config.prior_weight): lower when separation is predicted.
+    """
+    from app.detection.criterion import criterion_check
+
+    ctx = context or DetectorContext()
+    cfg = config or DetectorConfig()
+    prior = 1.0
+    check = criterion_check(ctx)
+    if check.predicted_separation is True:
+        prior = 1.0 - cfg.prior_weight
+    elif check.predicted_separation is False:
+        prior = 1.0 + cfg.prior_weight
+    return StreamingDetector(sample_rate_hz, ctx, cfg, prior_factor=prior)

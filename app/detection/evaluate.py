@@ -1,0 +1,449 @@
+"""Score the detector against the simulated rig's ground truth over a labelled matrix of runs.
+
+Each case drives the lumped model (sim_device.model.timedomain, in-process) with one protocol
+waveform, converts its outputs the way the rig's DAQ would (sensor µm → V by the sensor's
+sensitivity, saturation at the rails, 12-bit quantisation in the AI range; the amplifier monitor
+through its ratio and its own 12-bit AI), feeds the detector block by block, and compares the
+detected events with the true contact array. The detector never sees the truth.
+
+Labels and matching rules (docs/detection.md):
+- a true separation is a maximal run of contact == False; runs separated by less than
+  `merge_gap_s` of contact (bounce chatter at re-contact) form one episode;
+- an episode counts for recall if one of its runs lasts at least `min_separation_s` (0.2 ms);
+- a detected event matches an episode when their intervals overlap, each widened by
+  `match_tolerance_s`; recall = matched scorable episodes / scorable episodes; precision =
+  events matching any episode (of any length) / events;
+- false alarms: events in cases with no true separation at all, per 10⁴ drive cycles of those
+  cases;
+- latency: from the episode's true onset to the end of the block in which the detector raised
+  its alarm (so the block length is included), p50 and p99 over the matched scorable episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from app.detection.criterion import criterion_check
+from app.detection.detector import DetectorConfig, make_detector
+from app.detection.events import DetectorContext, SeparationEvent
+
+Waveform = Literal["square", "triangle", "sine", "sweep", "staircase"]
+
+
+# ------------------------------------------------------------------------------------------------
+# The cases
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Case:
+    """One labelled run of the matrix. Voltages at the PZT (amplifier output), V."""
+
+    waveform: Waveform
+    drive_hz: float
+    amplitude_v: float  # half peak-to-peak
+    bias_v: float
+    preload_n: float
+    offset_mm: float
+    noise_um_rms: float
+    cycles: int
+    seed: int
+    preload_label: str  # far_below | near_below | near_above | far_above | paper_low | paper_10n
+
+    @property
+    def duration_s(self) -> float:
+        return self.cycles * self.period_s
+
+    @property
+    def period_s(self) -> float:
+        if self.waveform == "staircase":
+            return staircase_period_s(self.amplitude_v, self.drive_hz)
+        if self.waveform == "sweep":
+            return 1.0 / SWEEP_START_HZ  # one "cycle" per start period; cycles counted below
+        return 1.0 / self.drive_hz
+
+    def n_drive_cycles(self) -> float:
+        """Drive cycles in the run (the unit of the false-alarm rate)."""
+        if self.waveform == "sweep":
+            # linear chirp SWEEP_START_HZ → drive_hz: cycles = ∫f dt = mean frequency × duration
+            return 0.5 * (SWEEP_START_HZ + self.drive_hz) * self.duration_s
+        return float(self.cycles)
+
+    def context(self, amplifier_gain_v_per_v: float, preload_estimate_n: float) -> DetectorContext:
+        return DetectorContext(
+            offset_mm=self.offset_mm, preload_estimate_n=preload_estimate_n,
+            preload_uncertainty_n=0.25 * preload_estimate_n, protocol_kind=self.waveform,
+            drive_hz=self.drive_hz, amplitude_v=self.amplitude_v, bias_v=self.bias_v,
+            amplifier_gain_v_per_v=amplifier_gain_v_per_v,
+        )
+
+
+SWEEP_START_HZ = 50.0
+STAIRCASE_STEP_V = 10.0
+LEAD_IN_S = 0.01  # the drive starts after this much rest, s (lets the detector settle)
+
+
+def staircase_period_s(amplitude_v: float, step_rate_hz: float) -> float:
+    """One staircase cycle: up and down in STAIRCASE_STEP_V steps, each dwelling 1/step_rate."""
+    n_up = max(1, int(round(2 * amplitude_v / STAIRCASE_STEP_V)))
+    return 2 * n_up / step_rate_hz
+
+
+def waveform_v(case: Case, sample_rate_hz: float) -> np.ndarray:
+    """The PZT voltage waveform of a case (V), after LEAD_IN_S at its starting level."""
+    n = int(round(case.duration_s * sample_rate_hz))
+    t = np.arange(n) / sample_rate_hz
+    a, b, f = case.amplitude_v, case.bias_v, case.drive_hz
+    lo = b - a
+    if case.waveform == "square":
+        v = np.where((t * f) % 1.0 < 0.5, b + a, lo)
+    elif case.waveform == "triangle":
+        ph = (t * f) % 1.0
+        v = lo + 2 * a * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
+    elif case.waveform == "sine":
+        v = b - a * np.cos(2 * np.pi * f * t)  # starts at the low point: no initial step
+    elif case.waveform == "sweep":
+        # linear chirp from SWEEP_START_HZ to drive_hz, starting at the low point
+        k = (f - SWEEP_START_HZ) / max(case.duration_s, 1e-9)
+        v = b - a * np.cos(2 * np.pi * (SWEEP_START_HZ * t + 0.5 * k * t * t))
+    else:  # staircase 0 → 2a → 0 in STAIRCASE_STEP_V steps, one dwell of 1/f per step
+        n_up = max(1, int(round(2 * a / STAIRCASE_STEP_V)))
+        step = np.floor(t * f).astype(np.int64) % (2 * n_up)
+        level = np.where(step < n_up, step + 1, 2 * n_up - step - 1)
+        v = lo + level * (2 * a / n_up)
+    lead = np.full(int(round(LEAD_IN_S * sample_rate_hz)), v[0] if n else lo)
+    return np.concatenate([lead, v])
+
+
+def build_matrix(quick: bool, seed: int = 1) -> list[Case]:
+    """The labelled matrix: waveform × drive × amplitude × preload × offset × noise."""
+    offsets = [0.0, 7.0] if quick else [0.0, 3.5, 7.0]
+    noises = [0.02, 0.1] if quick else [0.01, 0.02, 0.1]
+    cycles_scale = 1 if quick else 4
+    cases: list[Case] = []
+    s = seed
+
+    def add(wf: Waveform, f: float, a: float, b: float, pre: float, label: str, cyc: int) -> None:
+        nonlocal s
+        for dy in offsets:
+            for nz in noises:
+                s += 1
+                cases.append(Case(wf, f, a, b, round(pre, 3), dy, nz, cyc * cycles_scale, s, label))
+
+    # The paper's conditions: square and triangle at 100 V (0 ↔ 100 V), low preload and 10 N.
+    for wf, f in (("square", 20.0), ("triangle", 20.0)):
+        add(wf, f, 50.0, 50.0, 0.5, "paper_low", 4)
+        add(wf, f, 50.0, 50.0, 10.0, "paper_10n", 4)
+    # Faster squares and triangles over a preload ladder.
+    for wf, f in (("square", 100.0), ("triangle", 100.0)):
+        for pre, label in ((2.0, "far_below"), (20.0, "far_above")):
+            add(wf, f, 50.0, 50.0, pre, label, 10)
+    # Sines around the criterion's threshold (relation 6 with the spec's f_n and mass).
+    sines = [(500.0, 40.0), (300.0, 45.0)] if quick else [(300.0, 45.0), (500.0, 25.0),
+                                                          (500.0, 40.0), (700.0, 20.0)]
+    ladder = [(0.3, "far_below"), (0.8, "near_below"), (1.25, "near_above"), (2.5, "far_above")]
+    for f, a in sines:
+        ctx = DetectorContext(offset_mm=0.0, protocol_kind="sine", drive_hz=f, amplitude_v=a)
+        fmin = criterion_check(ctx).min_preload_n or 0.0
+        for m, label in ladder:
+            add("sine", f, a, 50.0, max(0.2, m * fmin), label, 40)
+    # Sweeps (small amplitude about 50 V, 50 Hz → top) and staircases (10 V steps).
+    add("sweep", 1000.0, 8.0, 50.0, 0.5, "far_below", 20)
+    add("sweep", 1000.0, 8.0, 50.0, 20.0, "far_above", 20)
+    add("staircase", 500.0, 50.0, 50.0, 0.5, "far_below", 2)
+    add("staircase", 500.0, 50.0, 50.0, 10.0, "paper_10n", 2)
+    return cases
+
+
+# ------------------------------------------------------------------------------------------------
+# The plant and the DAQ's view of it
+# ------------------------------------------------------------------------------------------------
+class Plant(Protocol):
+    def advance(self, amp_input_v: np.ndarray) -> Any:
+        """Return an object (or dict) with amplifier_v, sensor_um, contact arrays."""
+        ...
+
+
+PlantFactory = Callable[[Case, float], Plant]
+
+
+def _get(out: Any, name: str) -> np.ndarray:
+    return np.asarray(out[name] if isinstance(out, dict) else getattr(out, name))
+
+
+@dataclass(frozen=True)
+class DaqView:
+    """How the rig's DAQ turns the model's outputs into what the detector sees."""
+
+    ao_low_v: float = 0.0
+    ao_high_v: float = 5.0
+    sensor_um_per_v: float = 25.0
+    sensor_zero_v: float = 0.0
+    sensor_ai_low_v: float = -10.0
+    sensor_ai_high_v: float = 10.0
+    monitor_ratio: float = 1.0 / 30.0
+    monitor_ai_low_v: float = 0.0
+    monitor_ai_high_v: float = 5.0
+    bits: int = 12
+    gain_v_per_v: float = 20.0
+
+    @staticmethod
+    def _quantise(x_v: np.ndarray, low: float, high: float, bits: int) -> np.ndarray:
+        # A converter: saturate at the range ends, then round to the nearest of 2^bits codes.
+        lsb = (high - low) / (2**bits - 1)
+        return low + np.round((np.clip(x_v, low, high) - low) / lsb) * lsb
+
+    def ao(self, pzt_v: np.ndarray) -> np.ndarray:
+        return self._quantise(pzt_v / self.gain_v_per_v, self.ao_low_v, self.ao_high_v, self.bits)
+
+    def displacement_um(self, sensor_um: np.ndarray) -> np.ndarray:
+        volts = sensor_um / self.sensor_um_per_v + self.sensor_zero_v
+        q = self._quantise(volts, self.sensor_ai_low_v, self.sensor_ai_high_v, self.bits)
+        return (q - self.sensor_zero_v) * self.sensor_um_per_v
+
+    def amplifier_v(self, amplifier_v: np.ndarray) -> np.ndarray:
+        q = self._quantise(amplifier_v * self.monitor_ratio, self.monitor_ai_low_v,
+                           self.monitor_ai_high_v, self.bits)
+        return q / self.monitor_ratio
+
+
+def daq_view_from_rig(rig_path: str | None = None) -> DaqView:
+    """Read the sensor scaling, the AI ranges and the monitor ratio from configs/rig.toml."""
+    from drivers.config import load_rig_config
+
+    rig = load_rig_config(rig_path)
+    s_rng = rig.daq.ai_range(rig.sensor.ai_channel)
+    monitor = [n for n, ch in rig.daq.ai.items() if ch.source == "amplifier_monitor"]
+    m_rng = rig.daq.ai_range(monitor[0]) if monitor else s_rng
+    ao_rng = rig.daq.ao_range(rig.daq.amplifier_ao_channel)
+    return DaqView(
+        ao_low_v=ao_rng.low_v, ao_high_v=ao_rng.high_v,
+        sensor_um_per_v=rig.sensor.sensitivity_um_per_v, sensor_zero_v=rig.sensor.zero_v,
+        sensor_ai_low_v=s_rng.low_v, sensor_ai_high_v=s_rng.high_v,
+        monitor_ratio=rig.amplifier.monitor_ratio, monitor_ai_low_v=m_rng.low_v,
+        monitor_ai_high_v=m_rng.high_v, bits=rig.daq.bits,
+        gain_v_per_v=rig.amplifier.gain_v_per_v,
+    )
+
+
+def model_plant_factory(stage_path: str | None = None, stage: Any = None,
+                        chain: Any = None) -> PlantFactory:
+    """Plants from the calibrated lumped model (sim_device.model), one per case.
+
+    stage_path: the model's config (default configs/stage.toml); or pass StageParams/ChainParams.
+    """
+    from sim_device.model.params import ChainParams, load_model_params
+    from sim_device.model.timedomain import TimeDomainModel
+
+    if stage is None:
+        stage, chain = load_model_params(stage_path)
+    chain = chain if chain is not None else ChainParams()
+
+    def make(case: Case, sample_rate_hz: float) -> Plant:
+        ch = chain.model_copy(update={"sensor_noise_um_rms": case.noise_um_rms})
+        return TimeDomainModel(stage, ch, sample_rate_hz, case.offset_mm, case.preload_n,
+                               seed=case.seed)
+
+    return make
+
+
+# ------------------------------------------------------------------------------------------------
+# Labels, matching, scores
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class Episode:
+    start: int  # sample index of the first separated sample
+    end: int  # one past the last separated sample
+    longest_run: int  # samples
+
+
+def true_episodes(contact: np.ndarray, merge_gap: int) -> list[Episode]:
+    """Maximal runs of contact == False, merged across contact gaps shorter than merge_gap."""
+    sep = ~np.asarray(contact, dtype=bool)
+    edges = np.diff(np.concatenate([[0], sep.astype(np.int8), [0]]))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1)
+    eps: list[Episode] = []
+    for s, e in zip(starts, ends, strict=True):
+        if eps and s - eps[-1].end < merge_gap:
+            eps[-1].end = int(e)
+            eps[-1].longest_run = max(eps[-1].longest_run, int(e - s))
+        else:
+            eps.append(Episode(int(s), int(e), int(e - s)))
+    return eps
+
+
+@dataclass
+class CaseResult:
+    case: dict[str, Any]
+    n_episodes: int
+    n_scorable: int
+    n_matched: int
+    n_events: int
+    n_true_events: int
+    false_alarms: int  # events in a case with no true separation
+    cycles: float
+    separation_free: bool
+    latencies_ms: list[float] = field(default_factory=list)
+    alarm_latencies_ms: list[float] = field(default_factory=list)
+    missed_longest_ms: list[float] = field(default_factory=list)
+
+
+def score_case(case: Case, events: list[SeparationEvent], contact: np.ndarray,
+               sample_rate_hz: float, *, min_separation_s: float, merge_gap_s: float,
+               match_tolerance_s: float) -> CaseResult:
+    """Match the detected events of one case with its true episodes."""
+    fs = sample_rate_hz
+    eps = true_episodes(contact, max(1, int(round(merge_gap_s * fs))))
+    tol = int(round(match_tolerance_s * fs))
+    min_run = int(round(min_separation_s * fs))
+    done = [e for e in events if e.complete]
+    spans = [(e.start_sample, e.end_sample if e.end_sample is not None else e.start_sample)
+             for e in done]
+
+    def overlaps(ep: Episode, span: tuple[int, int]) -> bool:
+        return span[0] <= ep.end + tol and span[1] >= ep.start - tol
+
+    res = CaseResult(asdict(case), len(eps), 0, 0, len(done), 0, 0, case.n_drive_cycles(),
+                     len(eps) == 0)
+    for ep in eps:
+        if ep.longest_run < min_run:
+            continue
+        res.n_scorable += 1
+        hits = [i for i, sp in enumerate(spans) if overlaps(ep, sp)]
+        if hits:
+            res.n_matched += 1
+            first = done[hits[0]]
+            res.latencies_ms.append(max(0.0, (first.detected_at_sample - ep.start) / fs * 1e3))
+            alarm_s = float(first.evidence.get("alarm_s", first.start_s))
+            res.alarm_latencies_ms.append(max(0.0, (alarm_s * fs - ep.start) / fs * 1e3))
+        else:
+            res.missed_longest_ms.append(ep.longest_run / fs * 1e3)
+    res.n_true_events = sum(1 for sp in spans if any(overlaps(ep, sp) for ep in eps))
+    if not eps:
+        res.false_alarms = len(done)
+    return res
+
+
+def run_case(case: Case, plant_factory: PlantFactory, daq: DaqView, sample_rate_hz: float,
+             block_samples: int, config: DetectorConfig | None = None,
+             preload_estimate_n: float | None = None) -> tuple[list[SeparationEvent], np.ndarray]:
+    """Drive one case through the plant and the detector; return (events, true contact)."""
+    plant = plant_factory(case, sample_rate_hz)
+    pzt_v = waveform_v(case, sample_rate_hz)
+    est = case.preload_n if preload_estimate_n is None else preload_estimate_n
+    det = make_detector(sample_rate_hz, case.context(daq.gain_v_per_v, est), config)
+    events: list[SeparationEvent] = []
+    contact_parts: list[np.ndarray] = []
+    for i in range(0, pzt_v.shape[0], block_samples):
+        ao = daq.ao(pzt_v[i:i + block_samples])
+        out = plant.advance(ao)
+        contact_parts.append(_get(out, "contact").astype(bool))
+        y = daq.displacement_um(_get(out, "sensor_um"))
+        amp = daq.amplifier_v(_get(out, "amplifier_v"))
+        events += det.feed(i, ao, y, amp)
+    events += det.finish()
+    return events, np.concatenate(contact_parts)
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *,
+             sample_rate_hz: float = 100_000.0, block_samples: int = 100,
+             config: DetectorConfig | None = None, min_separation_s: float = 0.2e-3,
+             merge_gap_s: float = 1.0e-3, match_tolerance_s: float = 0.5e-3,
+             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run every case and return the scores, the per-case results and the matrix."""
+    case_list = list(cases)
+    t0 = time.perf_counter()
+    results: list[CaseResult] = []
+    for n, case in enumerate(case_list):
+        events, contact = run_case(case, plant_factory, daq, sample_rate_hz, block_samples, config)
+        results.append(score_case(case, events, contact, sample_rate_hz,
+                                  min_separation_s=min_separation_s, merge_gap_s=merge_gap_s,
+                                  match_tolerance_s=match_tolerance_s))
+        if progress is not None:
+            progress(n + 1, len(case_list))
+    scorable = sum(r.n_scorable for r in results)
+    matched = sum(r.n_matched for r in results)
+    n_events = sum(r.n_events for r in results)
+    true_events = sum(r.n_true_events for r in results)
+    free_cycles = sum(r.cycles for r in results if r.separation_free)
+    false_alarms = sum(r.false_alarms for r in results)
+    lat = [x for r in results for x in r.latencies_ms]
+    alat = [x for r in results for x in r.alarm_latencies_ms]
+    per_waveform: dict[str, dict[str, Any]] = {}
+    for r in results:
+        w = per_waveform.setdefault(r.case["waveform"], {"scorable": 0, "matched": 0, "events": 0,
+                                                          "true_events": 0, "false_alarms": 0})
+        w["scorable"] += r.n_scorable
+        w["matched"] += r.n_matched
+        w["events"] += r.n_events
+        w["true_events"] += r.n_true_events
+        w["false_alarms"] += r.false_alarms
+    hardest = sorted(
+        (r for r in results if r.n_scorable and r.n_matched < r.n_scorable),
+        key=lambda r: r.n_matched / r.n_scorable,
+    )[:8]
+    # The paper's conditions: separation flagged at low preload, none at 10 N.
+    paper = {}
+    for label in ("paper_low", "paper_10n"):
+        for wf in ("square", "triangle"):
+            rs = [r for r in results if r.case["preload_label"] == label and r.case["waveform"] == wf]
+            if rs:
+                paper[f"{wf}_{label}"] = {
+                    "runs": len(rs), "runs_flagged": sum(1 for r in rs if r.n_events > 0),
+                    "runs_truly_separated": sum(1 for r in rs if r.n_episodes > 0),
+                }
+    return {
+        "recall": matched / scorable if scorable else None,
+        "precision": true_events / n_events if n_events else None,
+        "false_alarms_per_1e4_cycles": (false_alarms / free_cycles * 1e4) if free_cycles else None,
+        "latency_ms_p50": _pct(lat, 50),
+        "latency_ms_p99": _pct(lat, 99),
+        "alarm_latency_ms_p50": _pct(alat, 50),
+        "alarm_latency_ms_p99": _pct(alat, 99),
+        "scorable_separations": scorable,
+        "matched_separations": matched,
+        "detected_events": n_events,
+        "false_alarms": false_alarms,
+        "separation_free_cycles": free_cycles,
+        "paper_conditions": paper,
+        "per_waveform": per_waveform,
+        "hardest_cases": [
+            {**{k: r.case[k] for k in ("waveform", "drive_hz", "amplitude_v", "preload_n",
+                                       "offset_mm", "noise_um_rms", "preload_label")},
+             "scorable": r.n_scorable, "matched": r.n_matched,
+             "missed_longest_ms": [round(x, 3) for x in r.missed_longest_ms[:5]]}
+            for r in hardest
+        ],
+        "rules": {
+            "sample_rate_hz": sample_rate_hz, "block_samples": block_samples,
+            "block_ms": block_samples / sample_rate_hz * 1e3,
+            "min_separation_ms": min_separation_s * 1e3, "merge_gap_ms": merge_gap_s * 1e3,
+            "match_tolerance_ms": match_tolerance_s * 1e3,
+            "latency": "true onset → end of the block in which the alarm was raised",
+        },
+        "matrix": {
+            "cases": len(case_list),
+            "waveforms": sorted({c.waveform for c in case_list}),
+            "drive_hz": sorted({c.drive_hz for c in case_list}),
+            "amplitude_v": sorted({c.amplitude_v for c in case_list}),
+            "preload_n": sorted({c.preload_n for c in case_list}),
+            "preload_labels": sorted({c.preload_label for c in case_list}),
+            "offset_mm": sorted({c.offset_mm for c in case_list}),
+            "noise_um_rms": sorted({c.noise_um_rms for c in case_list}),
+            "simulated_s": round(sum(c.duration_s + LEAD_IN_S for c in case_list), 3),
+        },
+        "elapsed_s": round(time.perf_counter() - t0, 2),
+    }
+
+
+def nan_to_none(x: float | None) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x

@@ -1,0 +1,303 @@
+"""The detector's compiled per-block kernel (numba): decimate, predict, score, decide.
+
+Everything here is a plain function over numpy arrays so numba can compile it; the state lives
+in arrays owned by `app.detection.detector.StreamingDetector` and is carried exactly across
+blocks (block-size invariant: the kernel walks the raw samples one by one, so any split of the
+stream gives the same decisions).
+
+Per decimated step k (D raw samples averaged, boxcar):
+1. Hysteresis basis (Prandtl–Ishlinskii play operators): play_r[k] = clamp(play_r[k−1], V−r, V+r).
+2. Contact model, a Hammerstein ARX fitted online by recursive least squares:
+       y[k] = Σ_i a_i·y[k−i] + Σ_j b_j·V[k−j] + Σ_r c_r·play_r[k] + d + e[k]
+   i.e. displacement driven by the amplifier voltage through the PZT's hysteresis and the
+   coupled (in-contact) dynamics. While in contact e is small and white; once the stage leaves
+   the retracting PZT it follows its own free dynamics and e turns positive (the stage is left
+   ahead of where the contact model pulls it: measured − predicted > 0).
+3. Standardised innovation ε = e / sqrt(s²·(1 + φᵀPφ)): the RLS predictive variance, so a
+   regressor direction the model has not seen yet (first reversal, first edge) cannot alarm.
+4. One-sided evidence: leaky single (v) and double (g) integrals of ε, normalised by their own
+   running RMS in contact. v ~ the velocity mismatch, g ~ the gap between the stage and the
+   contact model's trajectory; the leak (time constant tau) bounds the memory.
+5. Decision with hysteresis: onset when max(v/σ_v, g/σ_g, ε/ε_scale) > h_on; the event starts
+   where v last left zero (the change point); it ends after `quiet` steps with |ε| < h_end.
+The RLS and the noise statistics learn only outside events and below a gate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# Indices into the float state vector `st`.
+S_ACC_Y = 0
+S_ACC_V = 1
+S_ACC_N = 2
+S_K = 3  # decimated steps done
+S_S2 = 4  # EWMA of e²/(1+φPφ), µm²
+S_SV2 = 5  # EWMA of v² in contact
+S_SG2 = 6  # EWMA of g² in contact
+S_V = 7
+S_G = 8
+S_LAST_NONPOS = 9  # last step where v <= 0 (change-point estimate)
+S_IN_EVENT = 10
+S_EV_START = 11
+S_EV_LAST_ACTIVE = 12
+S_EV_PEAK_SCORE = 13
+S_EV_GAP = 14  # raw (µm) double integral of e during the event
+S_EV_GAP_V = 15
+S_EV_MAX_GAP = 16
+S_EV_MAX_EPS = 17
+S_EV_QUIET = 18
+S_EV_MIN_EPS = 19  # most negative ε: the impact at re-contact
+S_PREV_EPS = 20
+S_EV_ALARM_K = 21
+S_COOLDOWN = 22
+S_Y_PREV = 23
+S_V_PREV = 24
+S_EV_STEPS = 25
+S_DV_EWMA = 26  # EWMA of |ΔV| per step, V
+S_LAST_EXCITED = 27  # last step with the input moving
+S_LEARNED = 28  # excited steps learned so far
+N_STATE = 32
+
+# Indices into the float config vector `cfg`.
+C_D = 0  # decimation factor
+C_LAMBDA = 1  # RLS forgetting factor per decimated step
+C_LEAK = 2  # leak of the v/g integrators per step
+C_STAT_ALPHA = 3  # EWMA weight for the noise statistics
+C_H_ON = 4
+C_H_END = 5
+C_QUIET = 6  # steps of quiet to end an event
+C_GATE = 7  # |ε| gate for learning
+C_WARM = 8  # steps before any alarm
+C_EPS_SCALE = 9  # one-step ε is divided by this before joining the score
+C_S2_FLOOR = 10
+C_P_TRACE_MAX = 11
+C_NA = 12
+C_NB = 13
+C_NPLAY = 14
+C_COOLDOWN = 15  # steps after an event before learning resumes
+C_MAX_EVENT = 16  # longest event, steps (then it is closed and learning resumes)
+C_EXC_DV = 17  # |ΔV| per step (EWMA) above which the input counts as moving, V
+C_EXC_HOLD = 18  # steps after the input stopped moving that are still learned (ringing)
+C_MATURE = 19  # excited steps learned before any alarm
+C_EXC_ALPHA = 20  # EWMA weight of the |ΔV| average
+C_EVENT_WEIGHT = 21  # learning weight inside events and cooldowns
+N_CFG = 24
+
+# Output event columns (float64 matrix, one row per report).
+O_KIND = 0  # 1 onset, 2 end
+O_START_K = 1
+O_END_K = 2
+O_ALARM_K = 3
+O_GAP_UM = 4
+O_PEAK_SCORE = 5
+O_MAX_EPS = 6
+O_MIN_EPS = 7
+N_OUT = 8
+
+
+@njit(cache=True)
+def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_out, trace, t_i):  # pragma: no cover
+    na = int(cfg[C_NA])
+    nb = int(cfg[C_NB])
+    npl = int(cfg[C_NPLAY])
+    npar = na + nb + npl
+    k = st[S_K]
+    # Velocity form: the model predicts the step Δy from past steps and the input's steps, so a
+    # constant offset or a slow drift of the sensor carries no weight and a still input carries
+    # no information (the RLS then neither learns nor forgets, see the trace cap).
+    dy = y - st[S_Y_PREV]
+    dv = v - st[S_V_PREV]
+    st[S_Y_PREV] = y
+    st[S_V_PREV] = v
+    # Excitation: learn only while the input moves (and shortly after, for the ringing); a still
+    # input carries no information about the contact model, only the sensor's noise.
+    st[S_DV_EWMA] += cfg[C_EXC_ALPHA] * (abs(dv) - st[S_DV_EWMA])
+    if st[S_DV_EWMA] > cfg[C_EXC_DV]:
+        st[S_LAST_EXCITED] = k
+    excited = (k - st[S_LAST_EXCITED]) <= cfg[C_EXC_HOLD]
+    # 1. hysteresis basis: steps of the play operators
+    for r in range(npl):
+        old = play[r]
+        lo = v - radii[r]
+        hi = v + radii[r]
+        if play[r] < lo:
+            play[r] = lo
+        elif play[r] > hi:
+            play[r] = hi
+        phi[na + nb + r] = play[r] - old
+    for i in range(na):
+        phi[i] = yh[i]
+    phi[na] = dv
+    for j in range(1, nb):
+        phi[na + j] = vh[j - 1]
+    y = dy  # from here on the regression target is the step
+    # 2. prediction and predictive variance
+    yhat = 0.0
+    for i in range(npar):
+        yhat += phi[i] * theta[i]
+    e = y - yhat
+    # P·φ
+    for i in range(npar):
+        acc = 0.0
+        for j in range(npar):
+            acc += p_mat[i, j] * phi[j]
+        pphi[i] = acc
+    q = 0.0
+    for i in range(npar):
+        q += phi[i] * pphi[i]
+    s2 = max(st[S_S2], cfg[C_S2_FLOOR])
+    eps = e / np.sqrt(s2 * (1.0 + q))
+    # 4. leaky integrals of the standardised innovation (one-sided evidence)
+    leak = cfg[C_LEAK]
+    vv = leak * st[S_V] + eps
+    gg = leak * st[S_G] + vv
+    st[S_V] = vv
+    st[S_G] = gg
+    if vv <= 0.0:
+        st[S_LAST_NONPOS] = k
+    sv = np.sqrt(st[S_SV2])
+    sg = np.sqrt(st[S_SG2])
+    score = max(vv / sv, gg / sg, eps / cfg[C_EPS_SCALE])
+    if t_i < trace.shape[0]:
+        trace[t_i, 0] = e
+        trace[t_i, 1] = eps
+        trace[t_i, 2] = vv / sv
+        trace[t_i, 3] = gg / sg
+        trace[t_i, 4] = y
+        trace[t_i, 5] = yhat
+    in_event = st[S_IN_EVENT] > 0.5
+    warm = (k >= cfg[C_WARM]) and (st[S_LEARNED] >= cfg[C_MATURE])
+    # 5. decisions
+    if in_event:
+        st[S_EV_STEPS] += 1.0
+        st[S_EV_GAP_V] += e
+        st[S_EV_GAP] += st[S_EV_GAP_V]
+        if st[S_EV_GAP] > st[S_EV_MAX_GAP]:
+            st[S_EV_MAX_GAP] = st[S_EV_GAP]
+        if score > st[S_EV_PEAK_SCORE]:
+            st[S_EV_PEAK_SCORE] = score
+        if eps > st[S_EV_MAX_EPS]:
+            st[S_EV_MAX_EPS] = eps
+        if eps < st[S_EV_MIN_EPS]:
+            st[S_EV_MIN_EPS] = eps
+        if abs(eps) > cfg[C_H_END]:
+            st[S_EV_LAST_ACTIVE] = k
+            st[S_EV_QUIET] = 0.0
+        else:
+            st[S_EV_QUIET] += 1.0
+        if st[S_EV_QUIET] >= cfg[C_QUIET] or st[S_EV_STEPS] >= cfg[C_MAX_EVENT]:
+            row = n_out
+            out[row, O_KIND] = 2.0
+            out[row, O_START_K] = st[S_EV_START]
+            out[row, O_END_K] = st[S_EV_LAST_ACTIVE]
+            out[row, O_ALARM_K] = st[S_EV_ALARM_K]
+            out[row, O_GAP_UM] = max(st[S_EV_MAX_GAP], 0.0)
+            out[row, O_PEAK_SCORE] = st[S_EV_PEAK_SCORE]
+            out[row, O_MAX_EPS] = st[S_EV_MAX_EPS]
+            out[row, O_MIN_EPS] = st[S_EV_MIN_EPS]
+            n_out += 1
+            st[S_IN_EVENT] = 0.0
+            st[S_V] = 0.0
+            st[S_G] = 0.0
+            st[S_LAST_NONPOS] = k
+            st[S_COOLDOWN] = cfg[C_COOLDOWN]
+    elif warm and score > cfg[C_H_ON]:
+        st[S_IN_EVENT] = 1.0
+        st[S_EV_START] = st[S_LAST_NONPOS] + 1.0
+        st[S_EV_ALARM_K] = k
+        st[S_EV_LAST_ACTIVE] = k
+        st[S_EV_PEAK_SCORE] = score
+        st[S_EV_GAP_V] = e
+        st[S_EV_GAP] = e
+        st[S_EV_MAX_GAP] = e
+        st[S_EV_MAX_EPS] = eps
+        st[S_EV_MIN_EPS] = eps
+        st[S_EV_QUIET] = 0.0
+        st[S_EV_STEPS] = 0.0
+        row = n_out
+        out[row, O_KIND] = 1.0
+        out[row, O_START_K] = st[S_EV_START]
+        out[row, O_END_K] = -1.0
+        out[row, O_ALARM_K] = k
+        out[row, O_GAP_UM] = max(e, 0.0)
+        out[row, O_PEAK_SCORE] = score
+        out[row, O_MAX_EPS] = eps
+        out[row, O_MIN_EPS] = eps
+        n_out += 1
+    # 3. learning: RLS and noise statistics, outside events only, Huber-weighted so that an
+    # outlier is learned a little (the model can always recover) but cannot drag the fit.
+    # Inside an event (and for a cooldown after it) the weight is scaled down, not to zero: a
+    # false alarm caused by a model error must not stop the model from correcting that error.
+    learn = excited
+    wscale = 1.0
+    if st[S_IN_EVENT] > 0.5 or st[S_COOLDOWN] > 0.0:
+        wscale = cfg[C_EVENT_WEIGHT]
+        learn = learn and wscale > 0.0
+    if st[S_COOLDOWN] > 0.0:
+        st[S_COOLDOWN] -= 1.0
+    if learn:
+        st[S_LEARNED] += 1.0
+        gate = cfg[C_GATE]
+        aeps = abs(eps)
+        w = wscale if aeps <= gate else wscale * gate / aeps
+        trace = 0.0
+        for i in range(npar):
+            trace += p_mat[i, i]
+        lam = cfg[C_LAMBDA] if trace < cfg[C_P_TRACE_MAX] else 1.0
+        denom = lam + w * q
+        for i in range(npar):
+            theta[i] += w * pphi[i] * e / denom
+        for i in range(npar):
+            for j in range(npar):
+                p_mat[i, j] = (p_mat[i, j] - w * pphi[i] * pphi[j] / denom) / lam
+        a = cfg[C_STAT_ALPHA] * wscale
+        st[S_S2] = (1.0 - a) * st[S_S2] + a * s2 * min(eps * eps, gate * gate)
+        vn = min(vv * vv, gate * gate * st[S_SV2])
+        gn = min(gg * gg, gate * gate * st[S_SG2])
+        st[S_SV2] = (1.0 - a) * st[S_SV2] + a * vn
+        st[S_SG2] = (1.0 - a) * st[S_SG2] + a * gn
+    # shift histories
+    for i in range(na - 1, 0, -1):
+        yh[i] = yh[i - 1]
+    yh[0] = dy
+    for j in range(nb - 2, 0, -1):
+        vh[j] = vh[j - 1]
+    if nb > 1:
+        vh[0] = dv
+    st[S_PREV_EPS] = eps
+    st[S_K] = k + 1.0
+    return n_out
+
+
+@njit(cache=True)
+def run_block(y_raw, v_raw, st, cfg, yh, vh, radii, play, theta, p_mat, out, trace):  # pragma: no cover
+    """Walk one block of raw samples; return the number of event rows written into `out`.
+
+    trace: (n_steps, 6) array filled with e, ε, v/σ_v, g/σ_g, y, ŷ per decimated step when it has
+    rows (diagnostics); pass a (0, 6) array otherwise.
+    """
+    d = cfg[C_D]
+    na = int(cfg[C_NA])
+    nb = int(cfg[C_NB])
+    npl = int(cfg[C_NPLAY])
+    phi = np.zeros(na + nb + npl)
+    pphi = np.zeros(na + nb + npl)
+    n_out = 0
+    t_i = 0
+    for i in range(y_raw.shape[0]):
+        st[S_ACC_Y] += y_raw[i]
+        st[S_ACC_V] += v_raw[i]
+        st[S_ACC_N] += 1.0
+        if st[S_ACC_N] >= d:
+            y = st[S_ACC_Y] / st[S_ACC_N]
+            v = st[S_ACC_V] / st[S_ACC_N]
+            st[S_ACC_Y] = 0.0
+            st[S_ACC_V] = 0.0
+            st[S_ACC_N] = 0.0
+            # `out` has one row per decimated step of the block: it cannot overflow.
+            n_out = _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_out,
+                          trace, t_i)
+            t_i += 1
+    return n_out
