@@ -16,6 +16,7 @@ not be determined from this data" (printed as null in JSON).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -49,7 +50,8 @@ def analyze(protocol_kind: str, data: dict[str, np.ndarray], meta: dict[str, Any
         results["model"] = prediction
         for key in ("max_displacement_um", "fnf_hz"):
             measured, predicted = results.get(key), prediction.get(key)
-            if isinstance(measured, float) and isinstance(predicted, float) and predicted:
+            if (isinstance(measured, float) and isinstance(predicted, float) and predicted
+                    and math.isfinite(measured)):
                 results[f"{key}_vs_model_pct"] = 100.0 * (measured - predicted) / predicted
     return results
 
@@ -81,6 +83,8 @@ def meta_for_run(metadata: dict[str, Any], sample_rate_hz: float,
     preload = metadata.get("preload")
     if isinstance(preload, dict) and preload.get("preload_n") is not None:
         meta.setdefault("preload_n", float(preload["preload_n"]))
+    if isinstance(metadata.get("stage_config"), dict):
+        meta.setdefault("stage_config", metadata["stage_config"])
     if events is not None:
         meta["events"] = events
     return meta

@@ -4,8 +4,8 @@
   settled high level minus the settled low level (means of the last 30 % of each half-cycle);
   triangle, the peak-to-peak displacement. peak_to_peak_um: every cycle's peak-to-peak (ringing
   included). amplitude_decay_pct = (first − last) / first × 100.
-- separation_events: the number of separation events recorded with the run (meta["events"], the
-  detector's output), else the rising edges of a boolean `separation` channel in data, else None.
+- separation_events: the number of separation events recorded with the run (meta["events"] of
+  kind "separation", or meta["detector_events"], the detector's output), else the rising edges of a boolean `separation` channel in data, else None.
 - ringing after each edge (square: the end of each rise and fall; triangle: each vertex): the
   displacement minus its settled trend (square: the mean of the last 30 % of the half-cycle;
   triangle: the straight line through the half-cycle) is a decaying oscillation x_k ∝ e^{−δk};
@@ -40,6 +40,9 @@ def count_separations(data: dict[str, np.ndarray], meta: dict[str, Any]) -> tupl
     events = meta.get("events")
     if events is not None:
         return sum(1 for e in events if str(e.get("kind", "")) == "separation"), "events"
+    detector_events = meta.get("detector_events")
+    if detector_events is not None:  # the engine's in-memory detector output: all separations
+        return len(detector_events), "detector"
     sep = data.get("separation")
     if sep is not None and np.asarray(sep).size:
         s = np.asarray(sep).astype(bool)
