@@ -541,6 +541,7 @@ class RunHandle:
         meta.update(extra or {})
         meta["operator"] = eng.operator
         meta["check"] = report.as_dict()
+        run_stage_config = meta.get("stage_config") or {}
         recorder = eng.recorder_factory(
             path, protocol_name=name, channels=dict(CHANNELS),
             sample_rate_hz=compiled.sample_rate_hz, metadata=meta, sim=session.sim,
@@ -548,6 +549,7 @@ class RunHandle:
         detector = eng.detector_factory(
             compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
         run = _Streamer(self, compiled, ao_v, recorder, detector)
+        run.stage_config = run_stage_config
         with recorder:
             status, reason = run.stream()
             results = run.analyse(protocol, offset_mm, preload, status)
@@ -603,6 +605,7 @@ class _Streamer:
         self._paused_s = 0.0
         self.gap_samples = 0
         self.separations = 0
+        self.stage_config: dict[str, Any] = {}
 
     # -- AO loading -------------------------------------------------------------------------
 
@@ -900,7 +903,13 @@ class _Streamer:
             preload_uncertainty_n=preload.uncertainty_n if preload else None,
             segments=[(g.start_index, g.end_index, g.label) for g in self.c.segments],
             detector_events=[_event_dict(e) for e in self.events],
+            # the run's events as the record holds them (the analysis counts separations)
+            events=[{"kind": "separation", "start_s": getattr(e, "start_s", None),
+                     "end_s": getattr(e, "end_s", None),
+                     "severity": getattr(e, "severity", None), "detail": _event_detail(e)}
+                    for e in self.events],
             stage=self.s.stage_summary(),
+            stage_config=self.stage_config,
         )
         try:
             results.update(self.eng.analyzer(protocol.kind, self.data(), meta))
