@@ -330,10 +330,14 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
         vals = [v for v in (_num(r.results.get("fnf_hz")) for r in hits) if v is not None]
         twin = float(np.mean(vals)) if vals else None
         model = [_num((r.results.get("model") or {}).get("fnf_hz")) for r in hits]
+        model_0v = [_num((r.results.get("model") or {}).get("fnf_at_0v_hz")) for r in hits]
+        bias = [_num((r.results.get("model") or {}).get("bias_v")) for r in hits]
         modal_rows.append({
             "offset_mm": m.offset_mm, "preload_n": m.preload_n, "paper_fnf_hz": m.fnf_hz,
             "twin_fnf_hz": twin, "twin_vs_paper_pct": _pct(twin, m.fnf_hz),
             "model_fnf_hz": next((x for x in model if x is not None), None),
+            "model_fnf_at_0v_hz": next((x for x in model_0v if x is not None), None),
+            "bias_v": next((x for x in bias if x is not None), None),
             "runs": [r.file.name for r in hits]})
     return {"static": static_rows, "modal": modal_rows}
 
@@ -401,13 +405,17 @@ def _campaign_markdown(runs: list[RunReport], tables: dict[str, list[dict[str, A
                      f"{row['paper_measured_um']:g} | {_fmt(row['twin_um'])} | "
                      f"{'—' if pct is None else f'{pct:+.1f} %'} | {_fmt(row['model_um'])} |")
     lines += ["", "## Modal: first natural frequency at 10 N", "",
-              "| Δy (mm) | paper FNF (Hz) | twin FNF (Hz) | twin vs paper | model (Hz) |",
-              "|---|---|---|---|---|"]
+              "The paper's FNF is at the 0 V operating point; a sweep measures about its bias "
+              "voltage, where the FNF is higher (the model gives both).", "",
+              "| Δy (mm) | paper FNF (Hz) | twin FNF (Hz) | twin vs paper | sweep bias (V) "
+              "| model at bias (Hz) | model at 0 V (Hz) |",
+              "|---|---|---|---|---|---|---|"]
     for row in tables["modal"]:
         pct = row["twin_vs_paper_pct"]
         lines.append(f"| {row['offset_mm']:g} | {row['paper_fnf_hz']:g} | "
                      f"{_fmt(row['twin_fnf_hz'])} | {'—' if pct is None else f'{pct:+.1f} %'} | "
-                     f"{_fmt(row['model_fnf_hz'])} |")
+                     f"{_fmt(row['bias_v'])} | {_fmt(row['model_fnf_hz'])} | "
+                     f"{_fmt(row['model_fnf_at_0v_hz'])} |")
     lines += ["", "## Runs", "", "| file | kind | status | Δy (mm) | preload (N) | key results |",
               "|---|---|---|---|---|---|"]
     for r in runs:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from app.analysis import analyze, meta_for_run
+from app.analysis import analyze, meta_for_run, model_prediction
 from app.protocols import Sine, Square, Staircase, Sweep, Triangle
 
 RATE_HZ = 10_000.0
@@ -248,3 +248,24 @@ def test_meta_for_run_recompiles_the_stored_protocol() -> None:
     meta = meta_for_run(metadata, RATE_HZ, events=[{"kind": "separation"}])
     assert meta["steps"] == proto.compile(RATE_HZ).metadata["steps"]
     assert meta["offset_mm"] == 3.5 and meta["preload_n"] == 10.0 and len(meta["events"]) == 1
+
+
+def test_model_prediction_sits_beside_the_measurement() -> None:
+    from sim_device.model.modal import modal
+    from sim_device.model.params import load_model_params
+    from sim_device.model.statics import static_displacement_um
+
+    stage, chain = load_model_params()
+    v, d, meta, _ = _staircase_signal(1.3, 5.0, 0.0, seed=8)
+    r = analyze("staircase", _data(v, d), {**meta, "offset_mm": 3.5, "preload_n": 10.0})
+    expected = static_displacement_um(stage, chain, 3.5, 10.0, 100.0)
+    assert r["model"]["max_displacement_um"] == pytest.approx(expected)
+    assert r["max_displacement_um_vs_model_pct"] == pytest.approx(
+        100 * (r["max_displacement_um"] - expected) / expected)
+    # A sweep is predicted about its bias voltage, with the 0 V figure beside it
+    p = model_prediction("sweep", {"offset_mm": 7.0, "preload_n": 10.0,
+                                                         "bias_v": 50.0})
+    assert p["fnf_hz"] == pytest.approx(modal(stage, chain, 7.0, 10.0, 50.0).fnf_hz)
+    assert p["fnf_at_0v_hz"] == pytest.approx(modal(stage, chain, 7.0, 10.0, 0.0).fnf_hz)
+    assert model_prediction("sweep", {"bias_v": 50.0}) == {
+        "error": "no offset_mm or preload_n for this run"}
