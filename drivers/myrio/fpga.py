@@ -1,0 +1,533 @@
+"""`FpgaDaq`: the Daq (drivers/interfaces.py) on a real NI myRIO-1900 through NI's `nifpga` API.
+
+The FPGA personality (a LabVIEW FPGA bitfile, not part of this repository) must expose the
+registers and DMA FIFOs documented in docs/myrio-fpga.md; their names come from `MyRioConfig`.
+In short:
+
+    host → target FIFO  AO_FIFO   U16   AO codes, interleaved per scan in `ao_order`
+    target → host FIFO  AI_FIFO   U16   AI codes, interleaved per scan in `ai_order`
+    registers           SampleTicks U32 (40 MHz ticks per scan), ScanCount U64 (scans to play),
+                        Start Bool, Stop Bool, Running Bool, AoUnderflow Bool, AiOverflow Bool
+                        (flags latched, cleared by Start), AiLostScans U32 and ScansPlayed U64
+                        (free-running counters), and one U16 register per channel for
+                        single-point I/O (AI read, AO write).
+
+Codes are the converters' 12-bit offset-binary codes: V = low + code · LSB (drivers.wire's
+conversion, the same the DAQ twin uses), so MXP 0–5 V has LSB 1.221 mV and MSP ±10 V 4.884 mV.
+
+The session is opened ONCE in connect() and kept until close(): opening many sessions in a row
+is a known failure of the NI-RIO stack (nifpga-python issue 35). `nifpga` is imported lazily — it
+is only in the `[hw]` extra — and a missing package is a clear DeviceError, not an ImportError
+at import time. No myRIO is available where this was written: the driver is tested against a fake
+Session that implements exactly the calls used here (tests/drivers/test_fpga_daq.py).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import time
+from collections.abc import Callable
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from drivers.config import DaqConfig, HalLimits
+from drivers.errors import DeviceError, LimitError, NotConnected, StreamError, check_range
+from drivers.interfaces import (
+    AcquisitionConfig,
+    AiBlock,
+    ChannelRange,
+    DaqStatus,
+)
+from drivers.wire import codes_to_volts_2d, volts_to_codes
+
+#: myRIO-1900 FPGA top-level clock (40 MHz): the sample clock is this divided by SampleTicks.
+FPGA_CLOCK_HZ = 40_000_000
+
+
+class MyRioConfig(BaseModel):
+    """How to reach the myRIO and what its FPGA personality calls things (docs/myrio-fpga.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(default="daq", min_length=1)
+    bitfile: str = Field(default="stagelab_myrio.lvbitx", min_length=1,
+                         description="path of the compiled FPGA bitfile (.lvbitx)")
+    resource: str = Field(default="rio://172.22.11.2/RIO0", min_length=1,
+                          description="NI-RIO resource; 172.22.11.2 is the usual USB-network "
+                                      "address (unverified)")
+    fpga_clock_hz: int = Field(default=FPGA_CLOCK_HZ, ge=1_000_000, le=200_000_000)
+    # FIFO layout fixed by the bitfile: which named channel sits at which interleave position
+    ai_order: list[str] = Field(default_factory=lambda: ["ai_sensor", "ai_monitor"],
+                                min_length=1, max_length=10)
+    ao_order: list[str] = Field(default_factory=lambda: ["ao0"], min_length=1, max_length=6)
+    ai_fifo: str = Field(default="AI_FIFO", min_length=1)
+    ao_fifo: str = Field(default="AO_FIFO", min_length=1)
+    fifo_depth_scans: int = Field(default=65_536, ge=1024, le=16_777_216,
+                                  description="host-side DMA buffer per FIFO, scans")
+    # registers
+    reg_sample_ticks: str = "SampleTicks"
+    reg_scan_count: str = "ScanCount"
+    reg_start: str = "Start"
+    reg_stop: str = "Stop"
+    reg_running: str = "Running"
+    reg_ao_underflow: str = "AoUnderflow"
+    reg_ai_overflow: str = "AiOverflow"
+    reg_ai_lost_scans: str = "AiLostScans"
+    reg_scans_played: str = "ScansPlayed"
+    ai_registers: dict[str, str] = Field(
+        default_factory=lambda: {"ai_sensor": "C_AI0", "ai_monitor": "A_AI0"},
+        description="single-point AI register per channel")
+    ao_registers: dict[str, str] = Field(
+        default_factory=lambda: {"ao0": "A_AO0"}, description="single-point AO register per channel")
+    safe_ramp_steps: int = Field(default=20, ge=2, le=1000,
+                                 description="single-point steps of the safe_stop ramp")
+
+    @model_validator(mode="after")
+    def _names(self) -> MyRioConfig:
+        for kind, order, regs in (("ai", self.ai_order, self.ai_registers),
+                                  ("ao", self.ao_order, self.ao_registers)):
+            if len(set(order)) != len(order):
+                raise ValueError(f"{kind}_order {order} repeats a channel")
+            missing = [c for c in order if c not in regs]
+            if missing:
+                raise ValueError(f"{kind}_registers lacks a register for {missing}")
+        return self
+
+    def register_names(self) -> list[str]:
+        return [self.reg_sample_ticks, self.reg_scan_count, self.reg_start, self.reg_stop,
+                self.reg_running, self.reg_ao_underflow, self.reg_ai_overflow,
+                self.reg_ai_lost_scans, self.reg_scans_played,
+                *self.ai_registers.values(), *self.ao_registers.values()]
+
+
+def sample_ticks(sample_rate_hz: float, fpga_clock_hz: int = FPGA_CLOCK_HZ) -> int:
+    """FPGA clock ticks per scan for an exact rate; ValueError naming the neighbours otherwise.
+
+    The FPGA derives the sample clock by counting its own clock: rate = f_clk / ticks, ticks an
+    integer. A rate that is not f_clk / integer cannot be played exactly and is refused.
+    """
+    if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0):
+        raise ValueError(f"sample_rate_hz of {sample_rate_hz:g} is not in range (0, "
+                         f"{fpga_clock_hz:g}] Hz")
+    ticks_f = fpga_clock_hz / sample_rate_hz
+    ticks = round(ticks_f)
+    if ticks < 1 or abs(ticks_f - ticks) > 1e-6 * ticks_f:
+        lo = fpga_clock_hz / max(math.ceil(ticks_f), 1)
+        hi = fpga_clock_hz / max(math.floor(ticks_f), 1)
+        raise ValueError(f"sample_rate_hz of {sample_rate_hz:g} is not {fpga_clock_hz:g} Hz / an "
+                         f"integer; nearest exact rates {lo:.6g} and {hi:.6g} Hz")
+    return int(ticks)
+
+
+class FpgaDaq:
+    """Daq on the myRIO's FPGA: hardware-timed AO from a DMA FIFO, AI into a DMA FIFO.
+
+    Parameters
+    ----------
+    myrio: names and addresses (MyRioConfig).
+    daq: the rig's DAQ section (channel connectors, ranges, rate limits) — drivers.config.
+    hal: optional HAL limits; with `amplifier_gain_v_per_v`, every AO sample on the amplifier's
+         channel is checked as a PZT voltage (AO × gain) and slew, like the twin client does.
+    nifpga_module: the `nifpga` module or a stand-in with `Session` and `FifoTimeoutError`
+         (tests); default: imported on connect().
+    sleep, clock: injected for the safe_stop ramp and timeouts (tests pass fakes).
+    """
+
+    def __init__(self, myrio: MyRioConfig, daq: DaqConfig, *, hal: HalLimits | None = None,
+                 amplifier_gain_v_per_v: float = 20.0, nifpga_module: ModuleType | Any = None,
+                 sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.myrio = myrio
+        self.daq = daq
+        self.hal = hal
+        self.gain_v_per_v = amplifier_gain_v_per_v
+        self.name = myrio.name
+        self._nifpga = nifpga_module
+        self._sleep = sleep
+        self._clock = clock
+        self._session: Any = None
+        for ch in (*myrio.ai_order, *myrio.ai_registers):
+            if ch not in daq.ai:
+                raise ValueError(f"myRIO AI channel {ch!r} is not one of the DAQ's {sorted(daq.ai)}")
+        for ch in (*myrio.ao_order, *myrio.ao_registers):
+            if ch not in daq.ao:
+                raise ValueError(f"myRIO AO channel {ch!r} is not one of the DAQ's {sorted(daq.ao)}")
+        self.acq = AcquisitionConfig(sample_rate_hz=100_000.0, ao_channels=tuple(myrio.ao_order),
+                                     ai_channels=tuple(myrio.ai_order))
+        self._ao_ranges = [daq.ao_range(c) for c in myrio.ao_order]
+        self._ai_ranges = [daq.ai_range(c) for c in myrio.ai_order]
+        self._pending = np.zeros((0, len(myrio.ao_order)), dtype=np.uint16)  # codes to send
+        self._last_ao_v: np.ndarray | None = None
+        self._scans_total = 0  # scans the FPGA is told to play (ScanCount)
+        self._scans_read = 0   # AI scans received since start
+        self._expect_index = 0
+        self._seq = 0
+        self._lost_total = 0
+        self._running = False
+        self._ao_empty = 0
+        self._ao_depth_scans = 0
+        self._ao_written = 0
+        self._played0 = 0
+        self._played_at_write = 0
+        self._held_ao_v: dict[str, float] = {c: 0.0 for c in myrio.ao_registers}
+
+    # ------------------------------------------------------------------ lifecycle
+    def _module(self) -> Any:
+        if self._nifpga is None:
+            try:
+                self._nifpga = importlib.import_module("nifpga")
+            except ImportError as e:
+                raise DeviceError(
+                    self.name, "connect",
+                    "the nifpga package is not installed: install the hardware extra "
+                    "(pip install 'stagelab[hw]') and NI-RIO on this host", code="missing_driver",
+                ) from e
+        return self._nifpga
+
+    def connect(self) -> None:
+        """Open the FPGA session (once), check every register and FIFO the config names."""
+        if self._session is not None:
+            return  # kept open: never re-open a session needlessly (nifpga-python issue 35)
+        nifpga = self._module()
+        try:
+            session = nifpga.Session(bitfile=self.myrio.bitfile, resource=self.myrio.resource)
+        except (RuntimeError, OSError) as e:  # nifpga's ErrorStatus subclasses RuntimeError
+            raise NotConnected(self.name, "connect",
+                               f"cannot open {self.myrio.resource} with {self.myrio.bitfile}: "
+                               f"{e}") from e
+        missing = [r for r in self.myrio.register_names() if r not in session.registers]
+        missing += [f for f in (self.myrio.ai_fifo, self.myrio.ao_fifo) if f not in session.fifos]
+        if missing:
+            session.close()
+            raise DeviceError(self.name, "connect",
+                              f"the bitfile lacks {missing} (see docs/myrio-fpga.md)",
+                              code="bitfile_mismatch")
+        self._session = session
+
+    def close(self) -> None:
+        """Stop, release the FIFOs and close the session."""
+        if self._session is None:
+            return
+        try:
+            if self._running:
+                self.stop()
+        finally:
+            session, self._session = self._session, None
+            session.close()
+
+    def __enter__(self) -> FpgaDaq:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _s(self, request: str) -> Any:
+        if self._session is None:
+            raise NotConnected(self.name, request)
+        return self._session
+
+    def _reg(self, request: str, name: str) -> Any:
+        return self._s(request).registers[name]
+
+    # ------------------------------------------------------------------ channels
+    def ai_range(self, channel: str) -> ChannelRange:
+        return self.daq.ai_range(channel)
+
+    def ao_range(self, channel: str) -> ChannelRange:
+        return self.daq.ao_range(channel)
+
+    def configure(self, config: AcquisitionConfig) -> None:
+        """Check channels and rate against the bitfile and the myRIO; set SampleTicks."""
+        req = "configure"
+        if tuple(config.ai_channels) != tuple(self.myrio.ai_order) or \
+                tuple(config.ao_channels) != tuple(self.myrio.ao_order):
+            raise LimitError(self.name, req,
+                             f"channels ai={list(config.ai_channels)} ao={list(config.ao_channels)}"
+                             f" are not the bitfile's FIFO layout ai={self.myrio.ai_order} "
+                             f"ao={self.myrio.ao_order}")
+        n_ai, n_ao = len(config.ai_channels), len(config.ao_channels)
+        check_range(self.name, req, "AI aggregate rate", config.sample_rate_hz * n_ai, 1.0,
+                    self.daq.ai_aggregate_max_sps, "S/s")
+        check_range(self.name, req, "AO aggregate rate", config.sample_rate_hz * n_ao, 1.0,
+                    self.daq.ao_aggregate_max_sps, "S/s")
+        check_range(self.name, req, "block_samples", config.block_samples, 1,
+                    self.myrio.fifo_depth_scans // 2)
+        try:
+            ticks = sample_ticks(config.sample_rate_hz, self.myrio.fpga_clock_hz)
+        except ValueError as e:
+            raise LimitError(self.name, req, str(e)) from e
+        if self._running:
+            raise DeviceError(self.name, req, "cannot reconfigure while playing", code="state")
+        self._reg(req, self.myrio.reg_sample_ticks).write(ticks)
+        self.acq = config
+
+    # ------------------------------------------------------------------ single point
+    def read_ai_v(self, channel: str) -> float:
+        if channel not in self.myrio.ai_registers:
+            raise LimitError(self.name, "read_ai", f"AI channel {channel!r} is not one of "
+                             f"{sorted(self.myrio.ai_registers)}")
+        code = int(self._reg("read_ai", self.myrio.ai_registers[channel]).read())
+        rng = self.daq.ai_range(channel)
+        check_range(self.name, "read_ai", "AI code", code, 0, 2**rng.bits - 1)
+        return float(rng.low_v + code * rng.lsb_v)
+
+    def write_ao_v(self, channel: str, voltage_v: float) -> None:
+        if channel not in self.myrio.ao_registers:
+            raise LimitError(self.name, "write_ao", f"AO channel {channel!r} is not one of "
+                             f"{sorted(self.myrio.ao_registers)}")
+        rng = self.daq.ao_range(channel)
+        check_range(self.name, "write_ao", "AO voltage", voltage_v, rng.low_v, rng.high_v, "V")
+        if channel in self.myrio.ao_order:
+            row = np.zeros((1, len(self.myrio.ao_order)))
+            row[0, self.myrio.ao_order.index(channel)] = voltage_v
+            self._hal_check("write_ao", row, previous=None)
+        code = int(volts_to_codes(np.array([voltage_v]), rng)[0])
+        self._reg("write_ao", self.myrio.ao_registers[channel]).write(code)
+        self._held_ao_v[channel] = float(voltage_v)
+
+    # ------------------------------------------------------------------ waveforms
+    def _hal_check(self, request: str, ao_v: np.ndarray, previous: np.ndarray | None) -> None:
+        """PZT voltage = AO × gain within the HAL's range; slew within max_slew_v_per_s."""
+        if self.hal is None or self.daq.amplifier_ao_channel not in self.myrio.ao_order:
+            return
+        col = self.myrio.ao_order.index(self.daq.amplifier_ao_channel)
+        pzt_v = ao_v[:, col] * self.gain_v_per_v
+        lo, hi = float(pzt_v.min()), float(pzt_v.max())
+        if lo < self.hal.pzt_min_v or hi > self.hal.pzt_max_v:
+            bad = lo if lo < self.hal.pzt_min_v else hi
+            raise LimitError(self.name, request,
+                             f"PZT voltage of {bad:g} V (AO × {self.gain_v_per_v:g}) is not in "
+                             f"range [{self.hal.pzt_min_v:g}, {self.hal.pzt_max_v:g}] V")
+        seq = pzt_v if previous is None else np.concatenate(
+            [[previous[col] * self.gain_v_per_v], pzt_v])
+        if seq.size > 1:
+            slew = float(np.max(np.abs(np.diff(seq)))) * self.acq.sample_rate_hz
+            if slew > self.hal.max_slew_v_per_s:
+                raise LimitError(self.name, request,
+                                 f"PZT slew of {slew:.3g} V/s is not in range "
+                                 f"[0, {self.hal.max_slew_v_per_s:.3g}] V/s")
+
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+        """Queue an AO waveform (volts at the pins) for the AO FIFO; refuse out-of-range samples.
+
+        Shape (n,) for one AO channel or (n, n_ao). With append=True the samples follow the ones
+        already queued (streaming a long waveform while it plays); ScanCount grows with them.
+        """
+        req = "load_waveform"
+        arr = np.asarray(ao_v, dtype=np.float64)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        n_ao = len(self.myrio.ao_order)
+        if arr.ndim != 2 or arr.shape[1] != n_ao or arr.shape[0] == 0:
+            raise LimitError(self.name, req, f"waveform of shape {np.shape(ao_v)} does not match "
+                             f"(n >= 1, {n_ao} AO channels)")
+        if not np.all(np.isfinite(arr)):
+            raise LimitError(self.name, req, "waveform holds non-finite samples")
+        for j, rng in enumerate(self._ao_ranges):
+            lo, hi = float(arr[:, j].min()), float(arr[:, j].max())
+            if lo < rng.low_v or hi > rng.high_v:
+                bad = lo if lo < rng.low_v else hi
+                raise LimitError(self.name, req,
+                                 f"AO {self.myrio.ao_order[j]} voltage of {bad:g} V is not in "
+                                 f"range [{rng.low_v:g}, {rng.high_v:g}] V")
+        self._hal_check(req, arr, previous=self._last_ao_v if append else None)
+        total = (self._scans_total if append else 0) + arr.shape[0]
+        check_range(self.name, req, "waveform length", total, 1, self.daq.max_waveform_samples,
+                    "samples")
+        codes = np.stack([volts_to_codes(arr[:, j], rng) for j, rng in
+                          enumerate(self._ao_ranges)], axis=1)
+        if append:
+            self._pending = np.concatenate([self._pending, codes])
+            self._scans_total = total
+            if self._running:
+                self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
+                self._feed_ao()
+        else:
+            if self._running:
+                raise DeviceError(self.name, req, "stop before loading a new waveform",
+                                  code="state")
+            self._pending = codes
+            self._scans_total = total
+        self._last_ao_v = arr[-1].copy()
+
+    def start(self, start_sample_index: int = 0) -> None:
+        """Prefill the AO FIFO and start the FPGA's sample clock (from that sample index)."""
+        req = "start"
+        check_range(self.name, req, "start_sample_index", start_sample_index, 0,
+                    max(self._scans_total - 1, 0))
+        if self._scans_total == 0:
+            raise DeviceError(self.name, req, "no waveform loaded", code="state")
+        if self._running:
+            raise DeviceError(self.name, req, "already playing", code="state")
+        s = self._s(req)
+        skip = int(start_sample_index)
+        self._pending = self._pending[skip:]
+        self._scans_total -= skip
+        self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
+        depth = self.myrio.fifo_depth_scans
+        # configure() returns the actual host-side depth (may exceed the request)
+        ao_depth = int(s.fifos[self.myrio.ao_fifo].configure(depth * len(self.myrio.ao_order)))
+        s.fifos[self.myrio.ai_fifo].configure(depth * len(self.myrio.ai_order))
+        s.fifos[self.myrio.ao_fifo].start()
+        s.fifos[self.myrio.ai_fifo].start()
+        self._ao_empty = ao_depth
+        self._ao_depth_scans = ao_depth // len(self.myrio.ao_order)
+        self._ao_written = 0
+        self._played0 = int(self._reg(req, self.myrio.reg_scans_played).read())
+        self._played_at_write = 0
+        self._feed_ao()
+        self._base_index = skip
+        self._expect_index = skip
+        self._scans_read = 0
+        self._seq = 0
+        self._lost_total = 0
+        self._lost_seen = int(self._reg(req, self.myrio.reg_ai_lost_scans).read())
+        self._reg(req, self.myrio.reg_start).write(True)
+        self._running = True
+
+    def _feed_ao(self) -> None:
+        """Write as many queued AO scans as the FIFO has room for (never blocks).
+
+        Room = FIFO depth − scans in flight, with in flight = scans written − ScansPlayed (the
+        FPGA's counter); nifpga's write() also returns the empty elements left, which bounds it.
+        """
+        n_ao = len(self.myrio.ao_order)
+        if self._pending.shape[0] == 0:
+            return
+        played = int(self._reg("feed_ao", self.myrio.reg_scans_played).read()) - self._played0
+        in_flight = self._ao_written - played
+        room_scans = min(self._ao_depth_scans - in_flight, self._ao_empty // n_ao + played
+                         - self._played_at_write)
+        if room_scans <= 0:
+            return
+        chunk = self._pending[:room_scans]
+        fifo = self._s("feed_ao").fifos[self.myrio.ao_fifo]
+        self._ao_empty = int(fifo.write(chunk.reshape(-1).tolist(), timeout_ms=0))
+        self._played_at_write = played
+        self._ao_written += chunk.shape[0]
+        self._pending = self._pending[chunk.shape[0]:]
+
+    def read_block(self, timeout_s: float = 1.0) -> AiBlock | None:
+        """The next AI block (block_samples scans, fewer at the end), None once all are read.
+
+        Scans the FPGA could not deliver (AI FIFO full: AiLostScans counts them) show as
+        `lost_samples` on the next block and as a jump of its first_sample_index — the loss is
+        placed before that block's data (its exact position is known to one block). The latched
+        AiOverflow / AoUnderflow flags are reported on every block. No data within timeout_s is a
+        StreamError (stall); a loss at the very end comes as a block of zero samples.
+        """
+        req = "read_block"
+        s = self._s(req)
+        n_ai = len(self.myrio.ai_order)
+        # nifpga raises FifoTimeoutError (status -50400) when the elements do not arrive in time
+        timeout_error = getattr(self._module(), "FifoTimeoutError", TimeoutError)
+        deadline = self._clock() + timeout_s
+        lost_before = self._lost_total
+        while True:
+            lost_total = int(self._reg(req, self.myrio.reg_ai_lost_scans).read()) - self._lost_seen
+            self._lost_total = max(lost_total, self._lost_total)
+            remaining = self._scans_total - self._scans_read - self._lost_total
+            lost = self._lost_total - lost_before
+            if remaining <= 0:
+                if self._running:
+                    self._finish_fifos()
+                if lost == 0:
+                    return None
+                return self._block(np.zeros((0, n_ai), dtype=np.int64), lost)
+            self._feed_ao()
+            want = min(self.acq.block_samples, remaining)
+            # wait in slices, so scans lost meanwhile (fewer elements will ever come) are seen
+            slice_ms = max(0, min(int((deadline - self._clock()) * 1000), 50))
+            try:
+                result = s.fifos[self.myrio.ai_fifo].read(number_of_elements=want * n_ai,
+                                                          timeout_ms=slice_ms)
+                break
+            except timeout_error as e:
+                if self._clock() >= deadline:
+                    raise StreamError(self.name, req, f"no AI data within {timeout_s:g} s "
+                                      "(stream stalled)") from e
+        data = np.asarray(result.data if hasattr(result, "data") else result[0], dtype=np.int64)
+        if data.size != want * n_ai:
+            raise StreamError(self.name, req, f"AI FIFO returned {data.size} elements, asked for "
+                              f"{want * n_ai}")
+        block = self._block(data.reshape(want, n_ai), lost)
+        if self._scans_read + self._lost_total >= self._scans_total:
+            self._finish_fifos()
+        return block
+
+    def _block(self, codes: np.ndarray, lost: int) -> AiBlock:
+        req = "read_block"
+        top = 2 ** self.daq.bits - 1
+        if codes.size and (codes.min() < 0 or codes.max() > top):
+            raise StreamError(self.name, req, f"AI code outside [0, {top}] in the FIFO data")
+        data_v = codes_to_volts_2d(codes, [r.low_v for r in self._ai_ranges],
+                                   [r.lsb_v for r in self._ai_ranges])
+        first = self._expect_index + lost
+        overflow = bool(self._reg(req, self.myrio.reg_ai_overflow).read()) or lost > 0
+        underflow = bool(self._reg(req, self.myrio.reg_ao_underflow).read())
+        n = int(codes.shape[0])
+        block = AiBlock(first_sample_index=first, seq=self._seq, data_v=data_v,
+                        channels=tuple(self.myrio.ai_order), lost_samples=lost,
+                        overflow=overflow, underflow=underflow)
+        self._seq += 1
+        self._scans_read += n
+        self._expect_index = first + n
+        return block
+
+    def _finish_fifos(self) -> None:
+        s = self._s("stop")
+        s.fifos[self.myrio.ai_fifo].stop()
+        s.fifos[self.myrio.ao_fifo].stop()
+        self._running = False
+
+    def stop(self) -> None:
+        """Stop the sample clock; the AO holds its last value."""
+        self._reg("stop", self.myrio.reg_stop).write(True)
+        if self._running:
+            self._finish_fifos()
+        self._pending = self._pending[:0]
+        if self._last_ao_v is not None:
+            for j, ch in enumerate(self.myrio.ao_order):
+                self._held_ao_v[ch] = float(self._last_ao_v[j])
+
+    def safe_stop(self, ramp_s: float = 0.05) -> None:
+        """Stop, then ramp every AO channel linearly to 0 V within ramp_s (single-point steps).
+
+        The ramp is software-timed (`safe_ramp_steps` register writes over ramp_s): this is the
+        emergency path, not a measurement, and it must work even when the FIFO path is at fault.
+        """
+        check_range(self.name, "safe_stop", "ramp_s", ramp_s, 0.0, 10.0, "s")
+        self.stop()
+        steps = self.myrio.safe_ramp_steps
+        start = dict(self._held_ao_v)
+        for k in range(1, steps + 1):
+            frac = 1.0 - k / steps
+            for ch, reg in self.myrio.ao_registers.items():
+                rng = self.daq.ao_range(ch)
+                target_v = start.get(ch, 0.0) * frac
+                # a ramp towards 0 V must stay inside the range even for unipolar channels
+                target_v = min(max(target_v, rng.low_v), rng.high_v)
+                code = int(volts_to_codes(np.array([target_v]), rng)[0])
+                self._reg("safe_stop", reg).write(code)
+                self._held_ao_v[ch] = target_v
+            if k < steps:
+                self._sleep(ramp_s / steps)
+        self._last_ao_v = None
+
+    def status(self) -> DaqStatus:
+        req = "status"
+        return DaqStatus(
+            running=bool(self._reg(req, self.myrio.reg_running).read()),
+            samples_played=int(self._reg(req, self.myrio.reg_scans_played).read()) - self._played0,
+            samples_acquired=self._scans_read,
+            underflow=bool(self._reg(req, self.myrio.reg_ao_underflow).read()),
+            overflow=bool(self._reg(req, self.myrio.reg_ai_overflow).read()),
+            ao_v=dict(self._held_ao_v),
+            controller=True,
+            detail=f"myRIO {self.myrio.resource}, bitfile {self.myrio.bitfile}",
+        )
