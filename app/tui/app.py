@@ -161,8 +161,8 @@ class ConsoleApp(App[int]):
                                refresh_hz=self.refresh_hz, id="live-view")
                 yield RichLog(id="event-log", max_lines=500, markup=True, wrap=False)
             with TabPane("3 Devices", id="tab-devices"):
-                yield DataTable(id="devices-table", cursor_type="row")
-                yield Static("", id="live-state")
+                yield DataTable(id="devices-table", cursor_type="row", show_cursor=False)
+                yield Static("", id="live-state", markup=False)
                 with Horizontal(id="amp-buttons"):
                     yield Button("Enable amplifier", id="btn-amp-enable")
                     yield Button("Reset trip", id="btn-amp-reset")
@@ -184,7 +184,7 @@ class ConsoleApp(App[int]):
                     with Horizontal(classes="sim-row"):
                         for kind, text in SIM_FAULTS:
                             yield Button(text, id=f"btn-fault-{kind}")
-                    yield Static("", id="sim-state")
+                    yield Static("", id="sim-state", markup=False)
                 else:
                     yield Static("Hardware rig: sim controls are only available on the "
                                  "simulated rig.")
@@ -195,7 +195,8 @@ class ConsoleApp(App[int]):
     async def on_mount(self) -> None:
         self.title = f"stagelab · {self.backend.label}"
         table = self._q("#devices-table", DataTable)
-        table.add_columns("device", "name", "backend", "address", "link", "detail")
+        self._device_columns = table.add_columns("device", "backend", "address", "link",
+                                                 "detail")
         hist = self._q("#history-table", DataTable)
         hist.add_columns("time", "protocol", "status", "max µm", "hyst %", "FNF Hz", "sep",
                          "file")
@@ -337,10 +338,18 @@ class ConsoleApp(App[int]):
             if err not in previous:  # notify each new problem once, not 4 times a second
                 self.error(err, "device")
         table = self._q("#devices-table", DataTable)
-        table.clear()
-        for row in snap.devices:
-            table.add_row(row.role, row.name, row.backend, row.address,
-                          "connected" if row.connected else "DISCONNECTED", row.detail)
+        cells = {row.role: (row.role, row.backend, row.address,
+                            "connected" if row.connected else "DISCONNECTED", row.detail)
+                 for row in snap.devices}
+        if [k.value for k in table.rows] != list(cells):
+            table.clear()
+            for role, values in cells.items():
+                table.add_row(*values, key=role)
+        else:  # same devices: update in place (no flicker, the cursor stays)
+            for role, values in cells.items():
+                for col, value in zip(self._device_columns, values, strict=True):
+                    if table.get_cell(role, col) != value:
+                        table.update_cell(role, col, value)
         amp = ("TRIPPED" if snap.amplifier_tripped else
                "enabled" if snap.amplifier_enabled else
                "disabled" if snap.amplifier_enabled is not None else "—")
@@ -349,7 +358,7 @@ class ConsoleApp(App[int]):
                    else "—")
         lines = [
             f"command (AO)   {_fmt(snap.command_v, '.3f', ' V')}",
-            f"amplifier out  {_fmt(snap.amplifier_v, '.2f', ' V')}   [{amp}]",
+            f"amplifier out  {_fmt(snap.amplifier_v, '.2f', ' V')}   ({amp})",
             f"displacement   {_fmt(snap.displacement_um, '.2f', ' µm')}   sensor range use "
             f"{_fmt(snap.sensor_range_pct, '.1f', ' %')}"
             + ("  OVER RANGE" if snap.sensor_over_range else ""),

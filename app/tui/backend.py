@@ -104,6 +104,7 @@ class ConsoleBackend:
         self.out_dir = out_dir
         self._close = close
         self._preload: Any = None  # the last PreloadEstimate read
+        self._torque_detail = ""
         self._torque_readings_nm: list[float] = []
         self._torque_every = 4  # read the torque tool every 4th poll (serial is slow)
         self._polls = 0
@@ -233,11 +234,12 @@ class ConsoleBackend:
                     reading = torque.read_torque()
                     self._torque_readings_nm = [*self._torque_readings_nm,
                                                 reading.torque_nm][-5:]
-                rows["torque"].detail = f"{len(self._torque_readings_nm)} reading(s)"
+                self._torque_detail = f"last {self._torque_readings_nm[-1]:.4g} N·m"
             except DeviceError as exc:
                 self._fail(snap, rows, "torque", exc)
         if self._torque_readings_nm:
             snap.torque_nm = float(self._torque_readings_nm[-1])
+            rows["torque"].detail = self._torque_detail
         if self._preload is not None:
             snap.preload_n = float(self._preload.preload_n)
             snap.preload_uncertainty_n = float(self._preload.uncertainty_n)

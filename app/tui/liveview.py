@@ -60,6 +60,8 @@ class LiveView(Widget):
         """Redraw if there is new data (called by the timer)."""
         if not self.drawing or self.buffer.version == self._drawn_version:
             return
+        if self.query_one("#plot-time", BraillePlot).plot_cells()[0] <= 0:
+            return  # hidden (another tab) or not laid out yet: draw when shown
         t0 = time.perf_counter()
         snap = self.buffer.snapshot(self.window_s)
         self._drawn_version = snap.version
@@ -68,6 +70,12 @@ class LiveView(Widget):
         self.frames += 1
         self.frame_ms_total += dt_ms
         self.frame_ms_max = max(self.frame_ms_max, dt_ms)
+
+    def on_resize(self) -> None:
+        self._drawn_version = -1  # redraw at the new size on the next tick
+
+    def on_show(self) -> None:
+        self._drawn_version = -1
 
     def draw(self, snap: LiveSnapshot) -> None:
         self._draw_time(self.query_one("#plot-time", BraillePlot), snap)
