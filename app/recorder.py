@@ -471,6 +471,13 @@ class RunRecorder:
         self._next_index = first + n
         self._maybe_flush()
 
+    def poll(self) -> None:
+        """Flush buffered rows if flush_interval_s has passed (call while no blocks arrive,
+        e.g. during a pause, so nothing waits in memory longer than the interval)."""
+        self._require_open("poll")
+        if self._buffered_rows and self._clock() - self._last_flush >= self.settings.flush_interval_s:
+            self.flush()
+
     def _maybe_flush(self) -> None:
         due = self._clock() - self._last_flush >= self.settings.flush_interval_s
         if due or self._buffered_rows >= MAX_BUFFER_ROWS:
@@ -557,13 +564,18 @@ class RunRecorder:
         self._finished = True
         self._status = status
         # Out of SWMR: now attributes and new datasets are safe to write.
-        with h5py.File(self.path, "r+", libver="latest") as g:
-            entry = g["entry"]
-            entry.attrs["status"] = status
-            entry.attrs["end_time"] = end_time
-            entry.attrs["abort_reason"] = abort_reason
-            entry.attrs["samples"] = np.int64(self._rows_written)
-            _write_analysis_datasets(entry["analysis"], json.loads(analysis_json))
+        try:
+            with h5py.File(self.path, "r+", libver="latest") as g:
+                entry = g["entry"]
+                entry.attrs["status"] = status
+                entry.attrs["end_time"] = end_time
+                entry.attrs["abort_reason"] = abort_reason
+                entry.attrs["samples"] = np.int64(self._rows_written)
+                _write_analysis_datasets(entry["analysis"], json.loads(analysis_json))
+        except OSError as exc:
+            raise RecorderError(
+                f"{self.path}: the run is recorded and /entry/live/status says {status!r}, but "
+                f"the final attributes could not be written: {exc}") from exc
 
     def close(self) -> None:
         """Flush and close without finishing: the record stays "incomplete"."""

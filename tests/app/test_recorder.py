@@ -115,9 +115,15 @@ def test_flush_follows_the_injected_clock_and_block_size(tmp_path: Path) -> None
     clock.t += 0.02
     rec.append(200, _block(200, 100))
     assert rec.samples_flushed == 300
+    rec.append(300, _block(300, 50))
+    rec.poll()  # nothing due yet
+    assert rec.samples_flushed == 300
+    clock.t += 0.5
+    rec.poll()  # no new block arrived (a pause), but the interval passed: flushed
+    assert rec.samples_flushed == 350
     rec.close()
     run = read_run(tmp_path / "f.h5")
-    assert run.status == "incomplete" and run.data["sample_index"].shape == (300,)
+    assert run.status == "incomplete" and run.data["sample_index"].shape == (350,)
 
 
 def test_exception_in_block_aborts_with_reason(tmp_path: Path) -> None:
