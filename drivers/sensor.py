@@ -31,6 +31,10 @@ class SensorConfig(BaseModel):
     unplugged_noise_v_rms: float = Field(default=0.005, ge=0.0, le=1.0,
                                          description="noise on the rail when unplugged, V rms")
 
+    rail_tolerance_v: float = Field(default=0.025, ge=0.0, le=1.0,
+                                    description="an output within this of a rail counts as at "
+                                                "the rail (over range), V; covers the rail noise")
+
     @model_validator(mode="after")
     def _range_order(self) -> SensorConfig:
         if not self.range_low_um < self.range_high_um:
@@ -64,7 +68,9 @@ class SensorConfig(BaseModel):
         """The sensor's output stage: beyond its range the output stays at the rail."""
         return np.clip(voltage_v, self.rail_low_v, self.rail_high_v)
 
-    def over_range(self, voltage_v: np.ndarray, tolerance_v: float = 0.0) -> np.ndarray:
-        """True where the output is at or beyond a rail (within tolerance_v, e.g. half an LSB)."""
+    def over_range(self, voltage_v: np.ndarray, tolerance_v: float | None = None) -> np.ndarray:
+        """True where the output is at or beyond a rail, within tolerance_v (default
+        rail_tolerance_v; callers pass at least half an AI LSB)."""
+        tol = self.rail_tolerance_v if tolerance_v is None else tolerance_v
         v = np.asarray(voltage_v, dtype=np.float64)
-        return (v <= self.rail_low_v + tolerance_v) | (v >= self.rail_high_v - tolerance_v)
+        return (v <= self.rail_low_v + tol) | (v >= self.rail_high_v - tol)

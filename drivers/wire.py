@@ -304,7 +304,10 @@ def encode(message: Message, arrays: Sequence[np.ndarray] = ()) -> list[bytes | 
     for meta, arr in zip(message.arrays, arrays, strict=True):
         if arr.dtype.str != meta.dtype or tuple(arr.shape) != meta.shape:
             raise WireError(E_MALFORMED, f"array {arr.dtype.str}{arr.shape} does not match {meta}")
-        frames.append(memoryview(np.ascontiguousarray(arr)).cast("B"))  # type: ignore[arg-type]
+        if arr.size == 0:
+            frames.append(b"")
+        else:
+            frames.append(memoryview(np.ascontiguousarray(arr)).cast("B"))  # type: ignore[arg-type]
     return frames
 
 

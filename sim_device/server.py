@@ -178,6 +178,7 @@ class RigServer:
         self.requests_handled = 0
         self.errors_sent = 0
         self.replies_dropped = 0
+        self.truth_subscribers = 0
         self._ctx = context or zmq.Context()
         self._own_ctx = context is None
         self._auth: ThreadAuthenticator | None = None
@@ -220,7 +221,7 @@ class RigServer:
             self._auth.start()
             self._auth.configure_curve_callback(domain="*", credentials_provider=_AllowList(curve[2]))
         kinds = {"daq": zmq.ROUTER, "daq_stream": zmq.ROUTER, "sensor": zmq.ROUTER,
-                 "sim_control": zmq.ROUTER, "truth": zmq.PUB}
+                 "sim_control": zmq.ROUTER, "truth": zmq.XPUB}
         ports = cfg.endpoints.ports()
         bound: dict[str, int] = {}
         for name, kind in kinds.items():
@@ -236,6 +237,7 @@ class RigServer:
                 s.setsockopt(zmq.SNDHWM, cfg.sim.fifo_blocks)
             if name == "truth":
                 s.setsockopt(zmq.SNDHWM, 100_000)
+                s.setsockopt(zmq.XPUB_VERBOSE, 1)  # every (un)subscription, so they can be counted
             bound[name] = self._bind(s, host, name, ports)
             self._socks[name] = s
         serial_host = host if curve is None else "127.0.0.1"
@@ -272,8 +274,7 @@ class RigServer:
             self.bind()
         poller = zmq.Poller()
         for s in self._socks.values():
-            if s.type != zmq.PUB:
-                poller.register(s, zmq.POLLIN)
+            poller.register(s, zmq.POLLIN)
         ev = stop or self._stop
         while not (ev.is_set() or self._stop.is_set()):
             ready = dict(poller.poll(self._poll_timeout_ms()))
@@ -310,6 +311,8 @@ class RigServer:
                 self._on_stream(s, frames)
             elif name in self.serial:
                 self._on_serial(name, s, frames)
+            elif name == "truth":
+                self._on_subscription(frames)
 
     # ------------------------------------------------------------ requests --------------------
     def _reply(self, s: zmq.Socket[Any], identity: bytes, frames: list[bytes | memoryview]) -> None:
@@ -341,7 +344,7 @@ class RigServer:
             self._reply(s, identity, wire.error(err.request_id or rid, err.code, err.message))
         except DeviceError as err:
             self.errors_sent += 1
-            self._reply(s, identity, wire.error(rid, err.code, str(err)))
+            self._reply(s, identity, wire.error(rid, err.code, err.message))
         except Exception as err:  # a bug in a twin must not take the rig down: report it
             self.errors_sent += 1
             traceback.print_exc(file=sys.stderr)
@@ -374,6 +377,13 @@ class RigServer:
         result, out = twin.handle(mtype, header, arrays)
         if isinstance(header, wire.DaqStart):
             self._on_started()
+        if name == "sim_control":
+            result["truth_subscribers"] = self.truth_subscribers
+        if isinstance(header, wire.DaqStatus):
+            st = self.stats
+            result["overflow"] = st.blocks_dropped > 0
+            result["stream"] = {"blocks_sent": st.blocks_sent, "blocks_dropped": st.blocks_dropped,
+                                "samples_dropped": st.samples_dropped, "credit": st.credit}
         return result, out
 
     def _hello_result(self, name: str, controller: bool) -> dict[str, Any]:
@@ -514,6 +524,16 @@ class RigServer:
             if exc.errno != zmq.EHOSTUNREACH:
                 raise
             self.stream_identity = None
+
+    def _on_subscription(self, frames: list[zmq.Frame]) -> None:
+        """XPUB (un)subscription: b"\\x01topic" / b"\\x00topic"; anything else is ignored."""
+        if len(frames) != 1:
+            return
+        data = frames[0].bytes
+        if data[:1] == b"\x01":
+            self.truth_subscribers += 1
+        elif data[:1] == b"\x00":
+            self.truth_subscribers = max(0, self.truth_subscribers - 1)
 
     # ------------------------------------------------------------ watchdog --------------------
     def _check_leases(self, now: float) -> None:

@@ -19,11 +19,11 @@ import numpy as np
 
 from drivers.config import RigConfig
 from drivers.errors import NotConnected
-from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, DaqStatus
+from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, DaqStatus, SensorState
 from drivers.wire import codes_to_volts_2d
 from sim_device.rig import LinearPlant, SimRig, linear_factory
 
-__all__ = ["FakeDaq", "LinearPlant", "linear_factory"]
+__all__ = ["FakeDaq", "FakeSensor", "LinearPlant", "linear_factory"]
 
 
 class FakeDaq:
@@ -108,3 +108,36 @@ class FakeDaq:
         return DaqStatus(running=self.rig.playing, samples_played=self.rig.samples_played,
                          samples_acquired=self.rig.samples_acquired, ao_v=self.rig.ao_v(),
                          controller=True)
+
+
+class FakeSensor:
+    """The DisplacementSensor interface in-process: SensorConfig maths, state from a SimRig."""
+
+    def __init__(self, rig: SimRig, name: str = "fake_sensor") -> None:
+        self.name = name
+        self.rig = rig
+        self.config = rig.config.sensor
+        self._tolerance_v = max(self.config.rail_tolerance_v,
+                                rig.config.daq.ai_range(self.config.ai_channel).lsb_v / 2)
+
+    def connect(self) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+    def state(self) -> SensorState:
+        v = self.rig.read_ai_v(self.config.ai_channel)
+        return SensorState(self.config.sensitivity_um_per_v,
+                           (self.config.range_low_um, self.config.range_high_um),
+                           self.config.bandwidth_hz, not self.rig.faults.sensor_unplugged,
+                           bool(self.over_range(np.array([v]))[0]))
+
+    def volts_to_um(self, voltage_v: np.ndarray | float) -> np.ndarray | float:
+        return self.config.volts_to_um(voltage_v)
+
+    def um_to_volts(self, displacement_um: np.ndarray | float) -> np.ndarray | float:
+        return self.config.um_to_volts(displacement_um)
+
+    def over_range(self, voltage_v: np.ndarray) -> np.ndarray:
+        return self.config.over_range(voltage_v, tolerance_v=self._tolerance_v)

@@ -40,8 +40,8 @@ class SensorTwin:
         if s.ai_channel in rig.acq.ai_channels:
             v = rig.read_ai_v(s.ai_channel)
             col = rig.acq.ai_channels.index(s.ai_channel)
-            half_lsb = rig.ai_ranges[col].lsb_v / 2
-            over = bool(s.over_range(np.array([v]), tolerance_v=half_lsb)[0])
+            tol = max(s.rail_tolerance_v, rig.ai_ranges[col].lsb_v / 2)
+            over = bool(s.over_range(np.array([v]), tolerance_v=tol)[0])
         return {"sensitivity_um_per_v": s.sensitivity_um_per_v,
                 "range_um": [s.range_low_um, s.range_high_um],
                 "bandwidth_hz": s.bandwidth_hz,

@@ -84,3 +84,10 @@ def test_fuzzed_headers_of_known_types_are_refused_or_valid(name: str, header: d
     except wire.WireError:
         return
     assert got == name and msg.v == wire.PROTOCOL_VERSION
+
+
+def test_empty_arrays_travel_too() -> None:
+    arr = np.empty((0, 2), dtype=np.uint16)
+    msg = wire.with_arrays(wire.Ok(id=1), [arr])
+    _, _, arrays = wire.decode([bytes(f) for f in wire.encode(msg, [arr])])
+    assert arrays[0].shape == (0, 2)
