@@ -374,8 +374,8 @@ def plot_campaign(runs: list[RunReport], out_dir: Path) -> list[Path]:
     fig = Figure(figsize=(6.5, 4.8))
     ax = fig.subplots()
     if sweeps:
-        pts = sorted((float(r.offset_mm or 0), float(r.results["fnf_hz"])) for r in sweeps)
-        x, y = zip(*pts, strict=True)
+        fnf_pts = sorted((float(r.offset_mm or 0), float(r.results["fnf_hz"])) for r in sweeps)
+        x, y = zip(*fnf_pts, strict=True)
         ax.plot(x, y, "o-", label="twin (measured by sweep)")
         model_pts = sorted((float(r.offset_mm or 0), _num((r.results.get("model") or {})
                                                            .get("fnf_hz"))) for r in sweeps)

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             p2.unlink()
     record_rate = n_rows / min(rec_times)
     baseline_rate = n_rows / min(plain_times)
-    result = {
+    result: dict[str, object] = {
         "benchmark": "record",
         "rows": n_rows,
         "columns": 2 + len(CHANNELS),
@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        for k, v in result.items():
-            print(f"{k:>20}: {v}")
+        for key, value in result.items():
+            print(f"{key:>20}: {value}")
     return 0
 
 

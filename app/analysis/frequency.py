@@ -84,7 +84,7 @@ def _frf_stepped(disp: np.ndarray, volts: np.ndarray, meta: dict[str, Any], rate
 def _frf_chirp(disp: np.ndarray, volts: np.ndarray, meta: dict[str, Any], rate: float,
                rows: IndexMap, resolution_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     starts = [int(s) for s in meta.get("sweep_starts", [0])]
-    n_sweep = int(meta.get("sweep_samples", rows.n_rows))
+    n_sweep = int(meta.get("sweep_samples") or rows.n_rows)
     pieces_x, pieces_y = [], []
     for s in starts:
         a, b = rows(s), rows(s + n_sweep)
