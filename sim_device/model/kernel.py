@@ -13,8 +13,8 @@ Amplifier (per sub-step): target V* = clamp(g·v_in, V_lo, V_hi) (0 V when disab
 Hysteresis (Prandtl–Ishlinskii, rate independent): z_i <- clamp(z_i, V − r_i, V + r_i),
     H = w_0·V + Σ w_i·z_i; free stroke x0 = d_eff·H.
 PZT branch (mass m_p): m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p − F_c.
-Contact (unilateral Hertz with Hunt–Crossley damping), δ = u_p − u_s:
-    F_c = κ·δ^1.5·(1 + α·δ̇) if δ > 0, clipped at 0 (the contact cannot pull).
+Contact (unilateral, stiffness k_c set by the preload, Hunt–Crossley-type damping), δ = u_p − u_s:
+    F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (the contact cannot pull).
 Stage (mass M): M·ü_s = F_c − (k1·u_s + k3·u_s³) − c_s·u̇_s − F_f·tanh(u̇_s/v_f).
 Integrator: semi-implicit (symplectic) Euler — velocities first, with the linear damping and the
     linearised friction taken implicitly (stable for any dt), then positions with the new
@@ -32,7 +32,7 @@ from numba import njit
 
 # Indices into the parameter vector `p` (float64).
 P_DT, P_NSUB, P_GAIN, P_VLO, P_VHI, P_ABW, P_SLEW, P_ENABLED = 0, 1, 2, 3, 4, 5, 6, 7
-P_D, P_LIN, P_KP, P_MP, P_CP, P_KAPPA, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
+P_D, P_LIN, P_KP, P_MP, P_CP, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
 P_M, P_CS, P_K1, P_K3, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
 P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE = 22, 23, 24, 25, 26, 27, 28
 N_PARAMS = 29
@@ -75,7 +75,7 @@ def step_block(
     kp = p[P_KP]
     mp = p[P_MP]
     cp = p[P_CP]
-    kappa = p[P_KAPPA]
+    kc = p[P_KC]
     alpha = p[P_ALPHA]
     m_s = p[P_M]
     cs = p[P_CS]
@@ -134,11 +134,11 @@ def step_block(
                     z[i] = zi
                     h += w[i] * zi
                 x0 = d_eff * h
-            # Unilateral Hertz contact with Hunt–Crossley damping.
+            # Unilateral contact with Hunt–Crossley-type damping.
             delta = u_p - u_s
             fc = 0.0
             if delta > 0.0:
-                fc = kappa * delta * math.sqrt(delta) * (1.0 + alpha * (v_p - v_s))
+                fc = kc * delta * (1.0 + alpha * (v_p - v_s))
                 if fc < 0.0:
                     fc = 0.0
             # PZT branch: implicit viscous damping.

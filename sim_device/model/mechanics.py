@@ -6,8 +6,9 @@ All in the interface coordinate (µm at the PZT/stage contact), forces in N.
   unloaded rest position; tangent K_t(u) = k1 + 3·k3·u² (relation 5: K_t = dF/dx).
 - k1(Δy), k3(Δy): monotone piecewise-cubic Hermite (PCHIP, Fritsch–Carlson) interpolation of
   ln k over the three tested offsets 0, 3.5, 7 mm: smooth (C¹), monotone, positive.
-- Hertz contact: F_c = κ·δ^1.5 for a compression δ > 0, so δ(F) = (F/κ)^(2/3) and the contact
-  stiffness k_c(F) = dF/dδ = 1.5·κ^(2/3)·F^(1/3) grows with the contact force.
+- Contact: a linear unilateral spring F_c = k_c·max(δ, 0) whose stiffness is Hertz's
+  k = 1.5·κ^(2/3)·F^(1/3) at the static seating force F_p + F_0 (set by the preload screw), so
+  the FNF rises steeply with preload at first and then flattens.
 - PZT hysteresis: Prandtl–Ishlinskii, H(V) = (1 − λ)·V + λ·Σ w_i·play_{r_i}(V), normalised so
   that the rising branch from 0 reaches H = V_span at V_span (so d_eff is the mean slope) and the
   widest gap of the 0→V_span→0 loop is `hysteresis_fraction` of the span.
@@ -100,18 +101,23 @@ def stage_coefficients(stage: StageParams, offset_mm: float) -> StageCoefficient
     return StageCoefficients(float(offset_mm), float(k1), float(k3))
 
 
-def contact_compression_um(stage: StageParams, force_n: float) -> float:
-    """Hertz: δ = (F/κ)^(2/3), µm (0 for F <= 0)."""
-    if force_n <= 0.0:
-        return 0.0
-    return float((force_n / stage.contact_hertz_n_per_um1p5) ** (2.0 / 3.0))
+def contact_stiffness_n_per_um(stage: StageParams, preload_n: float) -> float:
+    """Contact stiffness set by the preload: k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3), N/µm.
+
+    Hertz's k = dF/dδ = 1.5·κ^(2/3)·F^(1/3) evaluated at the static seating force F_p + F_0
+    (F_0: residual seating force of the assembled, untightened joint), then held constant while
+    the stage moves: the contact is a linear unilateral spring F_c = k_c·max(δ, 0) about the
+    preload's seating (docs/model.md: why not the instantaneous Hertz law).
+    """
+    f = max(preload_n, 0.0) + stage.contact_seating_force_n
+    return float(1.5 * stage.contact_hertz_n_per_um1p5 ** (2.0 / 3.0) * f ** (1.0 / 3.0))
 
 
-def contact_stiffness_n_per_um(stage: StageParams, force_n: float) -> float:
-    """Hertz: k_c = dF/dδ = 1.5·κ^(2/3)·F^(1/3), N/µm (0 at zero force: no contact stiffness)."""
+def contact_compression_um(stage: StageParams, preload_n: float, force_n: float) -> float:
+    """δ = F/k_c(F_p), µm (0 for F <= 0): the linear unilateral contact at preload F_p."""
     if force_n <= 0.0:
         return 0.0
-    return float(1.5 * stage.contact_hertz_n_per_um1p5 ** (2.0 / 3.0) * force_n ** (1.0 / 3.0))
+    return float(force_n / contact_stiffness_n_per_um(stage, preload_n))
 
 
 def stage_damping_n_s_per_m(stage: StageParams) -> float:

@@ -6,9 +6,8 @@ the stiffnesses and masses of each body; relation 5 for the stage's tangent stif
     m_p·ü_p + k_p·u_p + k_c·(u_p − u_s) = k_p·x0(V)
     M·ü_s  + K_t·u_s − k_c·(u_p − u_s) = 0
 
-with K_t = dF_s/du at the operating point and k_c = 1.5·κ^(2/3)·F^(1/3) the Hertz contact
-stiffness at the static contact force F. The FNF is the lower eigenfrequency
-f = sqrt(λ_min)/2π of M⁻¹K. With no contact force (F = 0) the bodies are uncoupled (k_c = 0).
+with K_t = dF_s/du at the operating point and k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3) the contact
+stiffness set by the preload. The FNF is the lower eigenfrequency f = sqrt(λ_min)/2π of M⁻¹K.
 """
 
 from __future__ import annotations
@@ -63,14 +62,10 @@ def modal(
     st = static_state(stage, chain, offset_mm, preload_n, voltage_v)
     coeff = stage_coefficients(stage, offset_mm)
     kt = coeff.tangent_n_per_um(st.stage_um)
-    kc = contact_stiffness_n_per_um(stage, st.contact_force_n)
+    kc = contact_stiffness_n_per_um(stage, preload_n)
     f1, f2 = coupled_frequencies_hz(
         stage.pzt_mass_kg, stage.stage_mass_kg, stage.pzt_stiffness_n_per_um, kc, kt
     )
-    if kc == 0.0:
-        # Uncoupled: the "FNF" seen from the drive is the PZT branch's own frequency.
-        f_pzt = math.sqrt(stage.pzt_stiffness_n_per_um * 1e6 / stage.pzt_mass_kg) / (2 * math.pi)
-        f1 = f2 = f_pzt
     f_stage = math.sqrt(kt * 1e6 / stage.stage_mass_kg) / (2 * math.pi)
     return ModalResult(offset_mm, preload_n, voltage_v, f1, f2, f_stage, kt, kc,
                        st.contact_force_n)

@@ -120,8 +120,14 @@ class StageParams(BaseModel):
     )
     contact_hertz_n_per_um1p5: float = Field(
         gt=0.0, le=1e6,
-        description="Hertz coefficient κ of the PZT/stage contact, F_c = κ·δ^1.5 (δ in µm), so "
-        "k_c = 1.5·κ^(2/3)·F^(1/3); fitted (gives the steep-then-flat FNF rise with preload).",
+        description="Hertz coefficient κ of the PZT/stage contact (F = κ·δ^1.5, δ in µm): its "
+        "stiffness k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3) is set by the preload; fitted (gives the "
+        "steep-then-flat FNF rise with preload).",
+    )
+    contact_seating_force_n: float = Field(
+        default=0.1, gt=0.0, le=10.0,
+        description="Residual seating force F_0 of the assembled contact before tightening "
+        "(choice: keeps k_c finite at zero preload).",
     )
     contact_damping_s_per_m: float = Field(
         default=0.5, ge=0.0, le=100.0,

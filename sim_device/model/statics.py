@@ -2,12 +2,12 @@
 
 Chain (interface coordinate u, µm; forces N):
 
-    base (screw) --[PZT branch: k_p, free stroke x0]-- PZT end u_p --[Hertz contact]-- stage u_s
+    base (screw) --[PZT branch: k_p, free stroke x0]-- PZT end u_p --[contact k_c]-- stage u_s
                                                                               --[NSM F_s(u_s)]-- frame
 
 - Preload F_p (screw tightened at 0 V): the stage sits at its operating point x_p with
   F_s(x_p) = F_p (relation 5's moving operating point), the contact is compressed by
-  δ_p = (F_p/κ)^(2/3) and the PZT branch by F_p/k_p, so the screw has moved the PZT's base to
+  δ_p = F_p/k_c(F_p) and the PZT branch by F_p/k_p, so the screw has moved the PZT's base to
   b = x_p + δ_p + F_p/k_p.
 - A voltage V raised stepwise from 0 (rising hysteresis branch) gives the free stroke
   x0 = d_eff·H_up(V). Force balance along the chain (relation 2/3 generalised to the nonlinear
@@ -67,7 +67,7 @@ def operating_point(stage: StageParams, offset_mm: float, preload_n: float) -> O
     check_preload(stage, preload_n)
     coeff = stage_coefficients(stage, offset_mm)
     x_p = coeff.deflection_um(preload_n)
-    d_p = contact_compression_um(stage, preload_n)
+    d_p = contact_compression_um(stage, preload_n, preload_n)
     b = x_p + d_p + preload_n / stage.pzt_stiffness_n_per_um
     return OperatingPoint(offset_mm, preload_n, x_p, d_p, x_p + d_p, b, coeff)
 
@@ -94,7 +94,7 @@ def static_state(
     def residual(force_n: float) -> float:
         # k_p·(b + x0 − u_p) − F, decreasing in F.
         u_s = _stage_position_um(op, force_n)
-        u_p = u_s + contact_compression_um(stage, force_n)
+        u_p = u_s + contact_compression_um(stage, preload_n, force_n)
         return kp * (op.base_um + x0 - u_p) - force_n
 
     if residual(0.0) <= 0.0:
@@ -118,7 +118,7 @@ def static_state(
             break
     force = 0.5 * (lo + hi)
     u_s = _stage_position_um(op, force)
-    u_p = u_s + contact_compression_um(stage, force)
+    u_p = u_s + contact_compression_um(stage, preload_n, force)
     stroke = u_s - op.stage_um
     return StaticState(voltage_v, x0, force, u_s, u_p, stage.lever_ratio * stroke, stroke, True)
 

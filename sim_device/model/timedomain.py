@@ -1,8 +1,8 @@
 """Time-domain simulation of the rig's physical chain, advanced block by block at the DAQ rate.
 
 amplifier input (DAQ AO, V) -> amplifier (gain, rails, bandwidth, slew I_max/C) -> PZT voltage
--> Prandtl–Ishlinskii hysteresis -> free stroke x0 -> PZT branch (k_p, m_p) -> unilateral Hertz
-contact -> stage (hardening NSM spring, damping, friction) -> output ×lever -> sensor (bandwidth,
+-> Prandtl–Ishlinskii hysteresis -> free stroke x0 -> PZT branch (k_p, m_p) -> unilateral contact
+(stiffness set by the preload) -> stage (hardening NSM spring, damping, friction) -> output ×lever -> sensor (bandwidth,
 noise).
 
 The equations are in sim_device/model/kernel.py (numba). The state is carried exactly across
@@ -26,6 +26,7 @@ import numpy as np
 from sim_device.model import kernel as K
 from sim_device.model.mechanics import (
     build_hysteresis,
+    contact_stiffness_n_per_um,
     pzt_damping_n_s_per_m,
     stage_damping_n_s_per_m,
 )
@@ -132,8 +133,6 @@ class TimeDomainModel:
         p[K.P_KP] = st.pzt_stiffness_n_per_um * 1e6
         p[K.P_MP] = st.pzt_mass_kg
         p[K.P_CP] = pzt_damping_n_s_per_m(st)
-        # κ in N/µm^1.5 -> N/m^1.5: F = κ_um·(δ_m·1e6)^1.5 = κ_um·1e9·δ_m^1.5.
-        p[K.P_KAPPA] = st.contact_hertz_n_per_um1p5 * 1e9
         p[K.P_ALPHA] = st.contact_damping_s_per_m
         p[K.P_M] = st.stage_mass_kg
         p[K.P_CS] = stage_damping_n_s_per_m(st)
@@ -149,6 +148,7 @@ class TimeDomainModel:
         p = self._p
         p[K.P_K1] = op.coefficients.k1_n_per_um * 1e6  # N/µm -> N/m
         p[K.P_K3] = op.coefficients.k3_n_per_um3 * 1e18  # N/µm³ -> N/m³
+        p[K.P_KC] = contact_stiffness_n_per_um(self.stage, self._preload_n) * 1e6
         p[K.P_BASE] = op.base_um * 1e-6
         p[K.P_XREF] = op.stage_um * 1e-6
         p[K.P_UPREF] = op.pzt_end_um * 1e-6

@@ -1,0 +1,166 @@
+"""The separation threshold found by time-domain simulation (the paper's Figure 7 check).
+
+What "a sine drive of PZT stroke amplitude A" means here (docs/model.md):
+- A is the amplitude of the interface motion the PZT imposes on the stage while they are in
+  contact (the stage's output amplitude / lever), the quantity the criterion (relation 6) is
+  written for. Through the soft contact and the PZT branch's own dynamics the voltage or
+  free stroke needed for a given A depends on frequency and preload; A is what stays comparable.
+- The drive is a sine of the PZT free stroke about the 0 V operating point,
+  x0(t) = X(t)·sin(2π·f_d·t), imposed directly (ideal drive: no amplifier, no hysteresis). At
+  300–800 Hz, above the chain's first mode, the free stroke needed is several times the static
+  one — more than the rig's −30…150 V amplifier can give — so the amplifier is left out; the
+  result reports the voltage a real drive would need.
+- X(t) rises linearly over `ramp_cycles` cycles (slowly, so free vibrations stay small) to a
+  value giving about `overshoot`·A by linear prediction. The local interface amplitude over the
+  last cycle before the first loss of contact is the separation amplitude A_sep(F_p).
+- threshold(A) = the smallest F_p with A_sep(F_p) > A (bisection; A_sep grows with F_p).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_device.model.criterion import _check_drive, model_min_preload
+from sim_device.model.mechanics import (
+    contact_stiffness_n_per_um,
+    pzt_damping_n_s_per_m,
+    stage_coefficients,
+    stage_damping_n_s_per_m,
+)
+from sim_device.model.params import ChainParams, StageParams, check_range
+from sim_device.model.statics import operating_point
+from sim_device.model.timedomain import TimeDomainModel
+
+
+@dataclass(frozen=True)
+class SeparationRun:
+    preload_n: float
+    separated: bool
+    amplitude_at_separation_um: float  # local interface amplitude when contact was first lost
+    final_amplitude_um: float  # interface amplitude over the last simulated cycle
+    free_stroke_end_um: float  # X at the end of the ramp
+
+
+@dataclass(frozen=True)
+class ThresholdResult:
+    threshold_n: float
+    criterion_n: float
+    offset_mm: float
+    drive_hz: float
+    amplitude_um: float
+    free_stroke_amplitude_um: float  # x0 amplitude for A at the threshold (linear estimate)
+    drive_voltage_amplitude_v: float  # the amplifier output a real drive would need
+    within_amplifier_limits: bool
+    simulations: int
+
+
+def free_stroke_gain(
+    stage: StageParams, offset_mm: float, preload_n: float, drive_hz: float
+) -> complex:
+    """Linear transfer u_s/x0 at f_d about F_p's 0 V operating point (damped 2-DOF chain)."""
+    op = operating_point(stage, offset_mm, preload_n)
+    kt = stage_coefficients(stage, offset_mm).tangent_n_per_um(op.stage_um) * 1e6
+    kc = contact_stiffness_n_per_um(stage, preload_n) * 1e6
+    kp = stage.pzt_stiffness_n_per_um * 1e6
+    mp, ms = stage.pzt_mass_kg, stage.stage_mass_kg
+    cp, cs = pzt_damping_n_s_per_m(stage), stage_damping_n_s_per_m(stage)
+    w = 2 * math.pi * drive_hz
+    a11 = kp + kc - mp * w * w + 1j * w * cp
+    a22 = kt + kc - ms * w * w + 1j * w * cs
+    det = a11 * a22 - kc * kc
+    # [a11 −kc; −kc a22]·[u_p; u_s] = [k_p·x0; 0]  ->  u_s = kc·k_p·x0/det.
+    return complex(kc * kp / det)
+
+
+def run_ramp(
+    stage: StageParams,
+    chain: ChainParams,
+    offset_mm: float,
+    preload_n: float,
+    drive_hz: float,
+    amplitude_um: float,
+    ramp_cycles: int = 120,
+    overshoot: float = 1.4,
+) -> SeparationRun:
+    """Ramp a free-stroke sine up to ~overshoot·A and record when contact is first lost."""
+    if preload_n <= 0.0:
+        # Zero preload: zero contact force at rest, so any motion opens the contact.
+        return SeparationRun(preload_n, True, 0.0, 0.0, 0.0)
+    chain0 = chain.model_copy(update={"sensor_noise_um_rms": 0.0})
+    fs = max(100_000.0, 200.0 * drive_hz)
+    gain = abs(free_stroke_gain(stage, offset_mm, preload_n, drive_hz))
+    x_end = overshoot * amplitude_um / gain
+    per = fs / drive_hz
+    n = int(round(ramp_cycles * per))
+    t = np.arange(n) / fs
+    shape = (t / t[-1]) * np.sin(2 * math.pi * drive_hz * t)
+    window = int(math.ceil(per))
+    final = 0.0
+    for _ in range(8):
+        model = TimeDomainModel(stage, chain0, fs, offset_mm, preload_n, seed=0)
+        out = model.advance_free_stroke(x_end * shape)
+        u = out.displacement_um / stage.lever_ratio
+        lost = np.flatnonzero(~out.contact)
+        if lost.size:
+            k = int(lost[0])
+            seg = u[max(0, k - window):k + 1]
+            amp = 0.5 * float(np.ptp(seg)) if seg.size > 1 else 0.0
+            return SeparationRun(preload_n, True, amp, amp, x_end)
+        final = 0.5 * float(np.ptp(u[-window:]))
+        if final >= amplitude_um:
+            return SeparationRun(preload_n, False, math.inf, final, x_end)
+        # The ramp fell short of A (friction and nonlinearity make the linear gain optimistic):
+        # drive harder and run again.
+        x_end *= overshoot * amplitude_um / max(final, 1e-3 * amplitude_um)
+    raise ArithmeticError(
+        f"could not reach {amplitude_um:g} µm at {drive_hz:g} Hz, F_p = {preload_n:g} N "
+        f"(last {final:g} µm)"
+    )
+
+
+def separation_threshold(
+    stage: StageParams,
+    chain: ChainParams,
+    offset_mm: float,
+    drive_hz: float,
+    amplitude_um: float,
+    rel_tol: float = 2e-3,
+) -> ThresholdResult:
+    """Smallest preload at which the sine of interface amplitude A keeps contact (bisection)."""
+    _check_drive(drive_hz, amplitude_um)
+    check_range("offset_mm", offset_mm, 0.0, 7.0, "mm")
+    crit = model_min_preload(stage, offset_mm, drive_hz, amplitude_um)
+    runs = 0
+
+    def holds(f: float) -> bool:
+        nonlocal runs
+        runs += 1
+        r = run_ramp(stage, chain, offset_mm, f, drive_hz, amplitude_um)
+        return r.amplitude_at_separation_um > amplitude_um
+
+    # Bracket around the analytic value, then bisect.
+    lo, hi = 0.0, min(stage.max_preload_n, max(2.0 * crit.min_preload_n, 0.5))
+    while not holds(hi):
+        lo = hi
+        if hi >= stage.max_preload_n:
+            raise ValueError(
+                f"no preload up to {stage.max_preload_n:g} N keeps contact at {drive_hz:g} Hz, "
+                f"{amplitude_um:g} µm, Δy = {offset_mm:g} mm"
+            )
+        hi = min(2.0 * hi, stage.max_preload_n)
+    while hi - lo > rel_tol * hi:
+        mid = 0.5 * (lo + hi)
+        if holds(mid):
+            hi = mid
+        else:
+            lo = mid
+    gain = abs(free_stroke_gain(stage, offset_mm, hi, drive_hz))
+    x_amp = amplitude_um / gain
+    v_amp = x_amp / stage.pzt_free_stroke_um_per_v
+    # A real drive would swing about a mean that keeps the output within the rails.
+    within = 2.0 * v_amp <= chain.output_high_v - chain.output_low_v
+    return ThresholdResult(hi, crit.min_preload_n, offset_mm, drive_hz, amplitude_um, x_amp,
+                           v_amp, within, runs)
