@@ -50,7 +50,6 @@ def _steps_from_command(volts: np.ndarray, sample_rate_hz: float) -> list[dict[s
                               "direction": direction, "repeat": 0})
             prev_level = level
         i = j
-    # Drop a trailing return to the start level that is only the lead-out.
     return steps
 
 
