@@ -270,9 +270,20 @@ class RigConfig(_Section):
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
+    #: the real myRIO's settings (drivers/myrio/fpga.py: MyRioConfig), validated when the myrio
+    #: backend is selected (kept as a table here: that module imports this one)
+    myrio: dict[str, Any] = Field(default_factory=dict)
+
+    def myrio_config(self) -> Any:
+        """The [myrio] table as drivers.myrio.fpga.MyRioConfig."""
+        from drivers.myrio.fpga import MyRioConfig
+
+        return MyRioConfig.model_validate(self.myrio)
 
     @model_validator(mode="after")
     def _cross(self) -> RigConfig:
+        if self.backends.daq == "myrio":
+            self.myrio_config()  # a ValidationError here is reported like any other field
         if self.sensor.ai_channel not in self.daq.ai:
             raise ValueError(f"sensor.ai_channel {self.sensor.ai_channel!r} is not one of the AI "
                              f"channels {sorted(self.daq.ai)}")

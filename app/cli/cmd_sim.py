@@ -1,0 +1,61 @@
+"""`stagelab sim`: run the simulated rig (one model, every device's twin) until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from app.cli.common import fail
+from drivers.config import ConfigError, EndpointsConfig, load_rig_config
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("sim", help="run the simulated rig (twins of every device)",
+                              description="Serve the simulated rig on its endpoints until "
+                                          "SIGINT/SIGTERM. Prints its endpoints first.")
+    p.add_argument("--rig", default=None, help="rig config file (default configs/rig.toml)")
+    p.add_argument("--pace", choices=("realtime", "fast"), default=None,
+                   help="realtime: paced to wall time; fast: credit-based, as fast as consumed")
+    p.add_argument("--port-base", type=int, default=None,
+                   help="put the endpoints on consecutive ports from N")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a rig config value (repeatable)")
+    p.add_argument("--json", action="store_true", help="print the endpoints as one JSON line")
+    p.set_defaults(func=run)
+
+
+def endpoint_lines(ep: EndpointsConfig) -> dict[str, str]:
+    """Every endpoint's address, as clients open it."""
+    h = ep.host
+    return {"daq": f"tcp://{h}:{ep.daq_port}", "daq_stream": f"tcp://{h}:{ep.daq_stream_port}",
+            "sensor": f"tcp://{h}:{ep.sensor_port}", "sim_control": f"tcp://{h}:{ep.sim_control_port}",
+            "truth": f"tcp://{h}:{ep.truth_port}", "amplifier": f"socket://{h}:{ep.amplifier_port}",
+            "torque": f"socket://{h}:{ep.torque_port}"}
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.cli.cmd_devices import port_base_overrides
+    from sim_device.server import serve_forever
+
+    overrides = list(args.set)
+    if args.port_base is not None:
+        overrides += port_base_overrides(args.port_base)
+    try:
+        cfg = load_rig_config(args.rig, overrides)
+        pace = args.pace or cfg.sim.pace
+
+        def ready(ep: EndpointsConfig) -> None:
+            lines = endpoint_lines(ep)
+            if args.json:
+                sys.stdout.write(json.dumps({"pace": pace, "endpoints": lines}) + "\n")
+            else:
+                print(f"stagelab sim: pace {pace}; Ctrl-C to stop")
+                for name, addr in lines.items():
+                    print(f"  {name:12s} {addr}")
+            sys.stdout.flush()
+
+        return serve_forever(cfg, pace, on_ready=ready)
+    except ConfigError as exc:
+        return fail(str(exc))
