@@ -39,6 +39,7 @@ rec = RunRecorder(path, protocol_name="kill-test", channels=channels, sample_rat
 rec.open()
 print("READY", flush=True)
 first, reported = 0, 0
+t0 = time.monotonic()
 while True:
     idx = np.arange(first, first + block, dtype=np.float64)
     rec.append(first, {"command_v": idx, "amplifier_v": 2.0 * idx, "displacement_um": -idx},
@@ -49,11 +50,13 @@ while True:
     if rec.samples_flushed != reported:
         reported = rec.samples_flushed
         print(f"F {reported}", flush=True)
+    print(f"A {first} {time.monotonic() - t0:.6f}", flush=True)
     time.sleep(0.002)  # pace the producer like a DAQ stream (keeps the files small)
 """
 
 
-def _run_and_kill(tmp: Path, k: int, delay_s: float, block: int) -> tuple[Path, int, int]:
+def _run_and_kill(tmp: Path, k: int, delay_s: float, block: int
+                  ) -> tuple[Path, int, int, list[tuple[int, float]]]:
     script = tmp / "child.py"
     if not script.exists():
         script.write_text(CHILD)
@@ -80,16 +83,19 @@ def _run_and_kill(tmp: Path, k: int, delay_s: float, block: int) -> tuple[Path, 
     assert killed.is_set() and child.returncode == -signal.SIGKILL
     flushes = [int(line.split()[1]) for line in lines if line.startswith("F ")]
     last = flushes[-1] if flushes else 0
-    return path, last, len(flushes)
+    appended = [(int(a), float(t)) for _, a, t in
+                (line.split() for line in lines if line.startswith("A ") and len(line.split()) == 3)]
+    return path, last, len(flushes), appended
 
 
 def test_sigkill_at_random_moments_keeps_everything_up_to_the_last_flush(tmp_path: Path) -> None:
     rng = random.Random(SEED)
     total_flushes = 0
+    max_lost_s = 0.0
     for k in range(RUNS):
         delay_s = rng.uniform(0.0, 0.35)
         block = rng.choice([200, 500, 1000, 1700])
-        path, last_flushed, n_flushes = _run_and_kill(tmp_path, k, delay_s, block)
+        path, last_flushed, n_flushes, appended = _run_and_kill(tmp_path, k, delay_s, block)
         total_flushes += n_flushes
         run = read_run(path)  # every file opens (SWMR read of a killed writer's file)
         assert run.status == "incomplete", (k, run.status)
@@ -110,5 +116,14 @@ def test_sigkill_at_random_moments_keeps_everything_up_to_the_last_flush(tmp_pat
         must_have = {f"at {m}" for m in range(0, last_flushed, 50 * block) if m + block < last_flushed}
         assert must_have <= {e["detail"] for e in run.events}, k
         assert run.metadata["protocol_kind"] == "staircase"
+        if appended and appended[-1][1] > 0:
+            # At most one more block than the child last reported was appended; what is lost is
+            # what was appended since the last flush: less than a second's worth of production.
+            produced, elapsed_s = appended[-1]
+            rows_per_s = produced / elapsed_s
+            lost_s = (produced + block - n) / rows_per_s
+            assert lost_s <= 1.0, f"run {k}: {lost_s:.3f} s of data lost"
+            max_lost_s = max(max_lost_s, lost_s)
     if total_flushes == 0:
         pytest.fail("no child ever flushed: the kills all came too early to test anything")
+    print(f"{RUNS} kills, {total_flushes} flushes reported, at most {max_lost_s:.3f} s lost")
