@@ -286,8 +286,14 @@ class RunEngine:
                 preload_estimate = self.session.read_preload()
             except DeviceError as exc:
                 log.warning("no preload estimate for the checks: %s", exc)
+        offset_mm: float | None = None
+        try:
+            offset_mm = self.session.offset_mm()
+        except DeviceError as exc:
+            log.warning("offset unknown for the checks: %s", exc)
         return check(protocol, self.session.limits(), preload_estimate, self.criterion_model,
-                     criterion_policy=self.criterion_policy)  # type: ignore[arg-type]
+                     criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
+                     offset_mm=offset_mm)
 
     # -- running --------------------------------------------------------------------------------
 
@@ -514,7 +520,9 @@ class RunHandle:
         preload = session.last_preload
         if preload is None:
             preload = session.read_preload()
-        report = eng.check(protocol, preload)
+        report = check(protocol, session.limits(), preload, eng.criterion_model,
+                       criterion_policy=eng.criterion_policy,  # type: ignore[arg-type]
+                       offset_mm=offset_mm)
         if not report.ok:
             return RunResult(None, name, "failed", f"refused: {report.summary()}",
                              check=report, kind=protocol.kind)
@@ -548,6 +556,9 @@ class RunHandle:
             flush_interval_s=0.5)
         detector = eng.detector_factory(
             compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
+        reset_truth = getattr(session.truth, "reset", None)
+        if callable(reset_truth):
+            reset_truth()  # a new waveform restarts the sample indices
         run = _Streamer(self, compiled, ao_v, recorder, detector)
         run.stage_config = run_stage_config
         with recorder:

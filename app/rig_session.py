@@ -13,6 +13,7 @@ evaluation; the engine never gives it to the detector or the analysis.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -44,6 +45,58 @@ class TruthSource(Protocol):
     def contact(self, first_sample_index: int, n: int) -> np.ndarray | None: ...
     def true_preload_n(self) -> float | None: ...
     def close(self) -> None: ...
+
+
+class StageCriterion:
+    """The calibrated lumped model's no-separation criterion, as the pre-run checks use it.
+
+    A thin adapter over sim_device.model (pure physics; app may use it for predictions):
+    min_preload_n(drive_hz, amplitude_v, offset_mm) converts the PZT voltage amplitude to the
+    interface amplitude with the model's loaded stroke per volt at that offset,
+    A_i = static_displacement_um(Δy, F_p, 100 V) / lever_ratio / 100 V, and returns
+    sim_device.model.criterion.model_min_preload — the paper's acceleration matching with the
+    model's own mass, hardening spring (offset-dependent) and friction. An amplitude too small to
+    matter (< 0.01 µm) needs no preload; a drive no admissible preload holds gives inf.
+    """
+
+    source = "calibrated model (sim_device.model.criterion)"
+
+    def __init__(self, stage: Any, chain: Any, default_offset_mm: float | None = None) -> None:
+        self.stage = stage
+        self.chain = chain
+        self.default_offset_mm = default_offset_mm
+        self._um_per_v: dict[float, float] = {}
+
+    @classmethod
+    def load(cls, path: Path | None = None, default_offset_mm: float | None = None
+             ) -> StageCriterion:
+        from sim_device.model.params import load_model_params
+
+        stage, chain = load_model_params(path)
+        return cls(stage, chain, default_offset_mm)
+
+    def interface_um_per_v(self, offset_mm: float) -> float:
+        """Loaded stroke at the interface per PZT volt at this offset (10 N, 100 V), µm/V."""
+        if offset_mm not in self._um_per_v:
+            from sim_device.model.statics import static_displacement_um
+
+            out_um = static_displacement_um(self.stage, self.chain, offset_mm, 10.0, 100.0)
+            self._um_per_v[offset_mm] = float(out_um) / float(self.stage.lever_ratio) / 100.0
+        return self._um_per_v[offset_mm]
+
+    def min_preload_n(self, drive_hz: float, amplitude_v: float,
+                      offset_mm: float | None = None) -> float:
+        from sim_device.model.criterion import model_min_preload
+
+        off = offset_mm if offset_mm is not None else (self.default_offset_mm or 0.0)
+        amplitude_um = abs(amplitude_v) * self.interface_um_per_v(off)
+        if amplitude_um < 0.01:
+            return 0.0
+        try:
+            return float(model_min_preload(self.stage, off, max(1.0, drive_hz),
+                                           min(amplitude_um, 100.0)).min_preload_n)
+        except ValueError:
+            return math.inf
 
 
 def limits_from_rig_config(cfg: RigConfig, ao_low_v: float, ao_high_v: float) -> RigLimits:
@@ -100,6 +153,7 @@ class RigSession:
         self.torque_readings = torque_readings
         self.last_preload: PreloadEstimate | None = None
         self._offset_mm: float | None = None
+        self.embedded: Any = None  # the embedded simulated rig, when this session started one
         self._lock = threading.Lock()
         daq_cfg = rig_config.daq
         self.ao_channel = daq_cfg.amplifier_ao_channel
@@ -126,9 +180,15 @@ class RigSession:
         rng = self.rig_config.daq.ao_range(self.ao_channel)
         return limits_from_rig_config(self.rig_config, rng.low_v, rng.high_v)
 
-    def criterion_model(self) -> CriterionModel:
-        """The criterion's parameters: the paper's example values (app.protocols.checks)."""
-        return CriterionModel()
+    def criterion_model(self) -> CriterionModel | StageCriterion:
+        """The no-separation criterion for the checks: the calibrated model's own criterion
+        (StageCriterion) when the stage parameters load, else the paper's example values."""
+        try:
+            return StageCriterion.load(self.stage_params_path, default_offset_mm=self._offset_mm)
+        except (OSError, ValueError) as exc:
+            log.warning("stage parameters unavailable (%s); the checks use the paper's "
+                        "criterion example", exc)
+            return CriterionModel()
 
     def offset_mm(self) -> float | None:
         """The offset Δy: from sim control on the sim, else what the operator last set."""
@@ -213,13 +273,14 @@ class RigSession:
             self._reopen(self)
 
     def _close_devices(self) -> None:
-        for dev in (self.daq, self.amplifier, self.torque, self.sensor):
+        devices: list[Any] = [self.daq, self.amplifier, self.torque, self.sensor]
+        if self.sim_control is not None and hasattr(self.sim_control, "close"):
+            devices.append(self.sim_control)
+        for dev in devices:
             try:
                 dev.close()
             except DeviceError as exc:
                 log.warning("closing %s: %s", getattr(dev, "name", dev), exc)
-        if self.truth is not None:
-            self.truth.close()
 
     def close(self) -> None:
         """Close every device, then whatever started them (idempotent)."""
@@ -301,35 +362,154 @@ def _open_sim(cfg: RigConfig, pace: str, offset_mm: float | None, preload_n: flo
         sim_update["preload_n"] = float(preload_n)
     if seed is not None:
         sim_update["seed"] = int(seed)
-    sim_cfg = cfg.sim.model_validate({**cfg.sim.model_dump(), **sim_update})
+    sim_cfg = type(cfg.sim).model_validate({**cfg.sim.model_dump(), **sim_update})
     cfg = cfg.model_copy(update={"sim": sim_cfg})
-    rig = start_embedded(cfg)
+    rig = start_embedded(cfg, pace=pace)  # type: ignore[arg-type]
     try:
-        session = _connect_twins(rig.config if hasattr(rig, "config") else cfg, sim=True)
+        # the rig bound random loopback ports: connect to what it reports
+        cfg = cfg.model_copy(update={"endpoints": rig.endpoints})
+        session = connect_devices(cfg, sim_control=True)
     except BaseException:
         rig.stop()
         raise
     session._closers.append(rig.stop)
+    session.embedded = rig
     return session
 
 
-def _connect_twins(cfg: RigConfig, *, sim: bool) -> RigSession:
-    from drivers import clients
+def _open_hardware(cfg: RigConfig) -> RigSession:
+    # A DAQ served by a twin means a simulated rig (e.g. `stagelab sim` in another process):
+    # its sim control is then available too.
+    return connect_devices(cfg, sim_control=cfg.backends.daq == "twin")
 
-    devices = clients.open_devices(cfg, sim=sim)
+
+class SimTruth:
+    """Ground truth from sim control's PUB topic, buffered by waveform sample index.
+
+    The rig publishes a block's truth before it sends the block itself, so when the engine asks
+    for the contact of a block it has just read, the truth is there or arrives within
+    `timeout_s`. Missing truth (a subscriber that fell behind) is counted, never invented.
+    """
+
+    def __init__(self, sim_control: Any, timeout_s: float = 1.0) -> None:
+        self.ctl = sim_control
+        self.timeout_s = timeout_s
+        self._blocks: list[Any] = []
+        self._last_preload_n: float | None = None
+        self.missing_samples = 0
+
+    def contact(self, first_sample_index: int, n: int) -> np.ndarray | None:
+        out = np.zeros(n, dtype=bool)
+        have = np.zeros(n, dtype=bool)
+        end = first_sample_index + n
+        deadline = _monotonic() + self.timeout_s
+        while True:
+            keep = []
+            for b in self._blocks:
+                b_end = b.first_sample_index + b.n_samples
+                if b_end <= first_sample_index:
+                    continue  # older than what is asked: drop
+                keep.append(b)
+                lo, hi = max(first_sample_index, b.first_sample_index), min(end, b_end)
+                if lo < hi:
+                    out[lo - first_sample_index:hi - first_sample_index] = \
+                        b.contact[lo - b.first_sample_index:hi - b.first_sample_index]
+                    have[lo - first_sample_index:hi - first_sample_index] = True
+            self._blocks = keep
+            if have.all():
+                return out
+            left = deadline - _monotonic()
+            blk = self.ctl.read_truth(timeout_s=max(0.0, left)) if left > 0 else None
+            if blk is None:
+                self.missing_samples += int(n - have.sum())
+                log.warning("ground truth missing for %d samples from index %d",
+                            n - int(have.sum()), first_sample_index)
+                return out
+            self._last_preload_n = float(blk.true_preload_n)
+            if blk.playing and blk.first_sample_index >= 0:
+                if blk.first_sample_index < first_sample_index and \
+                        blk.first_sample_index + blk.n_samples <= first_sample_index:
+                    continue
+                self._blocks.append(blk)
+
+    def true_preload_n(self) -> float | None:
+        return self._last_preload_n
+
+    def reset(self) -> None:
+        """Forget buffered truth (a new waveform restarts the sample indices)."""
+        self._blocks = []
+        self.missing_samples = 0
+
+    def close(self) -> None:
+        self.ctl.unsubscribe()
+
+
+def _monotonic() -> float:
+    import time
+
+    return time.monotonic()
+
+
+def connect_devices(cfg: RigConfig, *, sim_control: bool) -> RigSession:
+    """Build and connect the four device clients (and sim control + truth) for a config.
+
+    Twin backends talk to cfg.endpoints (the amplifier and torque tool speak their serial
+    dialects over raw TCP, pyserial's socket:// URLs); real backends use their configured ports.
+    """
+    from drivers.amplifier import SerialAmplifier
+    from drivers.daq_twin import CurveClientKeys, TwinDaq
+    from drivers.sensor_twin import TwinSensor
+    from drivers.torque import SerialTorqueTool
+
+    ep = cfg.endpoints
+    curve = CurveClientKeys.from_config(cfg)
+    opened: list[Any] = []
+
+    def up(dev: Any) -> Any:
+        dev.connect()
+        opened.append(dev)
+        return dev
+
+    try:
+        if cfg.backends.daq == "twin":
+            daq: Any = up(TwinDaq(ep, cfg, curve=curve))
+        else:
+            from drivers.myrio.fpga import FpgaDaq, MyRioConfig
+
+            daq = up(FpgaDaq(MyRioConfig.model_validate(getattr(cfg, "myrio", {}) or {}),
+                             cfg.daq, hal=cfg.hal))
+        amp_cfg = cfg.amplifier
+        if cfg.backends.amplifier == "twin":
+            amp_cfg = amp_cfg.model_copy(update={"url": f"socket://{ep.host}:{ep.amplifier_port}"})
+        amplifier = up(SerialAmplifier(amp_cfg))
+        tq_cfg = cfg.torque
+        if cfg.backends.torque == "twin":
+            tq_cfg = tq_cfg.model_copy(update={"url": f"socket://{ep.host}:{ep.torque_port}"})
+        torque = up(SerialTorqueTool(tq_cfg))
+        sensor = up(TwinSensor(ep, cfg, curve=curve))
+        ctl = None
+        truth = None
+        if sim_control:
+            from drivers.sim_control import SimControl
+
+            ctl = up(SimControl(ep, curve=curve))
+            ctl.subscribe()
+            truth = SimTruth(ctl)
+    except BaseException:
+        for dev in reversed(opened):
+            try:
+                dev.close()
+            except DeviceError as exc:
+                log.warning("closing %s after a failed open: %s", getattr(dev, "name", dev), exc)
+        raise
 
     def reopen(session: RigSession) -> None:
-        fresh = clients.open_devices(cfg, sim=sim)
+        fresh = connect_devices(cfg, sim_control=sim_control)
         session.daq, session.amplifier = fresh.daq, fresh.amplifier
         session.sensor, session.torque = fresh.sensor, fresh.torque
         session.sim_control, session.truth = fresh.sim_control, fresh.truth
 
-    return RigSession(cfg, daq=devices.daq, amplifier=devices.amplifier, sensor=devices.sensor,
-                      torque=devices.torque, sim_control=devices.sim_control,
-                      truth=devices.truth, reopen=reopen,
+    return RigSession(cfg, daq=daq, amplifier=amplifier, sensor=sensor, torque=torque,
+                      sim_control=ctl, truth=truth, reopen=reopen,
                       stage_params_path=Path(cfg.sim.stage_params) if cfg.sim.stage_params
                       else None)
-
-
-def _open_hardware(cfg: RigConfig) -> RigSession:
-    return _connect_twins(cfg, sim=False)

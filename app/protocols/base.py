@@ -181,5 +181,8 @@ class SegmentBuilder:
                 "shorten it or lower the sample rate"
             )
         pzt_v = np.concatenate(self._pieces) if self._pieces else np.zeros(1)
+        # Rounding in sin/ramps leaves values like -7e-15 V at 0 V levels: make them exactly 0
+        # so a 0 V bound is not crossed by arithmetic noise.
+        pzt_v[np.abs(pzt_v) < 1e-9] = 0.0
         segments = self._segments or [Segment(0, int(pzt_v.size), "hold")]
         return CompiledProtocol(kind, name, self.sample_rate_hz, pzt_v, segments, metadata)

@@ -10,9 +10,11 @@ verifies:
   F_p,min = M_e·A_i·((2π·f_d)² − (2π·f_n)²) for each harmonic drive component (f_d, A_i). Below it,
   a warning — or, with criterion_policy="refuse", an error — that names the minimum preload.
 
-The criterion parameters (effective interface mass M_e, the structure's natural frequency f_n, the
-actuation amplitude per volt at the interface) come from a `CriterionModel`; its defaults are the
-paper's example (stage-model.md: f_n = 227.64 Hz, A_i = 10 µm at 500 Hz needs 7.31 N, so
+The criterion parameters come from a model object with `min_preload_n(drive_hz, amplitude_v,
+offset_mm)` and `source`: `CriterionModel` is the paper's relation with fixed effective values
+(interface mass M_e, the structure's natural frequency f_n, the actuation amplitude per volt at
+the interface); app.rig_session.StageCriterion uses the calibrated lumped model's own criterion
+(sim_device.model.criterion) instead. CriterionModel's defaults are the paper's example (stage-model.md: f_n = 227.64 Hz, A_i = 10 µm at 500 Hz needs 7.31 N, so
 M_e ≈ 93 g) and the stroke at the PZT (≈ 212 µm / 10.8 ≈ 0.2 µm/V at 100 V).
 """
 
@@ -52,7 +54,9 @@ class CriterionModel:
     interface_um_per_v: float = 0.2
     source: str = "paper example (stage-model.md)"
 
-    def min_preload_n(self, drive_hz: float, amplitude_v: float) -> float:
+    def min_preload_n(self, drive_hz: float, amplitude_v: float,
+                      offset_mm: float | None = None) -> float:
+        """Minimum preload, N, for a harmonic drive of amplitude_v (V at the PZT) at drive_hz."""
         return min_preload_n(self.effective_mass_kg, self.natural_hz, drive_hz,
                              amplitude_v * self.interface_um_per_v)
 
@@ -134,8 +138,9 @@ def _preload_value(preload: PreloadEstimate | float | None) -> tuple[float | Non
 
 def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, float]],
                    limits: RigLimits, preload: PreloadEstimate | float | None,
-                   model: CriterionModel | None = None, *,
-                   criterion_policy: Literal["warn", "refuse"] = "warn") -> CheckReport:
+                   model: Any = None, *,
+                   criterion_policy: Literal["warn", "refuse"] = "warn",
+                   offset_mm: float | None = None) -> CheckReport:
     """Check an already compiled protocol (see `check`)."""
     model = model or CriterionModel()
     rep = CheckReport(protocol=compiled.name, duration_s=compiled.duration_s)
@@ -144,7 +149,7 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
     # Voltage at the PZT against the configured stack limits and the amplifier's output range.
     lo_lim = max(limits.pzt_min_v, limits.amplifier_out_low_v)
     hi_lim = min(limits.pzt_max_v, limits.amplifier_out_high_v)
-    if v_lo < lo_lim or v_hi > hi_lim:
+    if v_lo < lo_lim - 1e-9 or v_hi > hi_lim + 1e-9:
         rep.add("voltage", "error",
                 f"PZT voltage spans [{v_lo:g}, {v_hi:g}] V, outside the allowed "
                 f"[{lo_lim:g}, {hi_lim:g}] V", max(abs(v_lo), abs(v_hi)), hi_lim)
@@ -188,12 +193,15 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
                 f"{limits.current_limit_a * 1e3:.1f} mA", current_a, limits.current_limit_a)
 
     # The no-separation criterion for each drive component; the worst one decides.
-    need_n = max((model.min_preload_n(f, a) for f, a in components), default=0.0)
+    need_n = max((model.min_preload_n(f, a, offset_mm) for f, a in components), default=0.0)
     rep.min_preload_n = need_n
     value_n, unc_n = _preload_value(preload)
     rep.preload_n = value_n
     bad_level: Level = "error" if criterion_policy == "refuse" else "warning"
-    if need_n <= 0.0:
+    if math.isinf(need_n):
+        rep.add("separation", bad_level, "no admissible preload keeps contact under this drive "
+                f"({model.source})", value_n, need_n)
+    elif need_n <= 0.0:
         rep.add("separation", "ok", "the drive stays below the natural frequency: no preload "
                 "is needed by the criterion", 0.0, value_n)
     elif value_n is None:
@@ -211,8 +219,9 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
 
 
 def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimate | float | None,
-          model: CriterionModel | None = None, *,
-          criterion_policy: Literal["warn", "refuse"] = "warn") -> CheckReport:
+          model: Any = None, *,
+          criterion_policy: Literal["warn", "refuse"] = "warn",
+          offset_mm: float | None = None) -> CheckReport:
     """Check a protocol (or every run of a campaign) against the rig and the criterion.
 
     For a campaign, each run is checked with the preload its preceding steps set (or
@@ -220,9 +229,11 @@ def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimat
     """
     if isinstance(protocol, Campaign):
         rep = CheckReport(protocol=protocol.name)
-        for k, (_, planned_n, run) in enumerate(protocol.plan()):
+        for k, (planned_mm, planned_n, run) in enumerate(protocol.plan()):
             pre = planned_n if planned_n is not None else preload_estimate
-            sub = check(run, rig_limits, pre, model, criterion_policy=criterion_policy)
+            off = planned_mm if planned_mm is not None else offset_mm
+            sub = check(run, rig_limits, pre, model, criterion_policy=criterion_policy,
+                        offset_mm=off)
             tag = f"{k + 1}:{run.label}"
             rep.items.extend(CheckItem(i.name, i.level, f"[{tag}] {i.message}", i.value, i.limit)
                              for i in sub.items)
@@ -238,4 +249,4 @@ def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimat
         rep.add("compile", "error", str(exc))
         return rep
     return check_compiled(compiled, protocol.drive_components(), rig_limits, preload_estimate,
-                          model, criterion_policy=criterion_policy)
+                          model, criterion_policy=criterion_policy, offset_mm=offset_mm)

@@ -155,7 +155,11 @@ class Square(_DriveProtocol):
     cycles: Cycles = 5
     duty: Annotated[float, *ranged(0.05, 0.95, "")] = 0.5
     #: Rise and fall time of each edge (linear), s; its slew is what the pre-run check verifies.
-    edge_s: Annotated[float, *ranged(1e-6, 0.1, "s")] = 0.0005
+    #: The default, 4.5 ms, is about one natural period at Δy = 0 and 10 N (1/214 Hz): a linear
+    #: ramp lasting a whole natural period leaves almost no residual vibration while in contact
+    #: (its excitation ∝ |sinc(f_n·edge_s)|), so with enough preload the response is clean, as
+    #: in the paper; too little preload still lets the stage fly off the retracting PZT.
+    edge_s: Annotated[float, *ranged(1e-6, 0.1, "s")] = 0.0045
 
     @model_validator(mode="after")
     def _consistent(self) -> Square:

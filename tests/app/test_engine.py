@@ -229,7 +229,7 @@ def test_checks_refuse_before_anything_moves(tmp_path: Path) -> None:
     rig = make_fake_rig()
     eng = _engine(rig, tmp_path, criterion_policy="refuse")
     with pytest.raises(RunRefused, match="minimum preload"):
-        eng.start(Square())  # 0.5 ms edges need far more than the 10 N of the fake rig
+        eng.start(Square(edge_s=0.0005))  # 0.5 ms edges need far more than the fake's 10 N
     with pytest.raises(RunRefused, match="PZT voltage"):
         eng.start(Staircase(v_max_v=120))  # above hal.pzt_max_v = 100 V
     assert rig.daq.calls == [] and list(tmp_path.iterdir()) == []
