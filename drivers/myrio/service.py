@@ -514,7 +514,7 @@ def load_curve(config: RigConfig) -> tuple[bytes, bytes, set[bytes]] | None:
 
 def load_myrio_config(path: str | Path) -> Any:
     """Read a MyRioConfig TOML (the keys of MyRioConfig at top level or under [myrio])."""
-    from drivers.myrio.fpga import MyRioConfig
+    from drivers.myrio.config import MyRioConfig
 
     p = Path(path)
     try:
