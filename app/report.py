@@ -33,6 +33,9 @@ MAX_PLOT_POINTS = 20_000
 OFFSET_MATCH_MM = 0.26
 #: ... and its preload estimate within max(this, 2·uncertainty) of the row's preload.
 PRELOAD_MATCH_N = 2.5
+#: The paper's square and triangle tests: "too little" preload (0 N) separates, 10 N does not.
+PAPER_TOO_LITTLE_PRELOAD_N = 1.0
+PAPER_ENOUGH_PRELOAD_N = 10.0
 
 KEY_RESULTS: dict[str, tuple[str, ...]] = {
     "staircase": ("max_displacement_um", "hysteresis_pct", "linearity_pct", "gain_um_per_v",
@@ -339,7 +342,28 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
             "model_fnf_at_0v_hz": next((x for x in model_0v if x is not None), None),
             "bias_v": next((x for x in bias if x is not None), None),
             "runs": [r.file.name for r in hits]})
-    return {"static": static_rows, "modal": modal_rows}
+    dynamic_rows = []
+    for r in runs:
+        if r.kind not in ("square", "triangle") or r.status != "complete":
+            continue
+        n_sep = r.results.get("separation_events")
+        expected = None
+        if r.preload_n is not None:
+            # The paper: too little preload (0 N) separates under both drives; 10 N does not.
+            if r.preload_n <= PAPER_TOO_LITTLE_PRELOAD_N:
+                expected = True
+            elif r.preload_n >= PAPER_ENOUGH_PRELOAD_N - PRELOAD_MATCH_N:
+                expected = False
+        seen = None if n_sep is None else bool(n_sep)
+        dynamic_rows.append({
+            "file": r.file.name, "kind": r.kind, "offset_mm": r.offset_mm,
+            "preload_n": r.preload_n, "separation_events": n_sep,
+            "amplitude_decay_pct": _num(r.results.get("amplitude_decay_pct")),
+            "ringing_hz": _num(r.results.get("ringing_hz")),
+            "rise_fall_asymmetry": _num(r.results.get("rise_fall_asymmetry")),
+            "paper_expects_separation": expected,
+            "agrees": None if expected is None or seen is None else expected == seen})
+    return {"static": static_rows, "modal": modal_rows, "dynamic": dynamic_rows}
 
 
 def plot_campaign(runs: list[RunReport], out_dir: Path) -> list[Path]:
@@ -416,6 +440,21 @@ def _campaign_markdown(runs: list[RunReport], tables: dict[str, list[dict[str, A
                      f"{_fmt(row['twin_fnf_hz'])} | {'—' if pct is None else f'{pct:+.1f} %'} | "
                      f"{_fmt(row['bias_v'])} | {_fmt(row['model_fnf_hz'])} | "
                      f"{_fmt(row['model_fnf_at_0v_hz'])} |")
+    lines += ["", "## Dynamic: square and triangle drives", "",
+              "The paper: with too little preload the stage separates (amplitude decays, "
+              "ringing, asymmetric fall); with 10 N the responses are clean.", "",
+              "| file | kind | Δy (mm) | preload (N) | separations | amplitude decay | "
+              "ringing (Hz) | rise/fall asymmetry | paper expects separation | agrees |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in tables["dynamic"]:
+        exp = row["paper_expects_separation"]
+        agrees = row["agrees"]
+        lines.append(f"| {row['file']} | {row['kind']} | {_fmt(row['offset_mm'])} | "
+                     f"{_fmt(row['preload_n'])} | {_fmt(row['separation_events'])} | "
+                     f"{_fmt(row['amplitude_decay_pct'])} % | {_fmt(row['ringing_hz'])} | "
+                     f"{_fmt(row['rise_fall_asymmetry'])} | "
+                     f"{'—' if exp is None else ('yes' if exp else 'no')} | "
+                     f"{'—' if agrees is None else ('yes' if agrees else '**no**')} |")
     lines += ["", "## Runs", "", "| file | kind | status | Δy (mm) | preload (N) | key results |",
               "|---|---|---|---|---|---|"]
     for r in runs:

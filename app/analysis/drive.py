@@ -8,7 +8,8 @@
   kind "separation", or meta["detector_events"], the detector's output), else the rising edges of a boolean `separation` channel in data, else None.
 - ringing after each edge (square: the end of each rise and fall; triangle: each vertex): the
   displacement minus its settled trend (square: the mean of the last 30 % of the half-cycle;
-  triangle: the straight line through the half-cycle) is a decaying oscillation x_k ∝ e^{−δk};
+  triangle: the straight line through the half-cycle) is a decaying oscillation x_k ∝ e^{−δk}
+  (counted when it exceeds 4σ of the noise and 0.5 % of the cycle amplitude);
   ringing_hz is its dominant frequency, ringing_log_decrement δ from the per-period peaks and
   ringing_damping_ratio ζ = δ / sqrt(4π² + δ²).
 - rise_time_s / fall_time_s: 10 %–90 % times of each cycle's response between its settled low
@@ -31,8 +32,12 @@ from app.analysis.signals import (
     displacement,
     dominant_frequency,
     log_decrement,
+    schmitt_swings,
     voltage_channel,
 )
+
+#: Ringing smaller than this fraction of the cycle amplitude is not reported.
+RINGING_MIN_FRACTION = 0.005
 
 
 def count_separations(data: dict[str, np.ndarray], meta: dict[str, Any]) -> tuple[int | None, str]:
@@ -68,7 +73,9 @@ def _cycles(meta: dict[str, Any], volts: np.ndarray, rate: float) -> tuple[list[
 
 
 def _ringing(disp: np.ndarray, edges: list[tuple[int, int]], rate: float, f_min_hz: float,
-             detrend: str, noise_rms: float) -> dict[str, Any]:
+             detrend: str, noise_rms: float, min_amp_um: float) -> dict[str, Any]:
+    """Ringing after each edge; an edge counts when its first-period amplitude exceeds
+    min_amp_um (above the noise, and a visible fraction of the drive's response)."""
     freqs, deltas, amps = [], [], []
     for a, b in edges:
         seg = disp[a:b]
@@ -85,8 +92,10 @@ def _ringing(disp: np.ndarray, edges: list[tuple[int, int]], rate: float, f_min_
             continue
         delta, used = log_decrement(resid, f_hz, rate, noise_rms)
         amp = 0.5 * float(np.ptp(resid[: max(2, int(rate / f_hz))]))
-        if amp <= 4.0 * noise_rms:
-            continue  # no ringing above the noise
+        if amp <= min_amp_um:
+            continue  # no ringing above the noise floor
+        if schmitt_swings(resid[: int(3 * rate / f_hz)], 0.5 * min_amp_um) < 3:
+            continue  # a monotone settling, not an oscillation
         freqs.append(f_hz)
         amps.append(amp)
         if used >= 3 and math.isfinite(delta):
@@ -186,8 +195,10 @@ def analyze_drive(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) 
         raise ValueError(f"{kind} analysis: no complete drive cycle in the data")
     n_sep, sep_source = count_separations(data, meta)
     # Ringing of interest lies well above the drive: at least 5 drive harmonics up.
+    # Ringing must stand 4σ above the noise and above 0.5 % of the cycle amplitude.
+    min_amp_um = max(4.0 * noise, RINGING_MIN_FRACTION * float(np.median(amplitudes)))
     ring = _ringing(disp, ring_edges, rate, max(5.0 * drive_hz, 20.0),
-                    "mean" if kind == "square" else "line", noise)
+                    "mean" if kind == "square" else "line", noise, min_amp_um)
     rise_s = float(np.median(rise_times)) if rise_times else math.nan
     fall_s = float(np.median(fall_times)) if fall_times else math.nan
     asym = (fall_s - rise_s) / (fall_s + rise_s) if rise_times and fall_times else math.nan

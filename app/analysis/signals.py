@@ -104,7 +104,8 @@ def crossing_time(t: np.ndarray, y: np.ndarray, level: float, rising: bool) -> f
 def dominant_frequency(y: np.ndarray, sample_rate_hz: float, f_min_hz: float,
                        f_max_hz: float) -> tuple[float, float]:
     """Frequency of the strongest spectral line in [f_min, f_max] (Hann window, zero-padded
-    8x, parabolic refinement on the log magnitude). Returns (frequency_hz, amplitude)."""
+    8x, parabolic refinement on the log magnitude). Returns (frequency_hz, amplitude), or
+    (NaN, 0) when the largest value sits at a band edge (no spectral line inside the band)."""
     y = np.asarray(y, dtype=np.float64) - float(np.mean(y))
     n = y.size
     if n < 8:
@@ -117,10 +118,27 @@ def dominant_frequency(y: np.ndarray, sample_rate_hz: float, f_min_hz: float,
     if band.size < 3:
         return math.nan, 0.0
     i = int(band[np.argmax(spec[band])])
+    if i == band[0] or i == band[-1]:
+        return math.nan, 0.0  # the spectrum falls across the band: no line in it
     logmag = np.log(spec + 1e-300)
     f_pk, _ = parabolic_peak(freqs, logmag, i)
     amp = 2.0 * float(spec[i]) / float(np.sum(win))
     return f_pk, amp
+
+
+def schmitt_swings(y: np.ndarray, hysteresis: float) -> int:
+    """Number of swings between y > +hysteresis and y < −hysteresis (a decaying exponential
+    makes at most one, an oscillation two per period)."""
+    state = 0
+    swings = 0
+    for v in y:
+        if v > hysteresis and state <= 0:
+            swings += state != 0
+            state = 1
+        elif v < -hysteresis and state >= 0:
+            swings += state != 0
+            state = -1
+    return swings
 
 
 def log_decrement(residual: np.ndarray, frequency_hz: float, sample_rate_hz: float,

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy import signal
+from scipy import optimize, signal
 
 from app.analysis import analyze, meta_for_run, model_prediction
 from app.protocols import Sine, Square, Staircase, Sweep, Triangle
@@ -170,11 +170,28 @@ def test_square_ringing_decay_and_amplitudes() -> None:
 def test_square_without_ringing_reports_none() -> None:
     proto = Square(low_v=0.0, high_v=100.0, frequency_hz=20.0, cycles=3, edge_s=0.0005)
     comp = proto.compile(RATE_HZ)
-    d = _realistic(1.5 * comp.pzt_v, np.random.default_rng(5))  # a stage that follows exactly
+    # A stage that settles without oscillating: first-order, τ = 1 ms (a monotone approach
+    # must not be taken for ringing, however large its residual right after the edge).
+    alpha = 1.0 - math.exp(-1.0 / (0.001 * RATE_HZ))
+    y = signal.lfilter([alpha], [1.0, alpha - 1.0], 1.5 * comp.pzt_v)
+    d = _realistic(y, np.random.default_rng(5))
     r = analyze("square", _data(comp.pzt_v, d), dict(comp.metadata))
     assert r["ringing_hz"] is None and r["ringing_edges"] == 0
     assert r["separation_events"] is None and r["separation_source"] == "none"
     np.testing.assert_allclose(r["amplitudes_um"], 150.0, atol=3 * LSB_UM)
+    # 10-90 % time of a linear edge of T_e = 0.5 ms through a first-order lag τ = 1 ms:
+    # y(t) = (t − τ(1 − e^(−t/τ)))/T_e while t ≤ T_e, then 1 − (τ/T_e)(e^(T_e/τ) − 1)e^(−t/τ).
+    tau, t_e = 0.001, 0.0005
+
+    def unit(t: float) -> float:
+        if t <= t_e:
+            return (t - tau * (1 - math.exp(-t / tau))) / t_e
+        return 1 - tau / t_e * (math.exp(t_e / tau) - 1) * math.exp(-t / tau)
+
+    t10 = optimize.brentq(lambda t: unit(t) - 0.1, 0.0, 0.02)
+    t90 = optimize.brentq(lambda t: unit(t) - 0.9, 0.0, 0.02)
+    assert r["rise_time_s"] == pytest.approx(t90 - t10, abs=1.5 / RATE_HZ)
+    assert r["fall_time_s"] == pytest.approx(t90 - t10, abs=1.5 / RATE_HZ)
 
 
 @pytest.mark.parametrize("fall_lag_s", [0.0, 0.0015])
