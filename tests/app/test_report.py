@@ -12,7 +12,7 @@ from scipy import signal
 
 from app.cli.main import main
 from app.paper_targets import MODAL_TARGETS, STATIC_TARGETS
-from app.protocols import Staircase, Sweep
+from app.protocols import Square, Staircase, Sweep
 from app.recorder import RunRecorder
 from app.report import report
 
@@ -21,8 +21,8 @@ CHANNELS = {"command_v": "V", "amplifier_v": "V", "displacement_um": "um"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _record(path: Path, proto: Staircase | Sweep, disp: np.ndarray, offset_mm: float,
-            preload_n: float, status: str = "complete") -> Path:
+def _record(path: Path, proto: Staircase | Sweep | Square, disp: np.ndarray, offset_mm: float,
+            preload_n: float, status: str = "complete", separations: int = 0) -> Path:
     v = proto.compile(RATE_HZ).pzt_v[:disp.size]  # an aborted run stops early
     meta = {"protocol_config": proto.model_dump(mode="json"), "protocol_kind": proto.kind,
             "offset_mm": offset_mm,
@@ -34,6 +34,8 @@ def _record(path: Path, proto: Staircase | Sweep, disp: np.ndarray, offset_mm: f
             b = min(v.size, a + 1000)
             rec.append(a, {"command_v": v[a:b] / 20, "amplifier_v": v[a:b],
                            "displacement_um": disp[a:b]}, sim_contact=np.ones(b - a, bool))
+        for k in range(separations):
+            rec.add_event("separation", 0.01 * k, 0.01 * k + 0.002, 1.0, "test")
         rec.finish(status, abort_reason="" if status == "complete" else "test abort",
                    sim_truth={"true_preload_n": preload_n})
     return path
@@ -89,6 +91,11 @@ def test_campaign_report_puts_the_twin_beside_the_paper(tmp_path: Path,
                    t.offset_mm, t.preload_n)
     for m in MODAL_TARGETS:
         _sweep(runs / f"sweep_{m.offset_mm:g}.h5", m.fnf_hz, m.offset_mm)
+    square = Square(name="sq", cycles=3)
+    v = square.compile(RATE_HZ).pzt_v
+    _record(runs / "square_0N.h5", square, 1.9 * v, 0.0, 0.0, separations=4)
+    _record(runs / "square_10N.h5", square, 1.7 * v, 0.0, 10.0, separations=0)
+    _record(runs / "square_10N_bad.h5", square, 1.7 * v, 0.0, 10.0, separations=2)
     out = tmp_path / "out"
     assert main(["report", str(runs), "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
@@ -101,6 +108,12 @@ def test_campaign_report_puts_the_twin_beside_the_paper(tmp_path: Path,
     for row, m in zip(summary["campaign"]["modal"], MODAL_TARGETS, strict=True):
         # |H| peaks at f_n·sqrt(1 − 2ζ²) for a single mode
         assert row["twin_fnf_hz"] == pytest.approx(m.fnf_hz * math.sqrt(1 - 2 * zeta**2), rel=0.01)
+    dyn = {row["file"]: row for row in summary["campaign"]["dynamic"]}
+    assert dyn["square_0N.h5"]["separation_events"] == 4
+    assert dyn["square_0N.h5"]["paper_expects_separation"] is True
+    assert dyn["square_0N.h5"]["agrees"] is True
+    assert dyn["square_10N.h5"]["agrees"] is True
+    assert dyn["square_10N_bad.h5"]["agrees"] is False
     names = {Path(p).name for p in summary["campaign"]["figures"]}
     assert names == {"campaign_max_displacement.png", "campaign_fnf.png"}
     assert all(_is_png(Path(p)) for p in summary["campaign"]["figures"])
