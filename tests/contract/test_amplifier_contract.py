@@ -3,8 +3,10 @@
 `AmplifierContract` holds the tests; each backend subclasses it and provides the fixture
 `amp_rig` -> (amplifier, harness). The harness is the device side: it trips the box and sets the
 output the model would produce. Backends: the serial driver against the twin in-process (bytes
-through drivers.serial_link.HandlerPort), the serial driver against the twin served by the rig
-server over a real TCP socket (when sim_device.server is present), and a plain in-process fake.
+through drivers.serial_link.HandlerPort); against the twin served by the rig server's STREAM
+socket in a server thread (pyserial socket://); against the simulated rig in its own process
+(start_embedded: faults through sim control, the output driven by the DAQ's AO through the
+model); and a plain in-process fake.
 """
 
 from __future__ import annotations
@@ -25,8 +27,14 @@ from sim_device.twins.amplifier import AmplifierTwin
 
 
 class AmpHarness(Protocol):
+    #: output voltages this backend's device side can produce, V
+    output_levels_v: tuple[float, ...]
+
     def trip(self, reason: str) -> None: ...
-    def set_output_v(self, output_v: float) -> None: ...
+
+    def set_output_v(self, output_v: float) -> float:
+        """Make the amplifier's output about output_v; return the exact value it should be."""
+        ...
 
 
 class AmplifierContract:
@@ -64,12 +72,13 @@ class AmplifierContract:
         amp.enable()
         assert amp.state().enabled
 
-    @pytest.mark.parametrize("output_v", [0.0, 42.37, 100.0, -12.0])
-    def test_monitor_reports_the_output(self, amp_rig: tuple[Amplifier, AmpHarness],
-                                        output_v: float) -> None:
+    def test_monitor_reports_the_output(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
         amp, harness = amp_rig
-        harness.set_output_v(output_v)
-        assert amp.monitor_v() == pytest.approx(output_v, abs=0.051)
+        assert len(harness.output_levels_v) >= 3
+        for output_v in harness.output_levels_v:
+            expected_v = harness.set_output_v(output_v)
+            # the dialect reports 0.1 V steps: within half a step, plus rounding slack
+            assert amp.monitor_v() == pytest.approx(expected_v, abs=0.051)
 
     def test_slew_limit(self, amp_rig: tuple[Amplifier, AmpHarness]) -> None:
         amp, _ = amp_rig
@@ -93,12 +102,14 @@ class AmplifierContract:
 @dataclass
 class TwinHarness:
     twin: AmplifierTwin
+    output_levels_v: tuple[float, ...] = (0.0, 42.37, 100.0, -12.0)
 
     def trip(self, reason: str) -> None:
         self.twin.trip(reason)
 
-    def set_output_v(self, output_v: float) -> None:
+    def set_output_v(self, output_v: float) -> float:
         self.twin.output_v = output_v
+        return output_v
 
 
 class TestSerialDriverAgainstTwin(AmplifierContract):
@@ -168,12 +179,14 @@ class FakeAmplifier:
 @dataclass
 class FakeHarness:
     amp: FakeAmplifier
+    output_levels_v: tuple[float, ...] = (0.0, 42.37, 100.0, -12.0)
 
     def trip(self, reason: str) -> None:
         self.amp.tripped, self.amp.enabled, self.amp.trip_reason = True, False, reason
 
-    def set_output_v(self, output_v: float) -> None:
+    def set_output_v(self, output_v: float) -> float:
         self.amp.output_v = output_v
+        return output_v
 
 
 class TestInProcessFake(AmplifierContract):
@@ -230,12 +243,14 @@ class ServedHarness:
     """Drives the twin inside the served rig (same process, server thread)."""
 
     twin: AmplifierTwin
+    output_levels_v: tuple[float, ...] = (0.0, 42.37, 100.0, -12.0)
 
     def trip(self, reason: str) -> None:
         self.twin.trip(reason)
 
-    def set_output_v(self, output_v: float) -> None:
+    def set_output_v(self, output_v: float) -> float:
         self.twin.output_v = output_v
+        return output_v
 
 
 class TestSerialDriverOverStreamSocket(AmplifierContract):
@@ -273,3 +288,68 @@ class TestSerialDriverOverStreamSocket(AmplifierContract):
         if not served_amp.link.is_open:
             served_amp.connect()
         yield served_amp, ServedHarness(twin)
+
+
+# ---------------------------------------------------------------- the rig in another process
+
+
+@dataclass
+class ProcessHarness:
+    """The device side through the rig's own endpoints: sim control trips the amplifier, and the
+    DAQ's analog output drives it (AO × gain), as the real rig's wiring does."""
+
+    sim: Any
+    daq: Any
+    gain_v_per_v: float
+    ao_lsb_v: float
+    output_levels_v: tuple[float, ...] = (0.0, 42.37, 100.0)  # the AO is 0–5 V: no negatives
+
+    def trip(self, reason: str) -> None:
+        self.sim.inject_fault("amplifier_trip")
+
+    def set_output_v(self, output_v: float) -> float:
+        ao_v = output_v / self.gain_v_per_v
+        self.daq.write_ao_v("ao0", ao_v)  # the rig settles the model for 10 ms after a write
+        # the AO DAC's 12-bit step: the amplifier sees round(V / LSB) · LSB
+        return round(ao_v / self.ao_lsb_v) * self.ao_lsb_v * self.gain_v_per_v
+
+
+class TestSerialDriverAgainstRigProcess(AmplifierContract):
+    """The unchanged driver against the simulated rig in its own process (start_embedded), over
+    real sockets: serial dialect through the STREAM endpoint, faults through sim control."""
+
+    @pytest.fixture(scope="class")
+    def rig_process(self) -> Iterator[tuple[Any, Any, Any, Any]]:
+        from drivers.config import RigConfig
+        from drivers.daq_twin import TwinDaq
+        from drivers.sim_control import SimControl
+        from sim_device.server import start_embedded
+
+        config = RigConfig()
+        with start_embedded(config, "fast") as rig:
+            ep = rig.endpoints
+            sim = SimControl(ep)
+            sim.connect()
+            daq = TwinDaq(ep, config)
+            daq.connect()
+            cfg = config.amplifier.model_copy(
+                update={"url": f"socket://127.0.0.1:{ep.amplifier_port}", "timeout_s": 2.0})
+            amp = SerialAmplifier(cfg)
+            try:
+                yield config, sim, daq, amp
+            finally:
+                amp.close()
+                daq.close()
+                sim.close()
+
+    @pytest.fixture
+    def amp_rig(self, rig_process: tuple[Any, Any, Any, Any]
+                ) -> Iterator[tuple[Amplifier, AmpHarness]]:
+        config, sim, daq, amp = rig_process
+        if not amp.link.is_open:
+            amp.connect()
+        sim.inject_fault("clear")  # clears a trip (the box stays off) ...
+        amp.enable()               # ... so switch it on again
+        daq.write_ao_v("ao0", 0.0)
+        rng = daq.ao_range("ao0")
+        yield amp, ProcessHarness(sim, daq, config.amplifier.gain_v_per_v, rng.lsb_v)

@@ -3,7 +3,9 @@
 `TorqueToolContract` holds the tests; each backend subclasses it and provides the fixture
 `torque_rig` -> (tool, harness). The harness is the screw side: it tightens the screw to a true
 preload and tells the torque that preload should read (T = K_true·F·d) and the readings' scatter.
-Backends: the serial driver against the twin in-process (both presets), and an in-process fake.
+Backends: the serial driver against the twin in-process (both presets), through the rig server's
+STREAM socket (server thread, both presets), against the simulated rig in its own process
+(start_embedded; the screw tightened through sim control), and an in-process fake.
 """
 
 from __future__ import annotations
@@ -276,3 +278,59 @@ class RigHarness:
 
     def true_torque_nm(self) -> float:
         return self.twin.true_torque_nm()
+
+
+# ---------------------------------------------------------------- the rig in another process
+
+
+@dataclass
+class ProcessHarness:
+    """The screw side through sim control; the true K is the served twin's, which is drawn from
+    the rig's seed — a local twin with the same config and seed draws the same one."""
+
+    sim: Any
+    true_nut_factor: float
+    preload: PreloadConfig
+    rel_scatter: float
+    resolution_nm: float
+    preload_n: float = 0.0
+
+    def tighten_to_n(self, preload_n: float) -> None:
+        self.sim.set_preload_n(preload_n)
+        self.preload_n = preload_n
+
+    def true_torque_nm(self) -> float:
+        return self.true_nut_factor * self.preload_n * self.preload.screw_diameter_m
+
+
+class TestSerialDriverAgainstRigProcess(TorqueToolContract):
+    """The unchanged driver against the simulated rig in its own process (start_embedded)."""
+
+    @pytest.fixture(scope="class")
+    def rig_process(self) -> Iterator[tuple[Any, Any, SerialTorqueTool]]:
+        from drivers.config import RigConfig
+        from drivers.sim_control import SimControl
+        from sim_device.server import start_embedded
+
+        config = RigConfig()
+        with start_embedded(config, "fast") as rig:
+            sim = SimControl(rig.endpoints)
+            sim.connect()
+            cfg = config.torque.model_copy(update={
+                "url": f"socket://127.0.0.1:{rig.endpoints.torque_port}", "timeout_s": 2.0})
+            tool = SerialTorqueTool(cfg)
+            try:
+                yield config, sim, tool
+            finally:
+                tool.close()
+                sim.close()
+
+    @pytest.fixture
+    def torque_rig(self, rig_process: tuple[Any, Any, SerialTorqueTool]
+                   ) -> Iterator[tuple[TorqueTool, TorqueHarness]]:
+        config, sim, tool = rig_process
+        if not tool.link.is_open:
+            tool.connect()
+        k_true = TorqueToolTwin(config.torque, seed=config.sim.seed).true_nut_factor
+        cfg = tool.config
+        yield tool, ProcessHarness(sim, k_true, cfg.preload, cfg.sim.reading_rel_scatter, 0.5e-5)
