@@ -602,8 +602,11 @@ def _write_analysis_datasets(group: h5py.Group, results: dict[str, Any], depth: 
         elif isinstance(value, str):
             group.create_dataset(name, data=value)
         elif isinstance(value, list) and value and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-            group.create_dataset(name, data=np.asarray(value, dtype=np.float64))
+                v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
+                for v in value) and any(v is not None for v in value):
+            # JSON null (a NaN result) back to NaN in the numeric dataset
+            group.create_dataset(name, data=np.asarray(
+                [np.nan if v is None else v for v in value], dtype=np.float64))
         elif value is None:
             group.create_dataset(name, data=np.float64(np.nan))
         if name in group:

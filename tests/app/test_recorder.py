@@ -59,6 +59,7 @@ def test_round_trip_layout_units_metadata(tmp_path: Path) -> None:
         rec.add_event("custom_thing", 0.5, 0.5, 0.0, "x" * 400)
         rec.finish("complete", analysis={"max_displacement_um": np.float64(150.5),
                                          "amplitudes_um": np.array([3.0, 2.0]),
+                                         "half_power_hz": [200.0, float("nan")],
                                          "fit": {"fnf_hz": 214.2}},
                    sim_truth={"true_preload_n": 9.75})
     run = read_run(p)
@@ -75,7 +76,7 @@ def test_round_trip_layout_units_metadata(tmp_path: Path) -> None:
     assert run.attrs["software_version"] == "9.9.9-test"
     assert run.attrs["samples"] == n
     assert run.analysis == {"max_displacement_um": 150.5, "amplitudes_um": [3.0, 2.0],
-                            "fit": {"fnf_hz": 214.2}}
+                            "half_power_hz": [200.0, None], "fit": {"fnf_hz": 214.2}}
     assert run.sim is not None and run.sim["true_preload_n"] == pytest.approx(9.75)
     np.testing.assert_array_equal(run.sim["contact"], np.tile(np.arange(100) % 3 != 0, 12))
     kinds = [e["kind"] for e in run.events]
@@ -98,6 +99,8 @@ def test_round_trip_layout_units_metadata(tmp_path: Path) -> None:
         assert e["analysis/max_displacement_um"][()] == 150.5
         assert e["analysis/max_displacement_um"].attrs["units"] == "um"
         assert e["analysis/fit/fnf_hz"][()] == 214.2
+        hp = e["analysis/half_power_hz"][:]
+        assert hp[0] == 200.0 and np.isnan(hp[1]) and e["analysis/half_power_hz"].attrs["units"] == "Hz"
         assert e["data/displacement_um"].chunks is not None
         assert e["data/displacement_um"].maxshape == (None,)
         assert list(e["segments"]["index"]) == [0, 600]
