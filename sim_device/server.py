@@ -38,6 +38,7 @@ from typing import Any, Literal
 import numpy as np
 import zmq
 import zmq.auth
+import zmq.utils.z85
 from zmq.auth.thread import ThreadAuthenticator
 
 from drivers import wire
@@ -138,10 +139,19 @@ class _AllowList:
     """CURVE credentials provider for ThreadAuthenticator: accept only listed public keys."""
 
     def __init__(self, allowed: set[bytes]) -> None:
-        self.allowed = {zmq.utils.z85.decode(k) if len(k) == 40 else k for k in allowed}
+        self.allowed = {_z85(k) for k in allowed}
 
     def callback(self, domain: str, key: bytes) -> bool:
-        return key in self.allowed
+        return _z85(key) in self.allowed
+
+
+def _z85(key: bytes) -> bytes:
+    """A CURVE public key in its z85 text form (40 bytes) whether given raw (32) or z85."""
+    return zmq.utils.z85.encode(key) if len(key) == 32 else key
+
+
+#: ZAP domain of every CURVE socket of the rig.
+ZAP_DOMAIN = "stagelab"
 
 
 class RigServer:
@@ -219,7 +229,8 @@ class RigServer:
         if curve is not None:
             self._auth = ThreadAuthenticator(self._ctx)
             self._auth.start()
-            self._auth.configure_curve_callback(domain="*", credentials_provider=_AllowList(curve[2]))
+            self._auth.configure_curve_callback(domain=ZAP_DOMAIN,
+                                                credentials_provider=_AllowList(curve[2]))
         kinds = {"daq": zmq.ROUTER, "daq_stream": zmq.ROUTER, "sensor": zmq.ROUTER,
                  "sim_control": zmq.ROUTER, "truth": zmq.XPUB}
         ports = cfg.endpoints.ports()
@@ -232,6 +243,7 @@ class RigServer:
                 s.curve_secretkey = curve[1]
                 s.curve_publickey = curve[0]
                 s.curve_server = True
+                s.zap_domain = ZAP_DOMAIN.encode()
             if name == "daq_stream":
                 s.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 s.setsockopt(zmq.SNDHWM, cfg.sim.fifo_blocks)
