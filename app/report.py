@@ -36,6 +36,8 @@ PRELOAD_MATCH_N = 2.5
 #: The paper's square and triangle tests: "too little" preload (0 N) separates, 10 N does not.
 PAPER_TOO_LITTLE_PRELOAD_N = 1.0
 PAPER_ENOUGH_PRELOAD_N = 10.0
+#: Tolerance of the twin against the paper when the records carry no calibration tolerance, %.
+DEFAULT_TOLERANCE_PCT = 3.0
 
 KEY_RESULTS: dict[str, tuple[str, ...]] = {
     "staircase": ("max_displacement_um", "hysteresis_pct", "linearity_pct", "gain_um_per_v",
@@ -69,6 +71,8 @@ class RunReport:
     figures: list[Path] = field(default_factory=list)
     markdown: Path | None = None
     analysis_error: str = ""
+    #: the stage file's calibration tolerance (stage_config [calibration] tolerance_pct), %
+    calibration_tolerance_pct: float | None = None
 
     def key_results(self) -> dict[str, Any]:
         keys = KEY_RESULTS.get(self.kind, ())
@@ -268,9 +272,12 @@ def report_run(path: Path, out_dir: Path) -> RunReport:
     out_dir.mkdir(parents=True, exist_ok=True)
     pre, unc = _preload(run)
     off = run.metadata.get("offset_mm")
+    cal = (run.metadata.get("stage_config") or {}).get("calibration") or {}
+    tol = cal.get("tolerance_pct") if isinstance(cal, dict) else None
     r = RunReport(file=path, kind=run.protocol_kind, status=run.status, protocol=run.protocol,
                   offset_mm=float(off) if off is not None else None, preload_n=pre,
-                  preload_uncertainty_n=unc, results={})
+                  preload_uncertainty_n=unc, results={},
+                  calibration_tolerance_pct=float(tol) if isinstance(tol, (int, float)) else None)
     try:
         r.results = analyse_record(run)
     except ValueError as exc:
@@ -310,8 +317,22 @@ def _num(v: Any) -> float | None:
     return float(v) if isinstance(v, (int, float)) and math.isfinite(float(v)) else None
 
 
-def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
-    """The twin's figures beside the paper's measured ones (static and modal tables)."""
+def calibration_tolerance_pct(runs: list[RunReport]) -> float:
+    """The model's calibration tolerance the records were made with (the default if none)."""
+    for r in runs:
+        if r.calibration_tolerance_pct is not None:
+            return r.calibration_tolerance_pct
+    return DEFAULT_TOLERANCE_PCT
+
+
+def _within(pct: float | None, tol: float) -> bool | None:
+    return None if pct is None else abs(pct) <= tol
+
+
+def comparison_tables(runs: list[RunReport]) -> dict[str, Any]:
+    """The twin's figures beside the paper's measured ones (static and modal tables), each row
+    judged against the model's calibration tolerance."""
+    tol = calibration_tolerance_pct(runs)
     static_rows = []
     for t in STATIC_TARGETS:
         hits = [r for r in runs if r.kind == "staircase" and r.status == "complete"
@@ -324,6 +345,7 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
             "offset_mm": t.offset_mm, "preload_n": t.preload_n, "paper_measured_um": t.measured_um,
             "paper_simulation_um": t.paper_simulation_um, "twin_um": twin,
             "twin_vs_paper_pct": _pct(twin, t.measured_um),
+            "within_tolerance": _within(_pct(twin, t.measured_um), tol),
             "model_um": next((m for m in model if m is not None), None),
             "runs": [r.file.name for r in hits]})
     modal_rows = []
@@ -338,6 +360,7 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
         modal_rows.append({
             "offset_mm": m.offset_mm, "preload_n": m.preload_n, "paper_fnf_hz": m.fnf_hz,
             "twin_fnf_hz": twin, "twin_vs_paper_pct": _pct(twin, m.fnf_hz),
+            "within_tolerance": _within(_pct(twin, m.fnf_hz), tol),
             "model_fnf_hz": next((x for x in model if x is not None), None),
             "model_fnf_at_0v_hz": next((x for x in model_0v if x is not None), None),
             "bias_v": next((x for x in bias if x is not None), None),
@@ -363,7 +386,8 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, list[dict[str, Any]]]:
             "rise_fall_asymmetry": _num(r.results.get("rise_fall_asymmetry")),
             "paper_expects_separation": expected,
             "agrees": None if expected is None or seen is None else expected == seen})
-    return {"static": static_rows, "modal": modal_rows, "dynamic": dynamic_rows}
+    return {"tolerance_pct": tol, "static": static_rows, "modal": modal_rows,
+            "dynamic": dynamic_rows}
 
 
 def plot_campaign(runs: list[RunReport], out_dir: Path) -> list[Path]:
@@ -417,27 +441,36 @@ def plot_campaign(runs: list[RunReport], out_dir: Path) -> list[Path]:
     return figs
 
 
-def _campaign_markdown(runs: list[RunReport], tables: dict[str, list[dict[str, Any]]],
-                       figs: list[Path]) -> str:
-    lines = ["# Campaign report", "", f"{len(runs)} records. Paper figures: {SOURCE}.", "",
+def _yes_no(v: bool | None) -> str:
+    return "—" if v is None else ("yes" if v else "**no**")
+
+
+def _campaign_markdown(runs: list[RunReport], tables: dict[str, Any], figs: list[Path]) -> str:
+    tol = tables["tolerance_pct"]
+    lines = ["# Campaign report", "", f"{len(runs)} records. Paper figures: {SOURCE}.",
+             f"A row agrees when the twin is within ±{tol:g} % of the paper (the model's "
+             "calibration tolerance).", "",
              "## Static: output at 100 V", "",
-             "| Δy (mm) | preload (N) | paper measured (µm) | twin (µm) | twin vs paper | model (µm) |",
-             "|---|---|---|---|---|---|"]
+             "| Δy (mm) | preload (N) | paper measured (µm) | twin (µm) | twin vs paper "
+             f"| within ±{tol:g} % | model (µm) |",
+             "|---|---|---|---|---|---|---|"]
     for row in tables["static"]:
         pct = row["twin_vs_paper_pct"]
         lines.append(f"| {row['offset_mm']:g} | {row['preload_n']:g} | "
                      f"{row['paper_measured_um']:g} | {_fmt(row['twin_um'])} | "
-                     f"{'—' if pct is None else f'{pct:+.1f} %'} | {_fmt(row['model_um'])} |")
+                     f"{'—' if pct is None else f'{pct:+.1f} %'} | "
+                     f"{_yes_no(row['within_tolerance'])} | {_fmt(row['model_um'])} |")
     lines += ["", "## Modal: first natural frequency at 10 N", "",
               "The paper's FNF is at the 0 V operating point; a sweep measures about its bias "
               "voltage, where the FNF is higher (the model gives both).", "",
-              "| Δy (mm) | paper FNF (Hz) | twin FNF (Hz) | twin vs paper | sweep bias (V) "
-              "| model at bias (Hz) | model at 0 V (Hz) |",
-              "|---|---|---|---|---|---|---|"]
+              "| Δy (mm) | paper FNF (Hz) | twin FNF (Hz) | twin vs paper | within "
+              f"±{tol:g} % | sweep bias (V) | model at bias (Hz) | model at 0 V (Hz) |",
+              "|---|---|---|---|---|---|---|---|"]
     for row in tables["modal"]:
         pct = row["twin_vs_paper_pct"]
         lines.append(f"| {row['offset_mm']:g} | {row['paper_fnf_hz']:g} | "
                      f"{_fmt(row['twin_fnf_hz'])} | {'—' if pct is None else f'{pct:+.1f} %'} | "
+                     f"{_yes_no(row['within_tolerance'])} | "
                      f"{_fmt(row['bias_v'])} | {_fmt(row['model_fnf_hz'])} | "
                      f"{_fmt(row['model_fnf_at_0v_hz'])} |")
     lines += ["", "## Dynamic: square and triangle drives", "",
@@ -453,8 +486,7 @@ def _campaign_markdown(runs: list[RunReport], tables: dict[str, list[dict[str, A
                      f"{_fmt(row['preload_n'])} | {_fmt(row['separation_events'])} | "
                      f"{_fmt(row['amplitude_decay_pct'])} % | {_fmt(row['ringing_hz'])} | "
                      f"{_fmt(row['rise_fall_asymmetry'])} | "
-                     f"{'—' if exp is None else ('yes' if exp else 'no')} | "
-                     f"{'—' if agrees is None else ('yes' if agrees else '**no**')} |")
+                     f"{'—' if exp is None else ('yes' if exp else 'no')} | {_yes_no(agrees)} |")
     lines += ["", "## Runs", "", "| file | kind | status | Δy (mm) | preload (N) | key results |",
               "|---|---|---|---|---|---|"]
     for r in runs:

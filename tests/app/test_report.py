@@ -22,12 +22,14 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def _record(path: Path, proto: Staircase | Sweep | Square, disp: np.ndarray, offset_mm: float,
-            preload_n: float, status: str = "complete", separations: int = 0) -> Path:
+            preload_n: float, status: str = "complete", separations: int = 0,
+            stage_config: dict | None = None) -> Path:
     v = proto.compile(RATE_HZ).pzt_v[:disp.size]  # an aborted run stops early
     meta = {"protocol_config": proto.model_dump(mode="json"), "protocol_kind": proto.kind,
             "offset_mm": offset_mm,
             "preload": {"preload_n": preload_n, "uncertainty_n": 1.0, "method": "nut_factor",
-                        "readings_nm": [0.007]}}
+                        "readings_nm": [0.007]},
+            "stage_config": stage_config or {}}
     with RunRecorder(path, protocol_name=proto.name or proto.kind, channels=CHANNELS,
                      sample_rate_hz=RATE_HZ, metadata=meta, sim=True) as rec:
         for a in range(0, v.size, 1000):
@@ -41,13 +43,14 @@ def _record(path: Path, proto: Staircase | Sweep | Square, disp: np.ndarray, off
     return path
 
 
-def _staircase(path: Path, max_um: float, offset_mm: float, preload_n: float) -> Path:
+def _staircase(path: Path, max_um: float, offset_mm: float, preload_n: float,
+               stage_config: dict | None = None) -> Path:
     proto = Staircase(name=f"stair-{offset_mm:g}-{preload_n:g}", v_max_v=100.0, step_v=20.0,
                       dwell_s=0.02)
     v = proto.compile(RATE_HZ).pzt_v
     rng = np.random.default_rng(int(10 * offset_mm + preload_n))
     return _record(path, proto, max_um / 100.0 * v + rng.normal(0, 0.05, v.size), offset_mm,
-                   preload_n)
+                   preload_n, stage_config=stage_config)
 
 
 def _sweep(path: Path, f_n_hz: float, offset_mm: float) -> Path:
@@ -100,9 +103,12 @@ def test_campaign_report_puts_the_twin_beside_the_paper(tmp_path: Path,
     assert main(["report", str(runs), "--out", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     static = summary["campaign"]["static"]
+    assert summary["campaign"]["tolerance_pct"] == 3.0  # no stage_config: the default
     for row in static[:4]:
         assert row["twin_vs_paper_pct"] == pytest.approx(1.0, abs=0.15)
+        assert row["within_tolerance"] is True
         assert len(row["runs"]) == 1
+    assert static[4]["within_tolerance"] is None
     assert static[4]["twin_um"] is None and static[5]["runs"] == []  # Δy 7 mm not run
     zeta = 0.03
     for row, m in zip(summary["campaign"]["modal"], MODAL_TARGETS, strict=True):
@@ -119,8 +125,20 @@ def test_campaign_report_puts_the_twin_beside_the_paper(tmp_path: Path,
     assert all(_is_png(Path(p)) for p in summary["campaign"]["figures"])
     assert _is_png(out / "sweep_3.5_bode.png")
     md = (out / "report.md").read_text()
-    assert "| 3.5 | 10 | 129.42 |" in md and "+1.0 %" in md
+    assert "| 3.5 | 10 | 129.42 |" in md and "+1.0 % | yes |" in md
     assert md.count("| sweep | complete |") == 3
+
+
+def test_the_records_calibration_tolerance_judges_the_rows(tmp_path: Path) -> None:
+    runs = tmp_path / "c"
+    runs.mkdir()
+    t = STATIC_TARGETS[1]
+    _staircase(runs / "a.h5", 1.01 * t.measured_um, t.offset_mm, t.preload_n,
+               stage_config={"calibration": {"tolerance_pct": 0.5}})
+    tables = report(runs)["campaign"]
+    assert tables["tolerance_pct"] == 0.5
+    assert tables["static"][1]["within_tolerance"] is False  # +1 % is outside ±0.5 %
+    assert (runs / "report" / "report.md").is_file()
 
 
 def test_aborted_run_is_reported_with_its_reason(tmp_path: Path) -> None:
