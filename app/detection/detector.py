@@ -61,6 +61,20 @@ class DetectorConfig(BaseModel):
     quiet_s: float = Field(0.3e-3, ge=2e-5, le=0.1, description="quiet time that ends an event, s")
     learn_gate: float = Field(4.0, ge=1.0, le=100.0, description="|ε| above this is not learned")
     one_step_scale: float = Field(1.5, ge=0.1, le=100.0, description="ε / this joins the score")
+    output_error_tau_s: float = Field(
+        1e-3, ge=5e-5, le=1.0, description="anchoring time of the output-error simulation, s"
+    )
+    output_error_scale: float = Field(1.0, ge=0.1, le=100.0, description="r_oe/σ / this joins the score")
+    impact_scale: float = Field(2.5, ge=0.1, le=100.0, description="|ε| / this joins the score")
+    use_reference: bool = Field(
+        True, description="use the calibrated model with the contact held closed as evidence"
+    )
+    reference_scale: float = Field(1.0, ge=0.1, le=100.0, description="reference score divisor")
+    reference_observer_tau_s: float = Field(
+        2e-3, ge=1e-4, le=10.0,
+        description="time constant of the observer keeping the reference on the measured path, s",
+    )
+    stage_path: str | None = Field(None, description="model config (default configs/stage.toml)")
     warmup_s: float = Field(5e-3, ge=0.0, le=10.0, description="no alarm before this, s")
     excitation_v_per_s: float = Field(
         600.0, gt=0.0, le=1e7, description="mean |dV/dt| above which the input teaches the model"
@@ -133,10 +147,26 @@ class StreamingDetector:
         c[K.C_MATURE] = round(cfg.mature_s * fs_d)
         c[K.C_EXC_ALPHA] = min(1.0, 1.0 / (1e-3 * fs_d))
         c[K.C_EVENT_WEIGHT] = cfg.event_learning_weight
+        c[K.C_OE_GAIN] = min(1.0, 1.0 / (cfg.output_error_tau_s * fs_d))
+        c[K.C_OE_SCALE] = cfg.output_error_scale
+        c[K.C_IMPACT_SCALE] = cfg.impact_scale
+        c[K.C_REF_SCALE] = cfg.reference_scale
+        c[K.C_REF_GAIN] = min(1.0, 1.0 / (cfg.reference_observer_tau_s * fs_d))
+        c[K.C_FS_D] = fs_d
+        self.notes: list[str] = []
+        self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
+        # Rails: a sample within a hundredth of the range of a rail counts as saturated.
+        if context.sensor_range_um is not None:
+            lo, hi = context.sensor_range_um
+            margin = 0.01 * (hi - lo)
+            c[K.C_Y_LOW], c[K.C_Y_HIGH] = lo + margin, hi - margin
+        else:
+            c[K.C_Y_LOW], c[K.C_Y_HIGH] = -math.inf, math.inf
         st_last_excited = -1e9
         self._cfg = c
         st = np.zeros(K.N_STATE)
         st[K.S_S2] = 0.05**2
+        st[K.S_OE_R2] = 0.1**2
         st[K.S_LAST_EXCITED] = st_last_excited
         # Start the evidence RMS at their values for white unit-variance ε:
         # var(v) = 1/(1−λ²); var(g) = Σ(j+1)²λ^{2j} = (1+λ²)/(1−λ²)³.
@@ -146,6 +176,7 @@ class StreamingDetector:
         self._st = st
         self._yh = np.zeros(na)
         self._vh = np.zeros(max(1, nb - 1))
+        self._sh = np.zeros(na)
         self._play = np.zeros(npl)
         self._theta = np.zeros(npar)
         self._p = np.eye(npar) * 1e3
@@ -158,6 +189,29 @@ class StreamingDetector:
         self.keep_trace = False
         self.trace: list[np.ndarray] = []
         self._trace_k = 0
+
+    def _build_reference(self, context: DetectorContext, cfg: DetectorConfig, fs_d: float,
+                         c: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The held-contact reference's arrays (empty, and the evidence off, if unavailable)."""
+        empty = (np.zeros(0), np.zeros(K.N_REF_STATE), np.zeros(0), np.zeros(0), np.zeros(0))
+        if not cfg.use_reference:
+            return empty
+        if context.preload_estimate_n is None:
+            self.notes.append("held-contact reference off: no preload estimate")
+            return empty
+        from app.detection.reference import load_reference
+
+        try:
+            ref = load_reference(fs_d, context.offset_mm or 0.0, context.preload_estimate_n,
+                                 cfg.stage_path)
+        except (OSError, ValueError) as exc:  # no or bad configs/stage.toml: run without it
+            self.notes.append(f"held-contact reference off: {exc}")
+            return empty
+        q = np.zeros(K.N_REF_STATE)
+        q[: ref.state.shape[0]] = ref.state
+        q[K.F_S2] = 0.1**2
+        c[K.C_REF_ON] = 1.0
+        return (ref.params, q, ref.plays, ref.thresholds_v, ref.weights)
 
     # -- helpers ---------------------------------------------------------------------------
     def _time_of_step(self, k: float) -> float:
@@ -174,6 +228,7 @@ class StreamingDetector:
     def _prime(self, y0: float, v0: float) -> None:
         # Start the histories at the first sample so the first predictions are not wild.
         self._st[K.S_Y_PREV] = y0
+        self._st[K.S_OE_Y] = y0
         self._st[K.S_V_PREV] = v0
         self._play[:] = v0
         self._primed = True
@@ -206,9 +261,9 @@ class StreamingDetector:
             self._prime(float(y[0]), float(v[0]))
         n_steps = n // self.decimation + 2
         out = np.zeros((n_steps, K.N_OUT))
-        trace = np.zeros((n_steps if self.keep_trace else 0, 6))
-        n_out = K.run_block(y, v, self._st, self._cfg, self._yh, self._vh, self.radii_v,
-                            self._play, self._theta, self._p, out, trace)
+        trace = np.zeros((n_steps if self.keep_trace else 0, 11))
+        n_out = K.run_block(y, v, self._st, self._cfg, self._yh, self._vh, self._sh, self.radii_v,
+                            self._play, self._theta, self._p, out, trace, *self._ref_arrays)
         if self.keep_trace:
             done = int(self._st[K.S_K]) - self._trace_k
             self._trace_k += done

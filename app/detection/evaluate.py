@@ -24,12 +24,11 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from app.detection.criterion import criterion_check
 from app.detection.detector import DetectorConfig, make_detector
 from app.detection.events import DetectorContext, SeparationEvent
 
@@ -73,8 +72,10 @@ class Case:
             return 0.5 * (SWEEP_START_HZ + self.drive_hz) * self.duration_s
         return float(self.cycles)
 
-    def context(self, amplifier_gain_v_per_v: float, preload_estimate_n: float) -> DetectorContext:
+    def context(self, amplifier_gain_v_per_v: float, preload_estimate_n: float,
+                sensor_range_um: tuple[float, float] | None = None) -> DetectorContext:
         return DetectorContext(
+            sensor_range_um=sensor_range_um,
             offset_mm=self.offset_mm, preload_estimate_n=preload_estimate_n,
             preload_uncertainty_n=0.25 * preload_estimate_n, protocol_kind=self.waveform,
             drive_hz=self.drive_hz, amplitude_v=self.amplitude_v, bias_v=self.bias_v,
@@ -84,7 +85,8 @@ class Case:
 
 SWEEP_START_HZ = 50.0
 STAIRCASE_STEP_V = 10.0
-LEAD_IN_S = 0.01  # the drive starts after this much rest, s (lets the detector settle)
+LEAD_IN_S = 0.02  # ramp from 0 V and hold before the drive starts, s (the detector settles)
+FADE_CYCLES = 3.0  # sine and sweep amplitudes fade in over this many cycles
 
 
 def staircase_period_s(amplitude_v: float, step_rate_hz: float) -> float:
@@ -105,57 +107,120 @@ def waveform_v(case: Case, sample_rate_hz: float) -> np.ndarray:
         ph = (t * f) % 1.0
         v = lo + 2 * a * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
     elif case.waveform == "sine":
-        v = b - a * np.cos(2 * np.pi * f * t)  # starts at the low point: no initial step
+        # The amplitude fades in over FADE_CYCLES (as a protocol would): a sine switched on at
+        # full amplitude starts with a jerk that separates the stage by itself.
+        env = np.minimum(1.0, t * f / FADE_CYCLES)
+        v = b - a * env * np.cos(2 * np.pi * f * t)
     elif case.waveform == "sweep":
-        # linear chirp from SWEEP_START_HZ to drive_hz, starting at the low point
+        # linear chirp from SWEEP_START_HZ to drive_hz, faded in like the sine
         k = (f - SWEEP_START_HZ) / max(case.duration_s, 1e-9)
-        v = b - a * np.cos(2 * np.pi * (SWEEP_START_HZ * t + 0.5 * k * t * t))
+        env = np.minimum(1.0, t * SWEEP_START_HZ / FADE_CYCLES)
+        v = b - a * env * np.cos(2 * np.pi * (SWEEP_START_HZ * t + 0.5 * k * t * t))
     else:  # staircase 0 → 2a → 0 in STAIRCASE_STEP_V steps, one dwell of 1/f per step
         n_up = max(1, int(round(2 * a / STAIRCASE_STEP_V)))
         step = np.floor(t * f).astype(np.int64) % (2 * n_up)
         level = np.where(step < n_up, step + 1, 2 * n_up - step - 1)
         v = lo + level * (2 * a / n_up)
-    lead = np.full(int(round(LEAD_IN_S * sample_rate_hz)), v[0] if n else lo)
+    # Lead-in: from rest at 0 V to the first level by a raised-cosine ramp over the first half of
+    # LEAD_IN_S, then held (the model starts at rest at 0 V; a step would separate by itself).
+    n_lead = int(round(LEAD_IN_S * sample_rate_hz))
+    start_v = float(v[0]) if n else lo
+    ramp = np.minimum(1.0, np.arange(n_lead) / max(1, n_lead // 2))
+    lead = start_v * 0.5 * (1.0 - np.cos(np.pi * ramp))
     return np.concatenate([lead, v])
 
 
-def build_matrix(quick: bool, seed: int = 1) -> list[Case]:
-    """The labelled matrix: waveform × drive × amplitude × preload × offset × noise."""
+def truly_separates(case: Case, plant_factory: PlantFactory, sample_rate_hz: float,
+                    gain_v_per_v: float = 20.0) -> bool:
+    """Ground truth only (for placing the matrix's preloads): does this case ever separate?"""
+    plant = plant_factory(case, sample_rate_hz)
+    out = plant.advance(waveform_v(case, sample_rate_hz) / gain_v_per_v)
+    return bool((~_get(out, "contact").astype(bool)).any())
+
+
+def separation_threshold_n(case: Case, plant_factory: PlantFactory, sample_rate_hz: float,
+                           low_n: float = 0.1, high_n: float = 40.0,
+                           iterations: int = 8) -> float | None:
+    """Bisect the smallest preload at which the case keeps contact throughout (ground truth).
+
+    Returns 0.0 if it does not separate even at low_n, None if it still separates at high_n.
+    """
+    def at(pre: float) -> Case:
+        return replace(case, preload_n=pre, noise_um_rms=0.0)
+
+    if not truly_separates(at(low_n), plant_factory, sample_rate_hz):
+        return 0.0
+    if truly_separates(at(high_n), plant_factory, sample_rate_hz):
+        return None
+    lo, hi = low_n, high_n
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        if truly_separates(at(mid), plant_factory, sample_rate_hz):
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+#: (multiplier of the true threshold, label): far and near on both sides.
+THRESHOLD_LADDER = ((0.4, "far_below"), (0.9, "near_below"), (1.1, "near_above"),
+                    (2.0, "far_above"))
+
+
+def build_matrix(quick: bool, plant_factory: PlantFactory | None = None,
+                 sample_rate_hz: float = 100_000.0, seed: int = 1) -> list[Case]:
+    """The labelled matrix: waveform × drive × amplitude × preload × offset × noise.
+
+    With a plant factory, each drive's true separation threshold is found by bisection on the
+    ground truth (at each offset) and the preloads are placed around it (THRESHOLD_LADDER);
+    without one, a fixed preload ladder is used. The paper's conditions (square and triangle,
+    0 ↔ 100 V at 20 Hz, 0.5 N and 10 N) are always in.
+    """
     offsets = [0.0, 7.0] if quick else [0.0, 3.5, 7.0]
     noises = [0.02, 0.1] if quick else [0.01, 0.02, 0.1]
     cycles_scale = 1 if quick else 4
     cases: list[Case] = []
     s = seed
 
-    def add(wf: Waveform, f: float, a: float, b: float, pre: float, label: str, cyc: int) -> None:
+    def add(wf: Waveform, f: float, a: float, b: float, pre: float, label: str, cyc: int,
+            dys: list[float]) -> None:
         nonlocal s
-        for dy in offsets:
+        for dy in dys:
             for nz in noises:
                 s += 1
                 cases.append(Case(wf, f, a, b, round(pre, 3), dy, nz, cyc * cycles_scale, s, label))
 
     # The paper's conditions: square and triangle at 100 V (0 ↔ 100 V), low preload and 10 N.
-    for wf, f in (("square", 20.0), ("triangle", 20.0)):
-        add(wf, f, 50.0, 50.0, 0.5, "paper_low", 4)
-        add(wf, f, 50.0, 50.0, 10.0, "paper_10n", 4)
-    # Faster squares and triangles over a preload ladder.
-    for wf, f in (("square", 100.0), ("triangle", 100.0)):
-        for pre, label in ((2.0, "far_below"), (20.0, "far_above")):
-            add(wf, f, 50.0, 50.0, pre, label, 10)
-    # Sines around the criterion's threshold (relation 6 with the spec's f_n and mass).
-    sines = [(500.0, 40.0), (300.0, 45.0)] if quick else [(300.0, 45.0), (500.0, 25.0),
-                                                          (500.0, 40.0), (700.0, 20.0)]
-    ladder = [(0.3, "far_below"), (0.8, "near_below"), (1.25, "near_above"), (2.5, "far_above")]
-    for f, a in sines:
-        ctx = DetectorContext(offset_mm=0.0, protocol_kind="sine", drive_hz=f, amplitude_v=a)
-        fmin = criterion_check(ctx).min_preload_n or 0.0
-        for m, label in ladder:
-            add("sine", f, a, 50.0, max(0.2, m * fmin), label, 40)
-    # Sweeps (small amplitude about 50 V, 50 Hz → top) and staircases (10 V steps).
-    add("sweep", 1000.0, 8.0, 50.0, 0.5, "far_below", 20)
-    add("sweep", 1000.0, 8.0, 50.0, 20.0, "far_above", 20)
-    add("staircase", 500.0, 50.0, 50.0, 0.5, "far_below", 2)
-    add("staircase", 500.0, 50.0, 50.0, 10.0, "paper_10n", 2)
+    for wf in ("square", "triangle"):
+        add(wf, 20.0, 50.0, 50.0, 0.5, "paper_low", 4, offsets)
+        add(wf, 20.0, 50.0, 50.0, 10.0, "paper_10n", 4, offsets)
+    # Every waveform around its own threshold.
+    drives: list[tuple[Waveform, float, float, float, int]] = [
+        ("square", 100.0, 20.0, 20.0, 10),
+        ("triangle", 100.0, 50.0, 50.0, 10),
+        ("sine", 300.0, 20.0, 50.0, 30),
+        ("sine", 500.0, 15.0, 50.0, 40),
+        ("sweep", 1000.0, 8.0, 50.0, 20),
+        ("staircase", 500.0, 50.0, 50.0, 2),
+    ]
+    if not quick:
+        drives += [("sine", 200.0, 25.0, 50.0, 20), ("sine", 800.0, 10.0, 50.0, 60),
+                   ("square", 50.0, 10.0, 10.0, 6), ("triangle", 300.0, 30.0, 50.0, 20)]
+    fallback = (0.5, 2.0, 10.0, 20.0)
+    for wf, f, a, b, cyc in drives:
+        for dy in offsets:
+            probe = Case(wf, f, a, b, 0.0, dy, 0.0, cyc * cycles_scale, 0, "probe")
+            thr = (separation_threshold_n(probe, plant_factory, sample_rate_hz)
+                   if plant_factory is not None else None)
+            if thr is None:
+                for pre in fallback:
+                    add(wf, f, a, b, pre, "fixed", cyc, [dy])
+            elif thr == 0.0:
+                add(wf, f, a, b, 0.5, "never_separates", cyc, [dy])
+                add(wf, f, a, b, 10.0, "never_separates", cyc, [dy])
+            else:
+                for m, label in THRESHOLD_LADDER:
+                    add(wf, f, a, b, max(0.05, m * thr), label, cyc, [dy])
     return cases
 
 
@@ -185,6 +250,8 @@ class DaqView:
     sensor_zero_v: float = 0.0
     sensor_ai_low_v: float = -10.0
     sensor_ai_high_v: float = 10.0
+    sensor_range_low_um: float = -50.0
+    sensor_range_high_um: float = 250.0
     monitor_ratio: float = 1.0 / 30.0
     monitor_ai_low_v: float = 0.0
     monitor_ai_high_v: float = 5.0
@@ -201,7 +268,11 @@ class DaqView:
         return self._quantise(pzt_v / self.gain_v_per_v, self.ao_low_v, self.ao_high_v, self.bits)
 
     def displacement_um(self, sensor_um: np.ndarray) -> np.ndarray:
-        volts = sensor_um / self.sensor_um_per_v + self.sensor_zero_v
+
+        # The sensor's output stage saturates at its range ends (the rails), then the AI
+        # converter quantises what it sees.
+        um = np.clip(sensor_um, self.sensor_range_low_um, self.sensor_range_high_um)
+        volts = um / self.sensor_um_per_v + self.sensor_zero_v
         q = self._quantise(volts, self.sensor_ai_low_v, self.sensor_ai_high_v, self.bits)
         return (q - self.sensor_zero_v) * self.sensor_um_per_v
 
@@ -224,6 +295,7 @@ def daq_view_from_rig(rig_path: str | None = None) -> DaqView:
         ao_low_v=ao_rng.low_v, ao_high_v=ao_rng.high_v,
         sensor_um_per_v=rig.sensor.sensitivity_um_per_v, sensor_zero_v=rig.sensor.zero_v,
         sensor_ai_low_v=s_rng.low_v, sensor_ai_high_v=s_rng.high_v,
+        sensor_range_low_um=rig.sensor.range_low_um, sensor_range_high_um=rig.sensor.range_high_um,
         monitor_ratio=rig.amplifier.monitor_ratio, monitor_ai_low_v=m_rng.low_v,
         monitor_ai_high_v=m_rng.high_v, bits=rig.daq.bits,
         gain_v_per_v=rig.amplifier.gain_v_per_v,
@@ -291,14 +363,31 @@ class CaseResult:
     latencies_ms: list[float] = field(default_factory=list)
     alarm_latencies_ms: list[float] = field(default_factory=list)
     missed_longest_ms: list[float] = field(default_factory=list)
+    unobservable: int = 0  # episodes spent mostly with the sensor at a rail
+    saturated_fraction: float = 0.0
 
 
 def score_case(case: Case, events: list[SeparationEvent], contact: np.ndarray,
                sample_rate_hz: float, *, min_separation_s: float, merge_gap_s: float,
-               match_tolerance_s: float) -> CaseResult:
-    """Match the detected events of one case with its true episodes."""
+               match_tolerance_s: float, saturated: np.ndarray | None = None) -> CaseResult:
+    """Match the detected events of one case with its true episodes.
+
+    saturated: per-sample flags of the sensor at a rail; an episode spent mostly there cannot be
+    seen by any sensor-based detector: it is counted apart (`unobservable`), not in the recall.
+    """
     fs = sample_rate_hz
     eps = true_episodes(contact, max(1, int(round(merge_gap_s * fs))))
+    unobservable = 0
+    if saturated is not None and saturated.any():
+        keep = []
+        for ep in eps:
+            if saturated[ep.start:ep.end].mean() > 0.5:
+                unobservable += 1
+            else:
+                keep.append(ep)
+        eps_all, eps = eps, keep
+    else:
+        eps_all = eps
     tol = int(round(match_tolerance_s * fs))
     min_run = int(round(min_separation_s * fs))
     done = [e for e in events if e.complete]
@@ -309,7 +398,8 @@ def score_case(case: Case, events: list[SeparationEvent], contact: np.ndarray,
         return span[0] <= ep.end + tol and span[1] >= ep.start - tol
 
     res = CaseResult(asdict(case), len(eps), 0, 0, len(done), 0, 0, case.n_drive_cycles(),
-                     len(eps) == 0)
+                     len(eps_all) == 0, unobservable=unobservable,
+                     saturated_fraction=float(saturated.mean()) if saturated is not None else 0.0)
     for ep in eps:
         if ep.longest_run < min_run:
             continue
@@ -323,31 +413,41 @@ def score_case(case: Case, events: list[SeparationEvent], contact: np.ndarray,
             res.alarm_latencies_ms.append(max(0.0, (alarm_s * fs - ep.start) / fs * 1e3))
         else:
             res.missed_longest_ms.append(ep.longest_run / fs * 1e3)
-    res.n_true_events = sum(1 for sp in spans if any(overlaps(ep, sp) for ep in eps))
-    if not eps:
+    res.n_true_events = sum(1 for sp in spans if any(overlaps(ep, sp) for ep in eps_all))
+    if not eps_all:
         res.false_alarms = len(done)
     return res
 
 
 def run_case(case: Case, plant_factory: PlantFactory, daq: DaqView, sample_rate_hz: float,
              block_samples: int, config: DetectorConfig | None = None,
-             preload_estimate_n: float | None = None) -> tuple[list[SeparationEvent], np.ndarray]:
-    """Drive one case through the plant and the detector; return (events, true contact)."""
+             preload_estimate_n: float | None = None
+             ) -> tuple[list[SeparationEvent], np.ndarray, np.ndarray]:
+    """Drive one case through the plant and the detector.
+
+    Returns (events, true contact per sample, sensor-at-a-rail flags per sample).
+    """
     plant = plant_factory(case, sample_rate_hz)
     pzt_v = waveform_v(case, sample_rate_hz)
     est = case.preload_n if preload_estimate_n is None else preload_estimate_n
-    det = make_detector(sample_rate_hz, case.context(daq.gain_v_per_v, est), config)
+    ctx = case.context(daq.gain_v_per_v, est,
+                       (daq.sensor_range_low_um, daq.sensor_range_high_um))
+    det = make_detector(sample_rate_hz, ctx, config)
     events: list[SeparationEvent] = []
     contact_parts: list[np.ndarray] = []
+    sat_parts: list[np.ndarray] = []
     for i in range(0, pzt_v.shape[0], block_samples):
         ao = daq.ao(pzt_v[i:i + block_samples])
         out = plant.advance(ao)
         contact_parts.append(_get(out, "contact").astype(bool))
-        y = daq.displacement_um(_get(out, "sensor_um"))
+        sensor_um = _get(out, "sensor_um")
+        sat_parts.append((sensor_um <= daq.sensor_range_low_um)
+                         | (sensor_um >= daq.sensor_range_high_um))
+        y = daq.displacement_um(sensor_um)
         amp = daq.amplifier_v(_get(out, "amplifier_v"))
         events += det.feed(i, ao, y, amp)
     events += det.finish()
-    return events, np.concatenate(contact_parts)
+    return events, np.concatenate(contact_parts), np.concatenate(sat_parts)
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -364,10 +464,11 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
     t0 = time.perf_counter()
     results: list[CaseResult] = []
     for n, case in enumerate(case_list):
-        events, contact = run_case(case, plant_factory, daq, sample_rate_hz, block_samples, config)
+        events, contact, sat = run_case(case, plant_factory, daq, sample_rate_hz, block_samples,
+                                        config)
         results.append(score_case(case, events, contact, sample_rate_hz,
                                   min_separation_s=min_separation_s, merge_gap_s=merge_gap_s,
-                                  match_tolerance_s=match_tolerance_s))
+                                  match_tolerance_s=match_tolerance_s, saturated=sat))
         if progress is not None:
             progress(n + 1, len(case_list))
     scorable = sum(r.n_scorable for r in results)
@@ -414,6 +515,8 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
         "detected_events": n_events,
         "false_alarms": false_alarms,
         "separation_free_cycles": free_cycles,
+        "unobservable_separations": sum(r.unobservable for r in results),
+        "cases_with_sensor_at_a_rail": sum(1 for r in results if r.saturated_fraction > 0),
         "paper_conditions": paper,
         "per_waveform": per_waveform,
         "hardest_cases": [

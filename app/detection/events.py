@@ -57,6 +57,18 @@ class DetectorContext(BaseModel):
         None, description="amplifier gain: PZT volts per AO volt, [0.1, 1000]"
     )
 
+    sensor_range_um: tuple[float, float] | None = Field(
+        None, description="the sensor's range ends (its rails), µm: samples at a rail carry no "
+        "information and are neither learned nor scored",
+    )
+
+    @field_validator("sensor_range_um")
+    @classmethod
+    def _range(cls, v: tuple[float, float] | None) -> tuple[float, float] | None:
+        if v is not None and not (v[0] < v[1]):
+            raise ValueError(f"sensor_range_um: low end {v[0]:g} µm must be below high end {v[1]:g} µm")
+        return v
+
     @field_validator("offset_mm")
     @classmethod
     def _offset(cls, v: float | None) -> float | None:

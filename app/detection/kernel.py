@@ -28,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from app.detection.reference import reference_nudge, reference_resync, reference_step
+
 # Indices into the float state vector `st`.
 S_ACC_Y = 0
 S_ACC_V = 1
@@ -58,7 +60,11 @@ S_EV_STEPS = 25
 S_DV_EWMA = 26  # EWMA of |ΔV| per step, V
 S_LAST_EXCITED = 27  # last step with the input moving
 S_LEARNED = 28  # excited steps learned so far
-N_STATE = 32
+S_ACC_SAT = 29  # raw samples at a rail in the current decimation group
+S_SAT = 30  # steps since the last saturated one
+S_OE_Y = 31  # output-error simulation: displacement, µm
+S_OE_R2 = 32  # EWMA of the output error² in contact, µm²
+N_STATE = 36
 
 # Indices into the float config vector `cfg`.
 C_D = 0  # decimation factor
@@ -83,7 +89,21 @@ C_EXC_HOLD = 18  # steps after the input stopped moving that are still learned (
 C_MATURE = 19  # excited steps learned before any alarm
 C_EXC_ALPHA = 20  # EWMA weight of the |ΔV| average
 C_EVENT_WEIGHT = 21  # learning weight inside events and cooldowns
-N_CFG = 24
+C_Y_LOW = 22  # sensor rails (µm, raw samples at or beyond them mark the step saturated)
+C_Y_HIGH = 23
+C_OE_GAIN = 24  # anchoring gain of the output-error simulation per step
+C_IMPACT_SCALE = 25  # |ε| / this joins the score (two-sided: impacts)
+C_OE_SCALE = 26  # output-error score divisor
+C_REF_ON = 27  # 1: the held-contact reference (calibrated model) is used
+C_REF_SCALE = 28  # reference score divisor
+C_REF_GAIN = 29  # observer gain that keeps the reference on the measured path in contact
+C_FS_D = 30  # decimated rate, Hz
+N_CFG = 32
+
+# The reference's statistics live after its mechanical state (app/detection/reference.py uses
+# indices 0..4).
+F_S2 = 8  # EWMA of the reference residual² in contact, µm²
+N_REF_STATE = 12
 
 # Output event columns (float64 matrix, one row per report).
 O_KIND = 0  # 1 onset, 2 end
@@ -98,7 +118,8 @@ N_OUT = 8
 
 
 @njit(cache=True)
-def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_out, trace, t_i):  # pragma: no cover
+def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, out, n_out,
+          trace, t_i, rp, rq, rz, rr, rw):  # pragma: no cover
     na = int(cfg[C_NA])
     nb = int(cfg[C_NB])
     npl = int(cfg[C_NPLAY])
@@ -132,6 +153,7 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
     phi[na] = dv
     for j in range(1, nb):
         phi[na + j] = vh[j - 1]
+    y_level = y
     y = dy  # from here on the regression target is the step
     # 2. prediction and predictive variance
     yhat = 0.0
@@ -149,6 +171,36 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
         q += phi[i] * pphi[i]
     s2 = max(st[S_S2], cfg[C_S2_FLOOR])
     eps = e / np.sqrt(s2 * (1.0 + q))
+    # Output-error simulation: the same contact model run on its own past steps (not the
+    # measured ones), driven by the input only, and pulled gently towards the measurement
+    # (gain κ per step). While in contact it follows the stage; once the stage flies free or
+    # bounces off the PZT its path leaves the one the drive imposes and r = y − ŷ_sim grows.
+    ds = 0.0
+    for i in range(na):
+        ds += theta[i] * sh[i]
+    for i in range(na, npar):
+        ds += theta[i] * phi[i]
+    kap = cfg[C_OE_GAIN]
+    ysim = st[S_OE_Y] + ds
+    r_oe = y_level - ysim
+    st[S_OE_Y] = ysim + kap * r_oe
+    for i in range(na - 1, 0, -1):
+        sh[i] = sh[i - 1]
+    sh[0] = ds + kap * (dy - ds)
+    s_oe = r_oe / (cfg[C_OE_SCALE] * np.sqrt(max(st[S_OE_R2], cfg[C_S2_FLOOR])))
+    # Held-contact reference (the calibrated model driven by the measured voltage): the measured
+    # output leaves it when the stage leaves the PZT. An observer keeps it on the measured path
+    # while in contact (calibration and preload-estimate errors), never during an event.
+    e_ref = 0.0
+    s_ref = 0.0
+    y_ref = 0.0
+    ref_on = cfg[C_REF_ON] > 0.5
+    if ref_on:
+        y_ref = reference_step(v, rp, rq, rz, rr, rw)
+        e_ref = y_level - y_ref
+        s_ref = e_ref / (cfg[C_REF_SCALE] * np.sqrt(max(rq[F_S2], cfg[C_S2_FLOOR])))
+        if st[S_IN_EVENT] < 0.5 and not sat:
+            reference_nudge(rp, rq, e_ref, cfg[C_REF_GAIN])
     # 4. leaky integrals of the standardised innovation (one-sided evidence)
     leak = cfg[C_LEAK]
     vv = leak * st[S_V] + eps
@@ -159,7 +211,8 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
         st[S_LAST_NONPOS] = k
     sv = np.sqrt(st[S_SV2])
     sg = np.sqrt(st[S_SG2])
-    score = max(vv / sv, gg / sg, eps / cfg[C_EPS_SCALE])
+    score = max(vv / sv, gg / sg, eps / cfg[C_EPS_SCALE], abs(eps) / cfg[C_IMPACT_SCALE], s_oe,
+                s_ref)
     if t_i < trace.shape[0]:
         trace[t_i, 0] = e
         trace[t_i, 1] = eps
@@ -167,7 +220,31 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
         trace[t_i, 3] = gg / sg
         trace[t_i, 4] = y
         trace[t_i, 5] = yhat
+        trace[t_i, 6] = r_oe
+        trace[t_i, 7] = s_oe
+        if trace.shape[1] > 8:
+            trace[t_i, 8] = e_ref
+            trace[t_i, 9] = s_ref
+            trace[t_i, 10] = y_ref
     in_event = st[S_IN_EVENT] > 0.5
+    # A step with the sensor at a rail carries no information: no alarm, no learning, and the
+    # evidence integrators restart once the sensor is back in range.
+    if sat:
+        st[S_SAT] = 0.0
+    else:
+        st[S_SAT] += 1.0
+    # ... and the steps right after it are still computed from saturated history.
+    if st[S_SAT] <= na + 1:
+        vv = 0.0
+        gg = 0.0
+        st[S_V] = 0.0
+        st[S_G] = 0.0
+        st[S_LAST_NONPOS] = k
+        score = 0.0
+        eps = 0.0
+        st[S_OE_Y] = y_level
+        for i in range(na):
+            sh[i] = yh[i]
     warm = (k >= cfg[C_WARM]) and (st[S_LEARNED] >= cfg[C_MATURE])
     # 5. decisions
     if in_event:
@@ -201,6 +278,8 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
             st[S_IN_EVENT] = 0.0
             st[S_V] = 0.0
             st[S_G] = 0.0
+            if ref_on:
+                reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D])
             st[S_LAST_NONPOS] = k
             st[S_COOLDOWN] = cfg[C_COOLDOWN]
     elif warm and score > cfg[C_H_ON]:
@@ -230,7 +309,7 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
     # outlier is learned a little (the model can always recover) but cannot drag the fit.
     # Inside an event (and for a cooldown after it) the weight is scaled down, not to zero: a
     # false alarm caused by a model error must not stop the model from correcting that error.
-    learn = excited
+    learn = excited and (st[S_SAT] > na + 1)
     wscale = 1.0
     if st[S_IN_EVENT] > 0.5 or st[S_COOLDOWN] > 0.0:
         wscale = cfg[C_EVENT_WEIGHT]
@@ -258,6 +337,11 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
         gn = min(gg * gg, gate * gate * st[S_SG2])
         st[S_SV2] = (1.0 - a) * st[S_SV2] + a * vn
         st[S_SG2] = (1.0 - a) * st[S_SG2] + a * gn
+        rn = min(r_oe * r_oe, gate * gate * max(st[S_OE_R2], cfg[C_S2_FLOOR]))
+        st[S_OE_R2] = (1.0 - a) * st[S_OE_R2] + a * rn
+        if ref_on:
+            en = min(e_ref * e_ref, gate * gate * max(rq[F_S2], cfg[C_S2_FLOOR]))
+            rq[F_S2] = (1.0 - a) * rq[F_S2] + a * en
     # shift histories
     for i in range(na - 1, 0, -1):
         yh[i] = yh[i - 1]
@@ -272,11 +356,12 @@ def _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_ou
 
 
 @njit(cache=True)
-def run_block(y_raw, v_raw, st, cfg, yh, vh, radii, play, theta, p_mat, out, trace):  # pragma: no cover
+def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out, trace, rp, rq,
+              rz, rr, rw):  # pragma: no cover
     """Walk one block of raw samples; return the number of event rows written into `out`.
 
-    trace: (n_steps, 6) array filled with e, ε, v/σ_v, g/σ_g, y, ŷ per decimated step when it has
-    rows (diagnostics); pass a (0, 6) array otherwise.
+    trace: (n_steps, 8) array filled with e, ε, v/σ_v, g/σ_g, Δy, Δŷ, r_oe, r_oe score per
+    decimated step when it has rows (diagnostics); pass a (0, 8) array otherwise.
     """
     d = cfg[C_D]
     na = int(cfg[C_NA])
@@ -290,14 +375,18 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, radii, play, theta, p_mat, out, tra
         st[S_ACC_Y] += y_raw[i]
         st[S_ACC_V] += v_raw[i]
         st[S_ACC_N] += 1.0
+        if y_raw[i] <= cfg[C_Y_LOW] or y_raw[i] >= cfg[C_Y_HIGH]:
+            st[S_ACC_SAT] += 1.0
         if st[S_ACC_N] >= d:
+            sat = st[S_ACC_SAT] > 0.0
+            st[S_ACC_SAT] = 0.0
             y = st[S_ACC_Y] / st[S_ACC_N]
             v = st[S_ACC_V] / st[S_ACC_N]
             st[S_ACC_Y] = 0.0
             st[S_ACC_V] = 0.0
             st[S_ACC_N] = 0.0
             # `out` has one row per decimated step of the block: it cannot overflow.
-            n_out = _step(y, v, st, cfg, yh, vh, radii, play, theta, p_mat, phi, pphi, out, n_out,
-                          trace, t_i)
+            n_out = _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, out, n_out,
+                          trace, t_i, rp, rq, rz, rr, rw)
             t_i += 1
     return n_out

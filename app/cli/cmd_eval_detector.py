@@ -1,0 +1,100 @@
+"""`stagelab eval-detector`: score the separation detector against the simulated rig's truth."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from app.cli.common import fail, print_json
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "eval-detector",
+        help="score the live separation detector on a labelled matrix of simulated runs",
+        description="Run a labelled matrix (waveform × drive × amplitude × preload around and far "
+        "from the threshold × offset × sensor noise) through the lumped model in-process, feed "
+        "the detector what the rig's DAQ would deliver, and score it against the ground truth.",
+    )
+    p.add_argument("--quick", action="store_true", help="a smaller matrix (under a minute)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--rig", default=None, help="rig config (default configs/rig.toml)")
+    p.add_argument("--stage", default=None, help="model config (default configs/stage.toml)")
+    p.add_argument("--sample-rate-hz", type=float, default=100_000.0,
+                   help="DAQ sample rate, Hz (default 100000)")
+    p.add_argument("--block-samples", type=int, default=100,
+                   help="samples per block fed to the detector (default 100 = 1 ms at 100 kHz)")
+    p.add_argument("--seed", type=int, default=1, help="first noise seed of the matrix")
+    p.add_argument("--limit", type=int, default=None,
+                   help="run only the first N cases of the matrix (for smoke tests)")
+    p.set_defaults(func=run)
+
+
+def _check_args(args: argparse.Namespace) -> str | None:
+    if not (10_000.0 <= args.sample_rate_hz <= 1_000_000.0):
+        return (f"--sample-rate-hz: Value of {args.sample_rate_hz:g} Hz is not in range "
+                f"[10000, 1e+06] Hz")
+    if not (1 <= args.block_samples <= 1_000_000):
+        return f"--block-samples: Value of {args.block_samples} is not in range [1, 1000000]"
+    if args.limit is not None and args.limit < 1:
+        return f"--limit: Value of {args.limit} is not in range [1, inf)"
+    if args.seed < 0:
+        return f"--seed: Value of {args.seed} is not in range [0, inf)"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    problem = _check_args(args)
+    if problem:
+        return fail(problem)
+    from app.detection import evaluate as ev
+
+    try:
+        daq = ev.daq_view_from_rig(args.rig)
+        factory = ev.model_plant_factory(args.stage)
+    except (OSError, ValueError) as exc:  # config errors name the file, field, value and range
+        return fail(str(exc))
+    cases = ev.build_matrix(args.quick, factory, args.sample_rate_hz, seed=args.seed)
+    if args.limit is not None:
+        cases = cases[: args.limit]
+
+    def progress(done: int, total: int) -> None:
+        if sys.stderr.isatty() and not args.json:
+            print(f"\r  case {done}/{total}", end="", file=sys.stderr, flush=True)
+
+    result = ev.evaluate(cases, factory, daq, sample_rate_hz=args.sample_rate_hz,
+                         block_samples=args.block_samples, progress=progress)
+    result["quick"] = bool(args.quick)
+    if args.json:
+        print_json(result)
+        return 0
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    _print_summary(result)
+    return 0
+
+
+def _fmt(x: Any, unit: str = "") -> str:
+    if x is None:
+        return "n/a"
+    return f"{x:.3f}{unit}" if isinstance(x, float) else f"{x}{unit}"
+
+
+def _print_summary(r: dict[str, Any]) -> None:
+    rules = r["rules"]
+    print(f"detector evaluation: {r['matrix']['cases']} cases, {r['matrix']['simulated_s']} s "
+          f"simulated at {rules['sample_rate_hz']:g} Hz, blocks of {rules['block_samples']} "
+          f"samples ({rules['block_ms']:g} ms), {r['elapsed_s']} s")
+    print(f"  recall (separations >= {rules['min_separation_ms']:g} ms): {_fmt(r['recall'])}"
+          f"  ({r['matched_separations']}/{r['scorable_separations']})")
+    print(f"  precision: {_fmt(r['precision'])}  ({r['detected_events']} events)")
+    print(f"  false alarms per 1e4 cycles without separation: "
+          f"{_fmt(r['false_alarms_per_1e4_cycles'])}  ({r['false_alarms']} in "
+          f"{r['separation_free_cycles']:g} cycles)")
+    print(f"  latency p50 / p99: {_fmt(r['latency_ms_p50'], ' ms')} / "
+          f"{_fmt(r['latency_ms_p99'], ' ms')}  (onset → end of the alarm's block)")
+    print(f"  separations with the sensor at a rail (not scored): {r['unobservable_separations']}")
+    for key, val in r["paper_conditions"].items():
+        print(f"  paper {key}: flagged in {val['runs_flagged']}/{val['runs']} runs "
+              f"(truly separated in {val['runs_truly_separated']})")
