@@ -467,6 +467,8 @@ class RunHandle:
                     break
                 if isinstance(item, SetOffset):
                     offset_mm = item.offset_mm
+                if session.sim and isinstance(item, SetOffset | SetPreload):
+                    self._settle_sim()
                 continue
             result = self._run_one(item, offset_mm, k, len(runs),
                                    extra={"campaign": campaign.name, "campaign_index": k})
@@ -479,6 +481,25 @@ class RunHandle:
             # aborted between runs: say so in the result list
             results.append(RunResult(None, campaign.name, "aborted", reason, kind="campaign"))
         return results
+
+    def _settle_sim(self, settle_s: float = 0.25, rate_hz: float = 20_000.0) -> None:
+        """Let the simulated stage settle after sim control moved the bolt or the screw.
+
+        The twin applies a new offset or preload at once, which rings the stage for about
+        0.1 s (it does not happen on hardware, where turning a screw takes seconds). The rig's
+        clock only runs while a waveform plays, so play settle_s of 0 V (not recorded).
+        """
+        daq = self.engine.session.daq
+        s = self.engine.session
+        daq.configure(AcquisitionConfig(sample_rate_hz=rate_hz, ao_channels=(s.ao_channel,),
+                                        ai_channels=tuple(s.ai_channels),
+                                        block_samples=self.engine.block_samples))
+        n = int(settle_s * rate_hz)
+        daq.load_waveform(np.zeros(n), append=False)
+        daq.start(0)
+        for _ in range(n // max(1, self.engine.block_samples) + 4):
+            if daq.read_block(timeout_s=self.engine.stall_timeout_s) is None:
+                break
 
     def _operator(self, step: SetOffset | SetPreload | Message) -> bool:
         """Carry out an operator step: through sim control on the sim, else ask the operator."""
@@ -683,8 +704,11 @@ class _Streamer:
                     if self.loaded >= self.limit and self.limit < self.n:
                         self._hold_paused()
                         continue
+                    st = s.daq.status()
                     raise _Stop("failed", f"the DAQ ended the waveform at sample {self.acquired} "
-                                f"of {self.n} (underflow: the AO was not loaded far enough ahead)")
+                                f"of {self.n} with {self.loaded} loaded (played "
+                                f"{st.samples_played}, underflow {st.underflow}"
+                                + (f", {st.detail}" if st.detail else "") + ")")
                 self._handle_block(block)
                 if self.h._pause.is_set():
                     if self.limit == self.n:
@@ -771,7 +795,9 @@ class _Streamer:
             self.contact_samples += n
             self.contact_true += int(np.count_nonzero(contact))
         self.rec.append(first, {k: v for k, v in columns.items() if k != "time_s"}, contact)
-        new_events = self._feed_detector(first, command_v, displacement_um, amplifier_v)
+        # Without a monitor channel the detector gets the commanded PZT voltage in its place.
+        det_amp_v = amplifier_v if s.monitor_channel is not None else command_v
+        new_events = self._feed_detector(first, command_v, displacement_um, det_amp_v)
         self._keep(columns, idx)
         self.acquired = first + n
         self.last_command_v = float(command_v[-1])

@@ -75,7 +75,9 @@ class Staircase(_DriveProtocol):
     step_v: Annotated[float, *ranged(0.1, 150.0, "V")] = 10.0
     dwell_s: Annotated[float, *ranged(0.001, 60.0, "s")] = 0.05
     #: Each step's transition is a linear ramp of this duration (the slew the check verifies).
-    step_ramp_s: Annotated[float, *ranged(1e-5, 1.0, "s")] = 0.001
+    #: The default, 5 ms, is about one natural period of the stage (≈ 1/200 Hz): a ramp lasting
+    #: a whole period leaves almost no ringing, so each step settles within its dwell.
+    step_ramp_s: Annotated[float, *ranged(1e-5, 1.0, "s")] = 0.005
     repeats: Annotated[int, *ranged(1, 100, "repeats")] = 1
 
     @model_validator(mode="after")
@@ -318,7 +320,9 @@ class Sweep(_DriveProtocol):
 
     kind: Literal["sweep"] = "sweep"
     mode: Literal["chirp", "stepped"] = "chirp"
-    bias_v: VoltagePzt = 50.0
+    #: A low bias keeps the operating point near the 0 V one of the paper's FNF table (the FNF
+    #: rises with the bias: +0.7 % at 10 V, +4 % at 50 V at Δy = 0, 10 N in the model).
+    bias_v: VoltagePzt = 10.0
     amplitude_v: Annotated[float, *ranged(0.01, 75.0, "V")] = 2.0
     f_start_hz: FrequencyHz = 50.0
     f_stop_hz: FrequencyHz = 1000.0

@@ -1,0 +1,164 @@
+"""`stagelab run` and the whole chain on the simulated rig (embedded rig, fast pace, own ports).
+
+Through protocols → engine → TwinDaq/serial twins → the simulated rig → recorder, detector and
+analysis, compared with the lumped model's own predictions (sim_device.model, pure physics) for
+the same offset and *true* preload:
+- staircase max_displacement_um within 2 % of the static prediction;
+- sweep fnf_hz within 2 % of the modal FNF at the sweep's operating point;
+- separation seen (detector events and/or analysis) in square and triangle at low preload, not
+  at 10 N;
+- an abort in the middle of each protocol leaves a readable record with status "aborted" and the
+  output at 0 V.
+One embedded rig serves the module (started and stopped by the fixture); the CLI test starts its
+own through `--sim`, as a user would.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli.main import main
+from app.config import load_experiment
+from app.engine import RunEngine
+from app.protocols import Sine, Square, Staircase, Sweep, Triangle
+from app.recorder import read_run
+from app.rig_session import RigSession, open_rig
+from sim_device.model.modal import modal
+from sim_device.model.params import load_model_params
+from sim_device.model.statics import static_displacement_um
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def session() -> RigSession:
+    s = open_rig(None, sim=True, pace="fast", sim_offset_mm=0.0, sim_preload_n=10.0, seed=1)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model_params()
+
+
+def _scenario(session: RigSession, offset_mm: float, preload_n: float) -> None:
+    """Set the rig through sim control and let it settle (as a campaign step would)."""
+    session.sim_control.set_offset_mm(offset_mm)
+    session.sim_control.set_preload_n(preload_n)
+    session.read_preload()
+
+
+def _run(session: RigSession, tmp_path: Path, protocol, offset_mm: float, preload_n: float,
+         **kw):
+    from app.protocols import Campaign, SetOffset, SetPreload
+
+    eng = RunEngine(session, tmp_path, **kw)
+    camp = Campaign(items=[SetOffset(offset_mm=offset_mm), SetPreload(preload_n=preload_n),
+                           protocol])
+    (res,) = eng.run(camp)
+    return res
+
+
+def _separated(res) -> int:
+    return max(len(res.events), int(res.results.get("separation_events") or 0))
+
+
+@pytest.mark.parametrize("offset_mm,preload_n", [(0.0, 10.0), (7.0, 0.0)])
+def test_staircase_max_displacement_matches_the_model_within_2_pct(
+        session, model, tmp_path: Path, offset_mm: float, preload_n: float) -> None:
+    res = _run(session, tmp_path, Staircase(), offset_mm, preload_n)
+    assert res.status == "complete", res.abort_reason
+    stage, chain = model
+    predicted = static_displacement_um(stage, chain, offset_mm, preload_n, 100.0)
+    measured = res.results["max_displacement_um"]
+    assert measured == pytest.approx(predicted, rel=0.02)
+    rec = read_run(res.file)
+    assert rec.status == "complete" and rec.sim is not None
+    assert rec.sim["true_preload_n"] == pytest.approx(preload_n)
+
+
+@pytest.mark.parametrize("offset_mm", [0.0, 3.5])
+def test_sweep_fnf_matches_the_models_modal_fnf_within_2_pct(session, model, tmp_path: Path,
+                                                             offset_mm: float) -> None:
+    sweep = Sweep()
+    res = _run(session, tmp_path, sweep, offset_mm, 10.0)
+    assert res.status == "complete", res.abort_reason
+    stage, chain = model
+    predicted = modal(stage, chain, offset_mm, 10.0, sweep.bias_v).fnf_hz
+    assert res.results["fnf_hz"] == pytest.approx(predicted, rel=0.02)
+
+
+@pytest.mark.parametrize("proto", [Square(), Triangle()], ids=["square", "triangle"])
+def test_separation_at_low_preload_and_none_at_10_n(session, tmp_path: Path, proto) -> None:
+    low = _run(session, tmp_path, proto, 0.0, 0.0)
+    enough = _run(session, tmp_path, proto, 0.0, 10.0)
+    # the ground truth, for the failure message only (the detector never sees it)
+    truth = {name: float(np.mean(read_run(r.file).sim["contact"]))
+             for name, r in (("0 N", low), ("10 N", enough))}
+    assert _separated(low) >= 1, (f"no separation flagged at 0 N ({low.status}: "
+                                  f"{low.abort_reason}); true contact fraction {truth}")
+    assert enough.status == "complete", enough.abort_reason
+    assert _separated(enough) == 0, (f"{_separated(enough)} separations flagged at 10 N; "
+                                     f"true contact fraction {truth}")
+
+
+@pytest.mark.parametrize("proto", [Staircase(), Square(), Triangle(), Sine(frequency_hz=50),
+                                   Sweep(sweep_s=1.0)],
+                         ids=["staircase", "square", "triangle", "sine", "sweep"])
+def test_abort_mid_protocol_leaves_an_aborted_record_and_0_v(session, tmp_path: Path,
+                                                             proto) -> None:
+    _scenario(session, 0.0, 10.0)
+    eng = RunEngine(session, tmp_path)
+    n = proto.compile().n_samples
+    handle = eng.start(proto)
+    handle.subscribe(lambda b: handle.abort("mid-run abort") if b.first_sample_index >= n // 2
+                     else None)
+    res = handle.wait(120)
+    assert res.status == "aborted" and res.abort_reason == "mid-run abort"
+    rec = read_run(res.file)
+    assert rec.status == "aborted" and rec.attrs["abort_reason"] == "mid-run abort"
+    assert n // 2 <= rec.data["sample_index"].size < n
+    # the output is at 0 V: the DAQ holds 0 V and the amplifier's output is (near) 0 V
+    assert all(abs(v) < 1e-9 for v in session.daq.status().ao_v.values())
+    assert abs(session.amplifier.state().output_v) < 1.0
+
+
+def test_stagelab_run_json_on_the_sim(tmp_path: Path, capsys, model) -> None:
+    rc = main(["run", "staircase", "--sim", "--sim-preload-n", "10", "--sim-offset-mm", "3.5",
+               "--json", "--out", str(tmp_path), "--set", "protocol.dwell_s=0.03"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    (run,) = out["runs"]
+    assert set(run) >= {"file", "protocol", "status", "results"}
+    assert run["status"] == "complete" and Path(run["file"]).is_file()
+    stage, chain = model
+    predicted = static_displacement_um(stage, chain, 3.5, 10.0, 100.0)
+    assert run["results"]["max_displacement_um"] == pytest.approx(predicted, rel=0.02)
+    assert read_run(run["file"]).metadata["protocol_config"]["dwell_s"] == 0.03
+
+
+def test_stagelab_run_refuses_bad_values_without_a_traceback(tmp_path: Path, capsys) -> None:
+    rc = main(["run", "square", "--sim", "--set", "protocol.frequency_hz=3000",
+               "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "square.toml: protocol.frequency_hz = 3000: Value of 3000 Hz is not in range" in err
+    assert "Traceback" not in err
+    rc = main(["run", "staircase", "--sim", "--set", "hal.pzt_max_v=500", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "hal.pzt_max_v" in err and "500" in err
+    rc = main(["run", "no-such-experiment", "--out", str(tmp_path)])
+    assert rc == 2 and "no such experiment file" in capsys.readouterr().err
+
+
+def test_shipped_files_compile_at_their_rates() -> None:
+    # every shipped experiment compiles (fast, no rig), so the CLI can run each of them
+    for name in ("staircase", "square", "triangle", "sweep"):
+        p = load_experiment(name).protocol
+        c = p.compile()
+        assert c.n_samples > 0 and np.isfinite(c.pzt_v).all()
