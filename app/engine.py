@@ -373,6 +373,7 @@ class RunHandle:
         self._done = threading.Event()
         self._result: RunResult | list[RunResult] | None = None
         self._progress = Progress(0.0, 0.0, 0.0, "", "idle")
+        self._later_s = 0.0  # nominal duration of a campaign's runs after the current one, s
         self._t0 = engine.clock()
         self._thread = threading.Thread(target=self._main, name="stagelab-run", daemon=True)
 
@@ -454,6 +455,7 @@ class RunHandle:
         session = self.engine.session
         results: list[RunResult] = []
         runs = campaign.runs()
+        durations = [r.estimated_duration_s() for r in runs]
         offset_mm: float | None = session.offset_mm()
         k = 0
         for item in campaign.items:
@@ -470,6 +472,7 @@ class RunHandle:
                 if session.sim and isinstance(item, SetOffset | SetPreload):
                     self._settle_sim()
                 continue
+            self._later_s = sum(durations[k + 1:])
             result = self._run_one(item, offset_mm, k, len(runs),
                                    extra={"campaign": campaign.name, "campaign_index": k})
             results.append(result)
@@ -867,6 +870,7 @@ class _Streamer:
         fraction = min(1.0, self.acquired / self.n)
         elapsed = self.eng.clock() - self._t_run0 - self._paused_s
         remaining = (elapsed / fraction - elapsed) if fraction > 0 else self.c.duration_s
+        remaining += self.h._later_s  # the campaign's runs still to come (nominal durations)
         self.h._set(fraction=fraction, remaining_s=max(0.0, remaining),
                     segment=self.c.segment_at(min(self.acquired, self.n - 1)).label)
 
@@ -878,7 +882,11 @@ class _Streamer:
             self.s.daq.safe_stop(ramp_s=ramp_s)
         except DeviceError as exc:
             log.error("safe stop failed: %s; disabling the amplifier", exc)
-            self.s.amplifier.disable()
+            try:
+                self.s.amplifier.disable()
+            except DeviceError as exc2:
+                # Both links are gone: the rig's own watchdog ramps the output (issue 7).
+                log.error("amplifier disable failed too: %s", exc2)
             return
         deadline = self.eng.clock() + ramp_s + 1.0
         while self.eng.clock() < deadline:

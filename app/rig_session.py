@@ -367,13 +367,33 @@ def _open_sim(cfg: RigConfig, pace: str, offset_mm: float | None, preload_n: flo
     rig = start_embedded(cfg, pace=pace)  # type: ignore[arg-type]
     try:
         # the rig bound random loopback ports: connect to what it reports
-        cfg = cfg.model_copy(update={"endpoints": rig.endpoints})
-        session = connect_devices(cfg, sim_control=True)
+        session = connect_devices(cfg.model_copy(update={"endpoints": rig.endpoints}),
+                                  sim_control=True)
     except BaseException:
         rig.stop()
         raise
-    session._closers.append(rig.stop)
     session.embedded = rig
+
+    def stop_embedded() -> None:
+        if session.embedded is not None:
+            session.embedded.stop()
+
+    def reopen(sess: RigSession) -> None:
+        """Reconnect; if the embedded rig process died, start a fresh one first."""
+        if sess.embedded is None or not sess.embedded.alive():
+            if sess.embedded is not None:
+                sess.embedded.stop()
+            sess.embedded = start_embedded(cfg, pace=pace)  # type: ignore[arg-type]
+        fresh = connect_devices(cfg.model_copy(update={"endpoints": sess.embedded.endpoints}),
+                                sim_control=True)
+        sess.rig_config = fresh.rig_config
+        sess.daq, sess.amplifier = fresh.daq, fresh.amplifier
+        sess.sensor, sess.torque = fresh.sensor, fresh.torque
+        sess.sim_control, sess.truth = fresh.sim_control, fresh.truth
+        sess.last_preload = None
+
+    session._closers.append(stop_embedded)
+    session._reopen = reopen
     return session
 
 
@@ -508,6 +528,7 @@ def connect_devices(cfg: RigConfig, *, sim_control: bool) -> RigSession:
         session.daq, session.amplifier = fresh.daq, fresh.amplifier
         session.sensor, session.torque = fresh.sensor, fresh.torque
         session.sim_control, session.truth = fresh.sim_control, fresh.truth
+        session.last_preload = None
 
     return RigSession(cfg, daq=daq, amplifier=amplifier, sensor=sensor, torque=torque,
                       sim_control=ctl, truth=truth, reopen=reopen,

@@ -162,3 +162,47 @@ def test_shipped_files_compile_at_their_rates() -> None:
         p = load_experiment(name).protocol
         c = p.compile()
         assert c.n_samples > 0 and np.isfinite(c.pzt_v).all()
+
+
+def test_reconnect_after_the_rig_process_dies(tmp_path: Path) -> None:
+    s = open_rig(None, sim=True, pace="fast", sim_preload_n=10.0)
+    try:
+        first = s.embedded.pid
+        s.embedded.kill()
+        s.reconnect()  # starts a fresh embedded rig and connects to its new ports
+        assert s.embedded.alive() and s.embedded.pid != first
+        res = RunEngine(s, tmp_path).run(Staircase(dwell_s=0.01))
+        assert res.status == "complete", res.abort_reason
+    finally:
+        s.close()
+
+
+def test_sigint_aborts_the_cli_run_and_leaves_an_aborted_record(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "app.cli.main", "run", "sweep", "--sim", "--json",
+           "--out", str(out), "--set", "protocol.sweep_s=600", "--set", "protocol.repeats=5"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[2])
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("*.h5")):  # the record exists once the run streams
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the run never started"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert proc.returncode == 1, stderr
+    (run,) = json.loads(stdout)["runs"]
+    assert run["status"] == "aborted" and run["abort_reason"] == "interrupted (SIGINT)"
+    rec = read_run(run["file"])
+    assert rec.status == "aborted" and rec.data["sample_index"].size > 0
