@@ -66,10 +66,14 @@ def describe_error(exc: BaseException) -> str:
 
 
 def _address(dev: Any) -> str:
-    for attr in _ADDRESS_ATTRS:
-        value = getattr(dev, attr, None)
-        if value:
-            return str(value)
+    """Where a backend talks to: its own address attribute, or its link's (twin clients)."""
+    for obj in (dev, getattr(dev, "link", None), getattr(dev, "_link", None)):
+        if obj is None:
+            continue
+        for attr in _ADDRESS_ATTRS:
+            value = getattr(obj, attr, None)
+            if isinstance(value, (str, int)) and value:
+                return str(value)
     return "in-process"
 
 
@@ -254,8 +258,13 @@ class ConsoleBackend:
             snap.sim_state = state
             if "offset_mm" in state:
                 snap.offset_mm = float(state["offset_mm"])
-            rows["sim_control"].detail = ", ".join(
-                f"{k}={v}" for k, v in state.items() if k in ("pace", "fault", "faults"))
+            faults = state.get("faults", state.get("fault"))
+            if isinstance(faults, dict):
+                active = [k for k, v in faults.items() if v]
+                faults = ", ".join(active) if active else "none"
+            rows["sim_control"].detail = (f"pace {state.get('pace', '?')} · faults: {faults}"
+                                          if faults is not None else
+                                          f"pace {state.get('pace', '?')}")
         except DeviceError as exc:
             self._fail(snap, rows, "sim_control", exc)
 

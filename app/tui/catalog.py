@@ -32,6 +32,7 @@ RESULT_KEYS = (
     ("fnf_hz", "first natural frequency (Hz)"),
     ("damping_ratio", "damping ratio"),
     ("separation_events", "separation events"),
+    ("detected_separations", "separations detected live"),
     ("amplitudes_um", "per-cycle amplitudes (µm)"),
     ("ringing_hz", "ringing (Hz)"),
 )
@@ -91,7 +92,7 @@ def fmt_value(value: Any) -> str:
     return str(value)
 
 
-def result_lines(results: dict[str, Any]) -> list[tuple[str, str]]:
+def result_lines(results: dict[str, Any], max_lines: int = 16) -> list[tuple[str, str]]:
     """(label, value) for a run's analysis results: the known keys first, then the rest."""
     out = []
     seen = set()
@@ -100,14 +101,15 @@ def result_lines(results: dict[str, Any]) -> list[tuple[str, str]]:
             out.append((label, fmt_value(results[key])))
             seen.add(key)
     for key, value in results.items():
-        if key not in seen:
+        # Then the other scalars; curves and tables belong in the report, not on this screen.
+        if key not in seen and isinstance(value, (int, float, str)) and len(out) < max_lines:
             out.append((key, fmt_value(value)))
     return out
 
 
 def separation_count(results: dict[str, Any], events: list[Any] | None) -> int:
     """Separation events of a run, from its results or from its event list."""
-    value = results.get("separation_events")
+    value = results.get("separation_events", results.get("detected_separations"))
     if isinstance(value, bool):
         return int(value)
     if isinstance(value, (int, float)):

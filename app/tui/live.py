@@ -44,6 +44,9 @@ class LiveEvent:
     end_s: float | None
     severity: float
     detail: str
+    #: The detector reports an event at onset (end_s None) and again when complete, with the
+    #: same event_id; None when the source has no ids (each report is then its own event).
+    event_id: int | None = None
 
     @classmethod
     def from_any(cls, event: Any) -> LiveEvent:
@@ -64,7 +67,9 @@ class LiveEvent:
             detail = ", ".join(f"{k}={_short(v)}" for k, v in list(evidence.items())[:4])
         else:
             detail = str(evidence or "")
-        return cls(start_s=start_s, end_s=end_s, severity=severity, detail=detail)
+        raw_id = get("event_id", None)
+        return cls(start_s=start_s, end_s=end_s, severity=severity, detail=detail,
+                   event_id=None if raw_id is None else int(raw_id))
 
 
 def _short(value: Any) -> str:
@@ -159,6 +164,7 @@ class LiveBuffer:
         self._loop_phase = 0
         self._events: deque[LiveEvent] = deque(maxlen=max_events)
         self._new_events: deque[LiveEvent] = deque(maxlen=max_events)
+        self._event_ids: deque[int] = deque(maxlen=max_events)
         self._version = 0
         self._samples_total = 0
         self._events_total = 0
@@ -183,9 +189,18 @@ class LiveBuffer:
                     self._loop.push(cols[[2, 3]][:, idx])
                 self._loop_phase = int((self._loop_phase - n) % stride)
             for ev in events:
+                if ev.event_id is not None and ev.event_id in self._event_ids:
+                    # The completed version of an event already shown: update it in place.
+                    for i, old in enumerate(self._events):
+                        if old.event_id == ev.event_id:
+                            self._events[i] = ev
+                            break
+                    continue
+                if ev.event_id is not None:
+                    self._event_ids.append(ev.event_id)
                 self._events.append(ev)
                 self._new_events.append(ev)
-            self._events_total += len(events)
+                self._events_total += 1
             self._samples_total += n
             self._version += 1
 
@@ -233,6 +248,7 @@ class LiveBuffer:
             self._loop_phase = 0
             self._events.clear()
             self._new_events.clear()
+            self._event_ids.clear()
             self._events_total = 0
             self._samples_total = 0
             self._version += 1
@@ -253,11 +269,15 @@ def minmax_columns(x: np.ndarray, ys: Iterable[np.ndarray], x_lo: float, x_hi: f
     if x.size == 0 or n_columns <= 0 or not x_hi > x_lo:
         empty = np.zeros(0)
         return np.zeros(0, dtype=np.int64), [(empty, empty) for _ in ys]
-    col = ((x - x_lo) * (n_columns / (x_hi - x_lo))).astype(np.int64)
-    np.clip(col, 0, n_columns - 1, out=col)
-    # x is sorted, so each column is one contiguous run: its start is where col changes.
-    starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])
+    # x is sorted, so each column is one contiguous run of samples: find the runs' starts by
+    # binary search on the column edges (n_columns searches, not a pass over every sample).
+    edges = x_lo + (x_hi - x_lo) * (np.arange(n_columns + 1) / n_columns)
+    bounds = np.searchsorted(x, edges, side="left")
+    bounds[0] = 0
+    bounds[-1] = x.size
+    nonempty = np.flatnonzero(bounds[1:] > bounds[:-1])
+    starts = bounds[nonempty]
     out = []
     for y in ys:
         out.append((np.minimum.reduceat(y, starts), np.maximum.reduceat(y, starts)))
-    return col[starts], out
+    return nonempty.astype(np.int64), out

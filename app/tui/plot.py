@@ -153,6 +153,12 @@ class BraillePlot(Widget):
             c = encode(layer.mask)
             owner[(owner < 0) & (c > 0)] = i
             codes |= c
+        # Blank cells draw nothing, so their colour is free: give each the colour of the cell
+        # before it (forward fill), so a row is a few long runs, not one Segment per gap.
+        filled = owner >= 0
+        idx = np.where(filled, np.arange(w)[None, :], 0)
+        np.maximum.accumulate(idx, axis=1, out=idx)
+        run_owner = np.take_along_axis(owner, idx, axis=1)
         marked = np.zeros(w, dtype=bool)
         for c0, c1 in markers:
             marked[max(0, c0) : min(w, c1 + 1)] = True
@@ -167,14 +173,14 @@ class BraillePlot(Widget):
         if h >= 5:
             labels[(h - 1) // 2] = _fmt((y_lo + y_hi) / 2)
         strips: list[Strip] = []
-        key = owner * 2 + marked[None, :].astype(np.int64)  # run key: colour and marker
+        key = run_owner * 2 + marked[None, :].astype(np.int64)  # run key: colour and marker
         for r in range(h):
             row_text = chars[r].tobytes().decode("utf-32-le")
             gutter = (labels.get(r, "")[: GUTTER - 2]).rjust(GUTTER - 2) + " ┤"
             segs = [Segment(gutter, axis_style)]
             bounds = np.flatnonzero(np.r_[True, key[r, 1:] != key[r, :-1], True])
             for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-                o = int(owner[r, a])
+                o = int(run_owner[r, a])
                 style = styles[o] if o >= 0 else base
                 if marked[a]:
                     style = style + marker_style

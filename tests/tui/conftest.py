@@ -56,3 +56,48 @@ def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:
         asyncio.run(fn(*args, **kwargs))  # type: ignore[arg-type]
 
     return wrapper
+
+
+@pytest.fixture(scope="module")
+def sim_session() -> Iterator[object]:
+    """The embedded simulated rig (its own process, random loopback ports, realtime pace),
+    started once per test module and stopped at its end."""
+    from app.rig_session import open_rig
+
+    session = open_rig(None, sim=True, pace="realtime", seed=1234)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def sim_backend(sim_session: object, tmp_path: Path) -> Iterator[ConsoleBackend]:
+    """A console backend on the embedded sim, reset to Δy 0 mm, preload 10 N, no faults."""
+    from app.engine import RunEngine
+
+    s: object = sim_session
+    ctl = s.sim_control  # type: ignore[attr-defined]
+    ctl.inject_fault("clear")
+    ctl.set_offset_mm(0.0)
+    ctl.set_preload_n(10.0)
+    amp = s.amplifier  # type: ignore[attr-defined]
+    amp.reset_trip()
+    amp.enable()
+    s.read_preload()  # type: ignore[attr-defined]
+    engine = RunEngine(s, tmp_path)  # type: ignore[arg-type]
+    b = ConsoleBackend(s, engine, sim=True, label="embedded sim", out_dir=tmp_path)
+    yield b
+    b.emergency_stop(run_active=True)
+
+
+@pytest.fixture
+def make_sim_app(sim_backend: ConsoleBackend) -> Callable[[], ConsoleApp]:
+    from app.config import load_experiment
+    from app.tui.catalog import protocol_models
+
+    def make() -> ConsoleApp:
+        return ConsoleApp(sim_backend, protocols=protocol_models(),
+                          campaign_loader=lambda p: load_experiment(p).protocol)
+
+    return make

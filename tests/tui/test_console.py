@@ -24,8 +24,12 @@ def _text(app: ConsoleApp, selector: str) -> str:
 
 async def _choose(app: ConsoleApp, pilot: object, kind: str, **values: str) -> ProtocolForm:
     app.query_one("#protocol-select").value = kind  # type: ignore[attr-defined]
-    await wait_for(pilot, lambda: (f := app.form()) is not None and f.kind == kind,  # type: ignore[arg-type]
-                   what=f"the {kind} form")
+    def ready() -> bool:
+        f = app.form()
+        return (f is not None and f.kind == kind and f.is_mounted
+                and all(f.query(f"#in-{spec.name}") for spec in f.specs))
+
+    await wait_for(pilot, ready, what=f"the {kind} form")  # type: ignore[arg-type]
     form = app.form()
     assert form is not None
     for name, text in values.items():
