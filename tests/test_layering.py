@@ -18,7 +18,11 @@ def _imports(path: Path) -> set[str]:
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
+            if node.module in {"drivers", "sim_device", "app"}:
+                # `from drivers import wire` imports the sub-module drivers.wire
+                names.update(f"{node.module}.{a.name}" for a in node.names)
+            else:
+                names.add(node.module)
     return names
 
 
@@ -46,14 +50,49 @@ def test_layer_imports(pkg: str, forbidden: tuple[str, ...]) -> None:
     assert not bad, "layering violated:\n" + "\n".join(bad)
 
 
+def _drivers_imports(path: Path) -> list[tuple[str, str]]:
+    """(module, name) for every `from drivers.X import name` / `import drivers.X` in a file."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    out: list[tuple[str, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(a.name, "*") for a in node.names if a.name.split(".")[0] == "drivers"]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            if node.module == "drivers":
+                out += [(f"drivers.{a.name}", "*") for a in node.names]
+            elif node.module.startswith("drivers."):
+                out += [(node.module, a.name) for a in node.names]
+    return out
+
+
+#: What sim_device may take from drivers: the shared wire messages, the rig configuration, the
+#: typed errors and interface dataclasses -- and, from the device modules, only config models.
+SHARED_MODULES = ("drivers.wire", "drivers.config", "drivers.interfaces", "drivers.errors",
+                  "drivers.myrio.config")
+CONFIG_ONLY_MODULES = ("drivers.amplifier", "drivers.torque", "drivers.sensor", "drivers.preload")
+
+
+def _allowed(module: str, name: str) -> bool:
+    if module in SHARED_MODULES:
+        return True
+    return module in CONFIG_ONLY_MODULES and name.endswith("Config")
+
+
 def test_sim_device_uses_only_wire_and_config_from_drivers() -> None:
-    allowed = ("drivers.wire", "drivers.config", "drivers.interfaces", "drivers.errors")
-    bad = []
-    for f in _files("sim_device"):
-        for name in _imports(f):
-            if (name == "drivers" or name.startswith("drivers.")) and not name.startswith(allowed):
-                bad.append(f"{f.relative_to(ROOT)} imports {name}")
+    bad = [
+        f"{f.relative_to(ROOT)} imports {name} from {module}"
+        for f in _files("sim_device")
+        for module, name in _drivers_imports(f)
+        if not _allowed(module, name)
+    ]
     assert not bad, "\n".join(bad)
+
+
+def test_the_sim_device_rule_catches_a_driver_class(tmp_path: Path) -> None:
+    f = tmp_path / "x.py"
+    f.write_text("from drivers.amplifier import SerialAmplifier, AmplifierConfig\n")
+    found = _drivers_imports(f)
+    assert [_allowed(m, n) for m, n in found] == [False, True]
 
 
 def test_the_rule_catches_a_violation(tmp_path: Path) -> None:
