@@ -54,7 +54,8 @@ class PreloadConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    method: Literal["nut_factor", "calibration_table"] = "nut_factor"
+    method: Literal["nut_factor", "calibration_table"] = Field(
+        default="nut_factor", description="T = K·F·d inverted, or a torque→force table")
     nut_factor: float = Field(
         default=0.2, ge=0.05, le=0.6,
         description="nominal nut factor K (0.2 as received, 0.15 lubricated, 0.3 dry)",

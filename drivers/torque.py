@@ -107,8 +107,9 @@ class TorqueToolConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(default="torque", min_length=1)
-    preset: Literal["mark10", "imada", "custom"] = "mark10"
+    name: str = Field(default="torque", min_length=1, description="device name used in errors")
+    preset: Literal["mark10", "imada", "custom"] = Field(
+        default="mark10", description="dialect preset; unset fields take the preset's values")
     request: str | None = Field(default=None, min_length=1, max_length=16,
                                 description="current-reading request (without terminator)")
     peak_request: str | None = Field(default=None, min_length=1, max_length=16,
@@ -125,9 +126,11 @@ class TorqueToolConfig(BaseModel):
     url: str = Field(default="/dev/ttyUSB1", min_length=1, description="pyserial URL or port name")
     baudrate: int = Field(default=9600, description="bits per second, 8N1")
     timeout_s: float = Field(default=0.5, gt=0.0, le=10.0, description="per-attempt reply timeout, s")
-    retries: int = Field(default=2, ge=0, le=10)
-    preload: PreloadConfig = Field(default_factory=lambda: PreloadConfig())
-    sim: TorqueTwinSettings = Field(default_factory=lambda: TorqueTwinSettings())
+    retries: int = Field(default=2, ge=0, le=10, description="extra attempts after timeout/garbage")
+    preload: PreloadConfig = Field(default_factory=lambda: PreloadConfig(),
+                                   description="how the preload is estimated from torque")
+    sim: TorqueTwinSettings = Field(default_factory=lambda: TorqueTwinSettings(),
+                                    description="the twin's screw and scatter")
 
     @model_validator(mode="before")
     @classmethod
