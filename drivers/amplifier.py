@@ -25,6 +25,7 @@ import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_core import PydanticCustomError
 
 from drivers.errors import DeviceError, DeviceFault, LimitError, ProtocolError, check_range
 from drivers.interfaces import AmplifierState
@@ -34,6 +35,22 @@ from drivers.serial_link import PortFactory, SerialLink, printable
 BAUD_RATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400)
 #: Terminators a config may name (TOML strings: "\r", "\n", "\r\n").
 TERMINATORS = ("\r", "\n", "\r\n")
+
+
+def check_baudrate(v: int) -> int:
+    """Refuse a non-standard baud rate (pydantic error without the 'Value error' prefix)."""
+    if v not in BAUD_RATES:
+        raise PydanticCustomError("baudrate", "not a standard baud rate; allowed: {allowed}",
+                                  {"allowed": ", ".join(str(b) for b in BAUD_RATES)})
+    return v
+
+
+def check_terminator(v: str) -> str:
+    """Refuse a line terminator other than CR, LF or CR LF."""
+    if v not in TERMINATORS:
+        raise PydanticCustomError("terminator", "not a line terminator; allowed: {allowed}",
+                                  {"allowed": '"\\r", "\\n", "\\r\\n"'})
+    return v
 
 
 class AmplifierConfig(BaseModel):
@@ -80,16 +97,12 @@ class AmplifierConfig(BaseModel):
     @field_validator("baudrate")
     @classmethod
     def _baud(cls, v: int) -> int:
-        if v not in BAUD_RATES:
-            raise ValueError(f"Value of {v} is not one of {list(BAUD_RATES)}")
-        return v
+        return check_baudrate(v)
 
     @field_validator("terminator")
     @classmethod
     def _term(cls, v: str) -> str:
-        if v not in TERMINATORS:
-            raise ValueError(f"Value of {v!r} is not one of {list(TERMINATORS)!r}")
-        return v
+        return check_terminator(v)
 
     @property
     def terminator_bytes(self) -> bytes:

@@ -23,8 +23,9 @@ import re
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
-from drivers.amplifier import BAUD_RATES, TERMINATORS
+from drivers.amplifier import check_baudrate, check_terminator
 from drivers.errors import DeviceError, ProtocolError, check_range
 from drivers.interfaces import TorqueReading
 from drivers.preload import PreloadConfig
@@ -152,23 +153,19 @@ class TorqueToolConfig(BaseModel):
     @field_validator("baudrate")
     @classmethod
     def _baud(cls, v: int) -> int:
-        if v not in BAUD_RATES:
-            raise ValueError(f"Value of {v} is not one of {list(BAUD_RATES)}")
-        return v
+        return check_baudrate(v)
 
     @field_validator("reply_terminator", "request_terminator")
     @classmethod
     def _term(cls, v: str | None) -> str | None:
-        if v is not None and v not in TERMINATORS:
-            raise ValueError(f"Value of {v!r} is not one of {list(TERMINATORS)!r}")
-        return v
+        return v if v is None else check_terminator(v)
 
     @field_validator("unit")
     @classmethod
     def _unit(cls, v: str | None) -> str | None:
         if v is not None and unit_key(v) not in UNIT_TO_NM:
-            raise ValueError(f"unit {v!r} is not one of N·m, mN·m, N·cm, cN·m, kgf·cm, ozf·in, "
-                             "lbf·in")
+            raise PydanticCustomError(
+                "unit", "not a torque unit; allowed: N·m, mN·m, N·cm, cN·m, kgf·cm, ozf·in, lbf·in")
         return v
 
     @field_validator("reply_regex")

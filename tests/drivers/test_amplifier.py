@@ -201,8 +201,8 @@ def test_twin_answers_any_bytes_with_one_framed_line(line: bytes) -> None:
     [("gain_v_per_v", 130.0, "less than or equal to 100"),
      ("current_limit_a", 0.0, "greater than 0"),
      ("vlimit_v", 120, "75, 100 or 150"),
-     ("baudrate", 12345, "Value of 12345 is not one of"),
-     ("terminator", "\t", "is not one of"),
+     ("baudrate", 12345, "not a standard baud rate; allowed: 1200, 2400"),
+     ("terminator", "\t", "not a line terminator"),
      ("output_low_v", 10.0, "less than or equal to 0")],
 )
 def test_config_refuses_bad_values_naming_field_and_value(field: str, value: object,

@@ -116,7 +116,7 @@ def test_unit_conversions(unit: str, nm_per_unit: float) -> None:
 
 
 def test_config_validation() -> None:
-    with pytest.raises(ValidationError, match="furlong"):
+    with pytest.raises(ValidationError, match="not a torque unit"):
         TorqueToolConfig(unit="furlong")
     with pytest.raises(ValidationError, match="no \\(\\?P<value>"):
         TorqueToolConfig(preset="custom", request="R", reply_regex=r"(\d+)", unit="Nm",
