@@ -8,7 +8,7 @@
 `--set hal.pzt_max_v=90`, `--set sim.seed=3`). On a terminal a progress bar goes to stderr;
 with --json exactly one JSON object goes to stdout:
 `{"runs": [{"file", "protocol", "status", "abort_reason", "results": {...}}]}`.
-Ctrl-C aborts the run (the output ramps to 0 V and the record says why); a second Ctrl-C is an
+`--dry-run` compiles and checks only (nothing moves, no rig is opened). Ctrl-C aborts the run (the output ramps to 0 V and the record says why); a second Ctrl-C is an
 emergency stop (amplifier disabled at once). Exit code 0 when every run completed, 1 otherwise.
 """
 
@@ -45,7 +45,35 @@ def register(subparsers: Any) -> None:
                    metavar="SECTION.FIELD=VALUE", help="override a config value (repeatable)")
     p.add_argument("--out", default="runs", help="directory for the records (default runs/)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--dry-run", action="store_true",
+                   help="compile and check only (rig limits, criterion); open no rig, move "
+                        "nothing; exit 1 if the checks refuse it")
     p.set_defaults(func=cmd_run)
+
+
+def _dry_run(args: argparse.Namespace, exp: Any, rig_cfg: Any, preload_n: float | None,
+             offset_mm: float | None) -> int:
+    """Compile and check the experiment against the rig config without opening the rig."""
+    from app.protocols import check
+    from app.rig_session import StageCriterion, limits_from_rig_config
+
+    rng = rig_cfg.daq.ao_range(rig_cfg.daq.amplifier_ao_channel)
+    try:
+        model: Any = StageCriterion.load(Path(rig_cfg.sim.stage_params)
+                                         if rig_cfg.sim.stage_params else None)
+    except (OSError, ValueError) as exc:
+        return fail(f"stage parameters: {exc}")
+    rep = check(exp.protocol, limits_from_rig_config(rig_cfg, rng.low_v, rng.high_v),
+                preload_n, model, criterion_policy=exp.run.criterion, offset_mm=offset_mm)
+    if args.json:
+        print_json({"check": rep.as_dict()})
+    else:
+        print(f"{rep.protocol}: {'ok' if rep.ok else 'REFUSED'}, {rep.duration_s:.2f} s, "
+              f"minimum preload {rep.min_preload_n:.2f} N")
+        for item in rep.items:
+            if item.level != "ok":
+                print(f"  {item.level}: {item.message}")
+    return 0 if rep.ok else 1
 
 
 def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
@@ -109,6 +137,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         SimScenario(offset_mm=offset_mm, preload_n=preload_n)
     except ValueError as exc:
         return fail(f"--sim-offset-mm/--sim-preload-n: {exc}")
+    if args.dry_run:
+        return _dry_run(args, exp, rig_cfg, preload_n if args.sim else None, offset_mm)
     try:
         session = open_rig(rig_cfg, sim=True if args.sim else False, pace="fast",
                            sim_offset_mm=offset_mm, sim_preload_n=preload_n, seed=args.seed)

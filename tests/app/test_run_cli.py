@@ -186,7 +186,7 @@ def test_sigint_aborts_the_cli_run_and_leaves_an_aborted_record(tmp_path: Path) 
 
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "app.cli.main", "run", "sweep", "--sim", "--json",
-           "--out", str(out), "--set", "protocol.sweep_s=600", "--set", "protocol.repeats=5"]
+           "--out", str(out), "--set", "protocol.sweep_s=120"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=Path(__file__).resolve().parents[2])
     try:
