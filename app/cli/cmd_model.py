@@ -68,7 +68,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from sim_device.model.calibration import calibrate, render_stage_toml
+    from sim_device.model.calibration import FITTED_FIELDS, calibrate, render_stage_toml
     from sim_device.model.params import ChainParams, load_chain_params
 
     out_path = Path(args.out) if args.out else _default_config()
@@ -86,10 +86,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         "cost": result.cost,
         "all_within_tolerance": result.all_within_tolerance,
         "rows": rows,
-        "fitted": {k: getattr(result.stage, k) for k in (
-            "stage_mass_kg", "stage_linear_stiffness_n_per_um",
-            "stage_cubic_stiffness_n_per_um3", "pzt_free_stroke_um_per_v",
-            "pzt_stiffness_n_per_um", "pzt_mass_kg", "contact_hertz_n_per_um1p5")},
+        "fitted": {k: getattr(result.stage, k) for k in FITTED_FIELDS},
     }
     if args.json:
         print_json(payload)
@@ -157,9 +154,229 @@ def register(subparsers: Any) -> None:
     _register_more(sub, common)
 
 
+def _cmd_min_preload(args: argparse.Namespace) -> int:
+    from sim_device.model.criterion import model_min_preload, paper_min_preload
+
+    stage, _chain = _load(args)
+    if args.fn_hz is not None:
+        r = paper_min_preload(stage, args.drive_hz, args.amplitude_um, args.fn_hz)
+    else:
+        r = model_min_preload(stage, args.offset_mm, args.drive_hz, args.amplitude_um)
+    out = {
+        "min_preload_n": r.min_preload_n,
+        "form": r.form,
+        "drive_hz": r.drive_hz,
+        "amplitude_um": r.amplitude_um,
+        "fn_hz": r.fn_hz,
+        "mass_kg": r.mass_kg,
+        "offset_mm": r.offset_mm,
+        "relation6_n": r.raw_n,
+        "friction_term_n": r.friction_term_n,
+    }
+    if args.json:
+        print_json(out)
+    else:
+        where = f" at Δy = {r.offset_mm:g} mm" if r.offset_mm is not None else ""
+        print(f"minimum preload ({r.form} form{where}): {r.min_preload_n:.3f} N "
+              f"(f_n = {r.fn_hz:.2f} Hz, M = {1000 * r.mass_kg:.2f} g)")
+    return 0
+
+
+def _cmd_separation_threshold(args: argparse.Namespace) -> int:
+    from sim_device.model.separation import separation_threshold
+
+    stage, chain = _load(args)
+    r = separation_threshold(stage, chain, args.offset_mm, args.drive_hz, args.amplitude_um)
+    out = {
+        "threshold_n": r.threshold_n,
+        "criterion_n": r.criterion_n,
+        "difference_pct": (100.0 * (r.threshold_n - r.criterion_n) / r.criterion_n
+                           if r.criterion_n > 0 else None),
+        "offset_mm": r.offset_mm,
+        "drive_hz": r.drive_hz,
+        "amplitude_um": r.amplitude_um,
+        "amplitude_meaning": "interface motion amplitude imposed on the stage in contact "
+                             "(output amplitude / lever); ideal free-stroke drive",
+        "free_stroke_amplitude_um": r.free_stroke_amplitude_um,
+        "drive_voltage_amplitude_v": r.drive_voltage_amplitude_v,
+        "within_amplifier_limits": r.within_amplifier_limits,
+        "simulations": r.simulations,
+    }
+    if args.json:
+        print_json(out)
+    else:
+        print(f"separation threshold (simulated): {r.threshold_n:.3f} N; criterion: "
+              f"{r.criterion_n:.3f} N")
+    return 0
+
+
+def _waveform(args: argparse.Namespace, stage: Any, chain: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    """The amplifier-output voltage waveform asked for, and what it is (before the gain)."""
+    from sim_device.model.separation import free_stroke_gain
+
+    fs = args.sample_rate_hz
+    n = int(round(args.duration_s * fs))
+    if n < 2:
+        raise ValueError(f"duration_s: value of {args.duration_s:g} s gives fewer than 2 samples")
+    t = np.arange(n) / fs
+    phase = (t * args.drive_hz) % 1.0
+    info: dict[str, Any] = {"waveform": args.waveform}
+    if args.amplitude_um is not None:
+        if args.waveform != "sine":
+            raise ValueError("--amplitude-um is for --waveform sine; use --low-v/--high-v")
+        # V_a so that the stage's interface amplitude is A by the linear transfer at the 0 V
+        # operating point (V -> free stroke d_eff·V -> u_s); mean = V_a so the PZT sees 0..2·V_a.
+        gain = abs(free_stroke_gain(stage, args.offset_mm, args.preload_n, args.drive_hz))
+        v_amp = args.amplitude_um / (gain * stage.pzt_free_stroke_um_per_v)
+        low, high = 0.0, 2.0 * v_amp
+        if high > chain.output_high_v:
+            raise ValueError(
+                f"amplitude_um of {args.amplitude_um:g} µm at {args.drive_hz:g} Hz needs "
+                f"{high:.1f} V peak, beyond the amplifier's range [{chain.output_low_v:g}, "
+                f"{chain.output_high_v:g}] V"
+            )
+        volts = v_amp + v_amp * np.sin(2 * np.pi * phase - np.pi / 2)  # starts at 0 V
+        info.update(voltage_amplitude_v=v_amp, mean_v=v_amp)
+    else:
+        if args.low_v is None or args.high_v is None:
+            raise ValueError("give --amplitude-um A, or both --low-v and --high-v")
+        low, high = args.low_v, args.high_v
+        if not low < high:
+            raise ValueError(f"low_v ({low:g} V) must be below high_v ({high:g} V)")
+        for name, v in (("low_v", low), ("high_v", high)):
+            if not chain.output_low_v <= v <= chain.output_high_v:
+                raise ValueError(f"{name}: value of {v:g} V is not in range "
+                                 f"[{chain.output_low_v:g}, {chain.output_high_v:g}] V")
+        if args.waveform == "sine":
+            volts = 0.5 * (low + high) - 0.5 * (high - low) * np.cos(2 * np.pi * phase)
+        elif args.waveform == "square":
+            volts = np.where(phase < 0.5, high, low)
+        else:  # triangle: rising over the first half period, falling over the second
+            volts = low + (high - low) * np.where(phase < 0.5, 2 * phase, 2 - 2 * phase)
+    slew_needed = float(np.max(np.abs(np.diff(volts))) * fs) if args.waveform != "square" else None
+    info.update(low_v=low, high_v=high, slew_needed_v_per_s=slew_needed,
+                slew_limit_v_per_s=chain.current_limit_a / chain.pzt_capacitance_f)
+    return volts, info
+
+
+def _separation_events(contact: np.ndarray) -> int:
+    """Count losses of contact: True -> False transitions."""
+    c = contact.astype(np.int8)
+    return int(np.count_nonzero(np.diff(c) == -1))
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sim_device.model.params import check_range
+    from sim_device.model.timedomain import TimeDomainModel
+
+    stage, chain = _load(args)
+    check_range("duration_s", args.duration_s, 1e-4, 60.0, "s")
+    check_range("drive_hz", args.drive_hz, 0.1, 20_000.0, "Hz")
+    volts, info = _waveform(args, stage, chain)
+    model = TimeDomainModel(stage, chain, args.sample_rate_hz, args.offset_mm, args.preload_n,
+                            seed=args.seed)
+    ao_v = volts / chain.gain_v_per_v
+    out = model.advance(ao_v)
+    in_contact_once = bool(out.contact.any())
+    first = int(np.argmax(out.contact)) if in_contact_once else len(out)
+    payload = {
+        "waveform": args.waveform,
+        "drive_hz": args.drive_hz,
+        "offset_mm": args.offset_mm,
+        "preload_n": args.preload_n,
+        "duration_s": args.duration_s,
+        "sample_rate_hz": args.sample_rate_hz,
+        "separation_events": _separation_events(out.contact),
+        "max_displacement_um": float(np.max(out.displacement_um)),
+        "min_displacement_um": float(np.min(out.displacement_um)),
+        "min_contact_force_n": float(np.min(out.contact_force_n[first:])) if in_contact_once
+        else 0.0,
+        "max_contact_force_n": float(np.max(out.contact_force_n)),
+        "contact_fraction": float(np.mean(out.contact)),
+        "max_amplifier_v": float(np.max(out.amplifier_v)),
+        "min_amplifier_v": float(np.min(out.amplifier_v)),
+        "max_amplifier_current_a": float(np.max(np.abs(out.amplifier_current_a))),
+        "drive": info,
+        "out": args.out,
+    }
+    if args.out:
+        _write_h5(Path(args.out), ao_v, out, payload, args.sample_rate_hz)
+    if args.json:
+        print_json(payload)
+    else:
+        print(f"{args.waveform} {args.drive_hz:g} Hz, Δy = {args.offset_mm:g} mm, "
+              f"F_p = {args.preload_n:g} N: {payload['separation_events']} separation events, "
+              f"max displacement {payload['max_displacement_um']:.2f} µm, min contact force "
+              f"{payload['min_contact_force_n']:.3f} N")
+    return 0
+
+
+def _write_h5(path: Path, ao_v: np.ndarray, out: Any, meta: dict[str, Any], fs: float) -> None:
+    """A minimal HDF5 file of the simulated traces (one dataset per quantity, units as attrs)."""
+    import json
+
+    import h5py
+
+    units = {
+        "amp_input_v": "V", "amplifier_v": "V", "pzt_um": "um", "displacement_um": "um",
+        "sensor_um": "um", "contact": "bool", "contact_force_n": "N",
+        "amplifier_current_a": "A",
+    }
+    with h5py.File(path, "w") as f:
+        g = f.create_group("simulation")
+        g.attrs["NX_class"] = "NXdata"
+        g.attrs["signal"] = "displacement_um"
+        g.attrs["axes"] = "time_s"
+        g.attrs["meta_json"] = json.dumps(
+            {k: v for k, v in meta.items() if k != "drive"} | {"drive": meta["drive"]}, default=str
+        )
+        g.attrs["sample_rate_hz"] = fs
+        t = g.create_dataset("time_s", data=np.arange(len(ao_v)) / fs)
+        t.attrs["units"] = "s"
+        data = {"amp_input_v": ao_v, **{k: getattr(out, k) for k in units if k != "amp_input_v"}}
+        for name, arr in data.items():
+            d = g.create_dataset(name, data=arr, compression="gzip")
+            d.attrs["units"] = units[name]
+
+
 def _register_more(sub: Any, common: Any) -> None:
     """Sub-commands that need the criterion and the time-domain model."""
-    del sub, common
+    p = sub.add_parser("min-preload", help="minimum preload from the no-separation criterion")
+    p.add_argument("--drive-hz", type=_finite("drive-hz"), required=True)
+    p.add_argument("--amplitude-um", type=_finite("amplitude-um"), required=True,
+                   help="actuation amplitude at the interface, µm")
+    p.add_argument("--fn-hz", type=_finite("fn-hz"), default=None,
+                   help="the structure's f_n: the paper's form (else the model's own)")
+    p.add_argument("--offset-mm", type=_finite("offset-mm"), default=0.0)
+    common(p)
+    p.set_defaults(func=_run_guarded(_cmd_min_preload))
+
+    p = sub.add_parser("separation-threshold",
+                       help="smallest preload keeping contact under a sine, by simulation")
+    p.add_argument("--drive-hz", type=_finite("drive-hz"), required=True)
+    p.add_argument("--amplitude-um", type=_finite("amplitude-um"), required=True,
+                   help="interface amplitude the PZT imposes on the stage, µm")
+    p.add_argument("--offset-mm", type=_finite("offset-mm"), default=0.0)
+    common(p)
+    p.set_defaults(func=_run_guarded(_cmd_separation_threshold))
+
+    p = sub.add_parser("simulate", help="time-domain run of the whole chain")
+    p.add_argument("--waveform", choices=["sine", "square", "triangle"], required=True)
+    p.add_argument("--drive-hz", type=_finite("drive-hz"), required=True)
+    p.add_argument("--amplitude-um", type=_finite("amplitude-um"), default=None,
+                   help="sine only: interface amplitude (voltage from the linear transfer)")
+    p.add_argument("--low-v", type=_finite("low-v"), default=None,
+                   help="amplifier output low level, V")
+    p.add_argument("--high-v", type=_finite("high-v"), default=None,
+                   help="amplifier output high level, V")
+    p.add_argument("--preload-n", type=_finite("preload-n"), required=True)
+    p.add_argument("--offset-mm", type=_finite("offset-mm"), required=True)
+    p.add_argument("--duration-s", type=_finite("duration-s"), required=True)
+    p.add_argument("--sample-rate-hz", type=_finite("sample-rate-hz"), default=100_000.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the traces to this HDF5 file")
+    common(p)
+    p.set_defaults(func=_run_guarded(_cmd_simulate))
 
 
-__all__ = ["register", "np"]
+__all__ = ["register"]

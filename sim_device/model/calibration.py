@@ -5,12 +5,12 @@ Fixed first, in closed form, from the criterion example (spec, relation 6):
     F_min = 7.31 N  ->  M ≈ 93.4 g;  k1(Δy=0) = M·(2π·227.64 Hz)²  ≈ 0.191 N/µm
 (227.64 Hz read as the structure alone, no PZT, at Δy = 0 and zero preload).
 
-Then scipy.optimize.least_squares on nine log-parameters — d_eff, k_p, m_p, κ, k1(3.5)/k1(0),
-k1(7)/k1(3.5), k3(0), k3(3.5)/k3(0), k3(7)/k3(3.5) (the ratios bounded >= 1 so the stiffness is
+Then scipy.optimize.least_squares on nine log-parameters — d_eff, k_p, m_p, k_c, k1(3.5)/k1(0),
+k1(7)/k1(3.5), k2(0), k2(3.5)/k2(0), k2(7)/k2(3.5) (the ratios bounded >= 1 so the stiffness is
 monotone in Δy) — against nine relative residuals: the six static outputs (measured, after a
 stepwise 0→100 V rise) and the three FNFs at 10 N. The chain's non-fitted parameters (damping,
-friction, hysteresis) are the documented defaults and enter the statics as they do in the
-time-domain model.
+clearance, hysteresis, the preload path's Hertz coefficient) are the documented defaults and
+enter the statics as they do in the time-domain model.
 """
 
 from __future__ import annotations
@@ -100,23 +100,23 @@ class CalibrationResult:
 
 #: Starting point and bounds of the nine log-parameters (wide, physically plausible).
 _X0 = {
-    "d_um_per_v": 0.25,
-    "kp_n_per_um": 0.8,
-    "mp_kg": 0.03,
-    "kappa": 2.0,
-    "k1_ratio_35": 2.0,
-    "k1_ratio_7": 3.0,
-    "k3_0": 1e-4,
-    "k3_ratio_35": 2.0,
-    "k3_ratio_7": 2.0,
+    "d_um_per_v": 0.5,
+    "kp_n_per_um": 0.1,
+    "mp_kg": 0.05,
+    "kc_n_per_um": 0.3,
+    "k1_ratio_35": 1.5,
+    "k1_ratio_7": 2.0,
+    "k2_0": 1e-4,
+    "k2_ratio_35": 2.0,
+    "k2_ratio_7": 2.0,
 }
 _LO = {
-    "d_um_per_v": 0.05, "kp_n_per_um": 0.01, "mp_kg": 1e-4, "kappa": 1e-3,
-    "k1_ratio_35": 1.0, "k1_ratio_7": 1.0, "k3_0": 1e-8, "k3_ratio_35": 1.0, "k3_ratio_7": 1.0,
+    "d_um_per_v": 0.01, "kp_n_per_um": 1e-3, "mp_kg": 1e-4, "kc_n_per_um": 1e-3,
+    "k1_ratio_35": 1.0, "k1_ratio_7": 1.0, "k2_0": 1e-9, "k2_ratio_35": 1.0, "k2_ratio_7": 1.0,
 }
 _HI = {
-    "d_um_per_v": 5.0, "kp_n_per_um": 1e3, "mp_kg": 1.0, "kappa": 1e4,
-    "k1_ratio_35": 50.0, "k1_ratio_7": 50.0, "k3_0": 1.0, "k3_ratio_35": 1e3, "k3_ratio_7": 1e3,
+    "d_um_per_v": 10.0, "kp_n_per_um": 100.0, "mp_kg": 1.0, "kc_n_per_um": 100.0,
+    "k1_ratio_35": 50.0, "k1_ratio_7": 50.0, "k2_0": 1.0, "k2_ratio_35": 1e6, "k2_ratio_7": 1e6,
 }
 _KEYS = list(_X0)
 
@@ -126,17 +126,17 @@ def _stage_from(x: np.ndarray, template: dict[str, Any]) -> StageParams:
     m = criterion_mass_kg()
     k10 = criterion_stiffness_n_per_um()
     k1 = [k10, k10 * v["k1_ratio_35"], k10 * v["k1_ratio_35"] * v["k1_ratio_7"]]
-    k30 = v["k3_0"]
-    k3 = [k30, k30 * v["k3_ratio_35"], k30 * v["k3_ratio_35"] * v["k3_ratio_7"]]
+    k20 = v["k2_0"]
+    k2 = [k20, k20 * v["k2_ratio_35"], k20 * v["k2_ratio_35"] * v["k2_ratio_7"]]
     return StageParams(
         **template,
         stage_mass_kg=m,
         stage_linear_stiffness_n_per_um=k1,
-        stage_cubic_stiffness_n_per_um3=k3,
+        stage_quadratic_stiffness_n_per_um2=k2,
         pzt_free_stroke_um_per_v=v["d_um_per_v"],
         pzt_stiffness_n_per_um=v["kp_n_per_um"],
         pzt_mass_kg=v["mp_kg"],
-        contact_hertz_n_per_um1p5=v["kappa"],
+        contact_stiffness_n_per_um=v["kc_n_per_um"],
     )
 
 
@@ -170,8 +170,8 @@ def calibrate(
     hi = np.log([_HI[k] for k in _KEYS])
     best = None
     # A few deterministic starts (the problem is small): keep the lowest cost.
-    for scale in (1.0, 0.5, 2.0):
-        start = np.clip(x0 + np.log(scale) * np.array([0, 1, -1, 1, 0, 0, 1, 0, 0]), lo, hi)
+    for scale in (1.0, 0.3, 3.0):
+        start = np.clip(x0 + np.log(scale) * np.array([0, 1, 0, 1, 0, 0, 1, 0, 0]), lo, hi)
         sol = least_squares(residuals, start, bounds=(lo, hi), x_scale=1.0, xtol=1e-12,
                             ftol=1e-12, gtol=1e-12, max_nfev=3000)
         if best is None or sol.cost < best.cost:
@@ -191,11 +191,11 @@ def calibrate(
 FITTED_FIELDS = (
     "stage_mass_kg",
     "stage_linear_stiffness_n_per_um",
-    "stage_cubic_stiffness_n_per_um3",
+    "stage_quadratic_stiffness_n_per_um2",
     "pzt_free_stroke_um_per_v",
     "pzt_stiffness_n_per_um",
     "pzt_mass_kg",
-    "contact_hertz_n_per_um1p5",
+    "contact_stiffness_n_per_um",
 )
 
 

@@ -1,21 +1,26 @@
 """The no-separation criterion (relation 6): the paper's form and the model's own.
 
-Acceleration matching: while in contact, the stage (mass M, restoring force F_s, damping c_s,
-friction F_f) is moved by the actuator; the contact force it needs is
+Acceleration matching: while in contact the stage (mass M, restoring force F_s, damping c_s,
+friction F_f) is moved by the PZT; the contact force it needs is
 
-    F_c(t) = M·ü + c_s·u̇ + F_s(u) + F_f·sgn(u̇).
+    F_c(t) = M·ü + c_s·u̇ + F_s(u) + F_f·sgn(u̇),
 
-For a harmonic interface motion u = x_p + A·sin(ωt) about the preload's operating point x_p
-(F_s(x_p) = F_p) and the linearised spring F_s ≈ F_p + K_t·(u − x_p),
+and contact is lost when F_c would go negative. For a harmonic interface motion of amplitude A
+about the operating point and a linear spring K (f_n = sqrt(K/M)/2π), min F_c = F_p −
+A·|K − M·ω²| − F_f: the paper's F_p,min = M·A·(ω_d² − ω_n²) (c_s = F_f = 0, ω_d > ω_n). The absolute
+value also covers ω_d < ω_n, where the critical instant is the bottom of the stroke.
 
-    min F_c = F_p − A·sqrt((M·ω² − K_t)² + (c_s·ω)²) − F_f,
-
-so contact holds throughout iff F_p >= A·sqrt((M·ω² − K_t)² + (c_s·ω)²) + F_f. With c_s = 0,
-F_f = 0 and ω > ω_n = sqrt(K_t/M) this is exactly the paper's F_p,min = M·A·(ω_d² − ω_n²);
-the absolute value also covers ω < ω_n, where the critical instant is the bottom of the stroke
-(the actuator retracts below the operating point and the spring plus preload must push the stage
-after it). K_t depends on F_p through the operating point (relation 5), so the model's value is
-the fixed point F = g(F), found by bisection (g grows more slowly than F).
+The model's own form (`model_min_preload`) keeps that structure with the model's parameters and
+its hardening spring F_s (mechanics.py), by first-order harmonic balance (describing function):
+- the cycle mean x̄ of the stage drops below the operating point x_p as A grows (the hardening
+  spring's cycle mean <F_s(x̄ + A·sin θ)> exceeds F_s(x̄)), and the linear PZT branch and contact
+  in series (k_ser) then push a little harder: mean contact force F̄ = F_p + k_ser·(x_p − x̄);
+- the spring acts at the fundamental with its describing-function stiffness
+  K_eq = (1/(π·A))·∫ F_s(x̄ + A·sin θ)·sin θ dθ in place of K (K_eq = K for a linear spring);
+- contact holds iff F̄ − A·sqrt((K_eq − M·ω²)² + (c_s·ω)²) − F_f >= 0 (the viscous term
+  matters only near the stage's own resonance).
+With a linear spring and F_f = 0 this is exactly the paper's form with the model's M and f_n.
+The smallest such preload is found by bisection.
 
 "A" is the amplitude of the interface motion the PZT imposes on the stage while in contact
 (output amplitude / lever): the quantity the criterion is about (see separation.py).
@@ -25,6 +30,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from sim_device.model import relations
 from sim_device.model.mechanics import stage_coefficients, stage_damping_n_s_per_m
@@ -44,13 +51,12 @@ def _check_drive(drive_hz: float, amplitude_um: float) -> None:
 @dataclass(frozen=True)
 class CriterionResult:
     min_preload_n: float  # the smallest preload that keeps contact (>= 0)
-    raw_n: float  # the formula's value before the ">= 0" (negative: no preload needed)
+    raw_n: float  # paper: the value before ">= 0"; model: the tangent form M·A·|ωd² − ωn²|
     mass_kg: float
     fn_hz: float  # the structure's natural frequency used (stage alone at the operating point)
     drive_hz: float
     amplitude_um: float
     form: str  # "paper" or "model"
-    damping_term_n: float = 0.0
     friction_term_n: float = 0.0
     offset_mm: float | None = None
 
@@ -69,57 +75,99 @@ def paper_min_preload(
                            amplitude_um, "paper")
 
 
-def required_preload_n(
-    stage: StageParams, offset_mm: float, preload_n: float, drive_hz: float, amplitude_um: float
-) -> tuple[float, float]:
-    """g(F_p): the preload the criterion asks for if the stage sits at F_p's operating point.
+_THETA = (np.arange(64) + 0.5) * (2.0 * np.pi / 64)  # midpoint rule: exact for trig polynomials
+_SIN = np.sin(_THETA)
 
-    Returns (g, K_t) with g = A·sqrt((Mω² − K_t)² + (c_s·ω)²) + F_f.
+
+def _series_n_per_um(stage: StageParams) -> float:
+    """k_ser = 1/(1/k_p + 1/k_c): PZT branch and interface in series."""
+    return 1.0 / (1.0 / stage.pzt_stiffness_n_per_um + 1.0 / stage.contact_stiffness_n_per_um)
+
+
+def mean_position_um(
+    stage: StageParams, offset_mm: float, preload_n: float, amplitude_um: float
+) -> float:
+    """Mean stage position x̄ of a harmonic motion of amplitude A (first-order harmonic balance).
+
+    Solves <F_s(x̄ + A·sin θ)> = F_p + k_ser·(x_p − x̄) by bisection (left minus right grows
+    with x̄).
     """
     coeff = stage_coefficients(stage, offset_mm)
     x_p = coeff.deflection_um(preload_n)
-    kt = coeff.tangent_n_per_um(x_p) * 1e6  # N/m
+    k_ser = _series_n_per_um(stage)
+
+    def excess(x: float) -> float:
+        mean_f = float(np.mean(coeff.force_n(x + amplitude_um * _SIN)))
+        return mean_f - preload_n - k_ser * (x_p - x)
+
+    lo, hi = x_p - amplitude_um - 1.0, x_p
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+def equivalent_stiffness_n_per_um(
+    stage: StageParams, offset_mm: float, mean_um: float, amplitude_um: float
+) -> float:
+    """Describing-function stiffness K_eq = (1/(π·A))·∫ F_s(x̄ + A·sin θ)·sin θ dθ, N/µm."""
+    coeff = stage_coefficients(stage, offset_mm)
+    f = coeff.force_n(mean_um + amplitude_um * _SIN)
+    return float(2.0 * np.mean(f * _SIN) / amplitude_um)
+
+
+def contact_margin_n(
+    stage: StageParams, offset_mm: float, preload_n: float, drive_hz: float, amplitude_um: float
+) -> float:
+    """The smallest contact force over a cycle of amplitude A, N (< 0: the contact opens).
+
+    F̄ − A·sqrt((K_eq − M·ω²)² + (c_s·ω)²) − F_f with the harmonic-balance mean force F̄ and the
+    describing-function stiffness K_eq (module docstring).
+    """
+    coeff = stage_coefficients(stage, offset_mm)
+    x_p = coeff.deflection_um(preload_n)
+    x_mean = mean_position_um(stage, offset_mm, preload_n, amplitude_um)
+    mean_force = preload_n + _series_n_per_um(stage) * (x_p - x_mean)
+    k_eq = equivalent_stiffness_n_per_um(stage, offset_mm, x_mean, amplitude_um) * 1e6
     w = 2.0 * math.pi * drive_hz
-    m = stage.stage_mass_kg
-    cs = stage_damping_n_s_per_m(stage)
-    a_m = amplitude_um * 1e-6
-    return a_m * math.hypot(m * w * w - kt, cs * w) + stage.stage_friction_n, kt * 1e-6
+    c_s = stage_damping_n_s_per_m(stage)
+    swing = amplitude_um * 1e-6 * math.hypot(k_eq - stage.stage_mass_kg * w * w, c_s * w)
+    return mean_force - swing - stage.stage_friction_n
 
 
 def model_min_preload(
     stage: StageParams, offset_mm: float, drive_hz: float, amplitude_um: float
 ) -> CriterionResult:
-    """The criterion with the model's own M, K_t(F_p), c_s and F_f at offset Δy (fixed point)."""
+    """The criterion with the model's own M, F_s(Δy), PZT branch and F_f at Δy (bisection on F_p).
+
+    Also reports fn_hz, the stage-alone frequency at the resulting operating point (relation 5),
+    and raw_n, the paper's tangent form M·A·|ω_d² − ω_n²| with that f_n.
+    """
     _check_drive(drive_hz, amplitude_um)
     hi = stage.max_preload_n
-
-    def h(f: float) -> float:
-        return f - required_preload_n(stage, offset_mm, f, drive_hz, amplitude_um)[0]
-
-    if h(hi) < 0.0:
+    if contact_margin_n(stage, offset_mm, hi, drive_hz, amplitude_um) < 0.0:
         raise ValueError(
             f"the criterion needs more than the largest admissible preload ({hi:g} N) for "
             f"{drive_hz:g} Hz, {amplitude_um:g} µm at Δy = {offset_mm:g} mm"
         )
     lo = 0.0
-    if h(lo) >= 0.0:
+    if contact_margin_n(stage, offset_mm, lo, drive_hz, amplitude_um) >= 0.0:
         f = 0.0
     else:
         for _ in range(100):
             mid = 0.5 * (lo + hi)
-            if h(mid) < 0.0:
+            if contact_margin_n(stage, offset_mm, mid, drive_hz, amplitude_um) < 0.0:
                 lo = mid
             else:
                 hi = mid
         f = hi
-    g, kt = required_preload_n(stage, offset_mm, f, drive_hz, amplitude_um)
-    w = 2.0 * math.pi * drive_hz
+    coeff = stage_coefficients(stage, offset_mm)
+    kt = coeff.tangent_n_per_um(coeff.deflection_um(f))
     m = stage.stage_mass_kg
     fn = relations.natural_frequency_hz(kt, m)
-    undamped = amplitude_um * 1e-6 * abs(m * w * w - kt * 1e6)
-    damping_term = g - stage.stage_friction_n - undamped
-    raw = relations.min_preload_n(m, amplitude_um, drive_hz, fn)
-    del raw
-    return CriterionResult(f, f, m, fn, drive_hz, amplitude_um, "model",
-                           damping_term_n=damping_term, friction_term_n=stage.stage_friction_n,
-                           offset_mm=offset_mm)
+    tangent = abs(relations.min_preload_n(m, amplitude_um, drive_hz, fn))
+    return CriterionResult(f, tangent, m, fn, drive_hz, amplitude_um, "model",
+                           friction_term_n=stage.stage_friction_n, offset_mm=offset_mm)

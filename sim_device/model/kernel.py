@@ -11,11 +11,12 @@ Amplifier (per sub-step): target V* = clamp(g·v_in, V_lo, V_hi) (0 V when disab
     first-order bandwidth, exact for a held target: V' = V + (V* − V)·(1 − e^(−2π·f_bw·dt));
     slew limit into the PZT's capacitance: |V' − V| <= (I_max/C)·dt; current i = C·dV/dt.
 Hysteresis (Prandtl–Ishlinskii, rate independent): z_i <- clamp(z_i, V − r_i, V + r_i),
-    H = w_0·V + Σ w_i·z_i; free stroke x0 = d_eff·H.
+    H = w_0·V + Σ w_i·z_i − H_ref; free stroke x0 = d_eff·H.
 PZT branch (mass m_p): m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p − F_c.
 Contact (unilateral, stiffness k_c set by the preload, Hunt–Crossley-type damping), δ = u_p − u_s:
     F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (the contact cannot pull).
-Stage (mass M): M·ü_s = F_c − (k1·u_s + k3·u_s³) − c_s·u̇_s − F_f·tanh(u̇_s/v_f).
+Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·tanh(u̇_s/v_f),
+    F_s(u) = k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5 (NSM plus the preload path, mechanics.py).
 Integrator: semi-implicit (symplectic) Euler — velocities first, with the linear damping and the
     linearised friction taken implicitly (stable for any dt), then positions with the new
     velocities. Stable for the contact's stiffness at the chosen max step (params.max_step_s).
@@ -33,9 +34,10 @@ from numba import njit
 # Indices into the parameter vector `p` (float64).
 P_DT, P_NSUB, P_GAIN, P_VLO, P_VHI, P_ABW, P_SLEW, P_ENABLED = 0, 1, 2, 3, 4, 5, 6, 7
 P_D, P_LIN, P_KP, P_MP, P_CP, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
-P_M, P_CS, P_K1, P_K3, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
-P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE = 22, 23, 24, 25, 26, 27, 28
-N_PARAMS = 29
+P_M, P_CS, P_K1, P_K2, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
+P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25, 26, 27, 28, 29
+P_KS = 30
+N_PARAMS = 31
 # Indices into the state vector `s` (float64).
 S_VAMP, S_UP, S_VP, S_US, S_VS, S_YSENS = 0, 1, 2, 3, 4, 5
 N_STATE = 6
@@ -72,6 +74,7 @@ def step_block(
     enabled = p[P_ENABLED] > 0.5
     d_eff = p[P_D]
     lin = p[P_LIN]
+    h_ref = p[P_HREF]
     kp = p[P_KP]
     mp = p[P_MP]
     cp = p[P_CP]
@@ -80,7 +83,8 @@ def step_block(
     m_s = p[P_M]
     cs = p[P_CS]
     k1 = p[P_K1]
-    k3 = p[P_K3]
+    k2 = p[P_K2]
+    ks = p[P_KS]
     ff = p[P_FF]
     vf = p[P_VF]
     base = p[P_BASE]
@@ -122,7 +126,7 @@ def step_block(
                     dv = -slew
                 v_amp += dv
                 # Prandtl–Ishlinskii plays on the amplifier output.
-                h = lin * v_amp
+                h = lin * v_amp - h_ref
                 for i in range(n_play):
                     lo_i = v_amp - r[i]
                     hi_i = v_amp + r[i]
@@ -145,7 +149,10 @@ def step_block(
             f_p = kp * (base + x0 - u_p) - fc
             v_p = (mp * v_p / dt + f_p) / (mp / dt + cp)
             # Stage: hardening spring explicit; damping and linearised friction implicit.
-            f_s = fc - (k1 * u_s + k3 * u_s * u_s * u_s)
+            spring = k1 * u_s + k2 * u_s * abs(u_s)
+            if u_s > 0.0:
+                spring += ks * u_s * math.sqrt(u_s)
+            f_s = fc - spring
             th = math.tanh(v_s / vf)
             fr = ff * th
             dfr = ff * (1.0 - th * th) / vf

@@ -2,20 +2,23 @@
 
 All in the interface coordinate (µm at the PZT/stage contact), forces in N.
 
-- NSM restoring force (hardening): F_s(u) = k1(Δy)·u + k3(Δy)·u³, u measured from the stage's
-  unloaded rest position; tangent K_t(u) = k1 + 3·k3·u² (relation 5: K_t = dF/dx).
-- k1(Δy), k3(Δy): monotone piecewise-cubic Hermite (PCHIP, Fritsch–Carlson) interpolation of
-  ln k over the three tested offsets 0, 3.5, 7 mm: smooth (C¹), monotone, positive.
-- Contact: a linear unilateral spring F_c = k_c·max(δ, 0) whose stiffness is Hertz's
-  k = 1.5·κ^(2/3)·F^(1/3) at the static seating force F_p + F_0 (set by the preload screw), so
-  the FNF rises steeply with preload at first and then flattens.
-- PZT hysteresis: Prandtl–Ishlinskii, H(V) = (1 − λ)·V + λ·Σ w_i·play_{r_i}(V), normalised so
-  that the rising branch from 0 reaches H = V_span at V_span (so d_eff is the mean slope) and the
-  widest gap of the 0→V_span→0 loop is `hysteresis_fraction` of the span.
+- Stage restoring force (hardening), u from the stage's unloaded rest position:
+  F_s(u) = k1(Δy)·u + k2(Δy)·u·|u| + κ_s·max(u, 0)^1.5 — the NSM (linear plus a hardening term
+  that grows with the offset) in parallel with the preload path, a Hertz contact (relation 2's
+  K_s in parallel with K_in; its stiffness 1.5·κ_s^(2/3)·F^(1/3) rises steeply at low force and
+  flattens). Tangent K_t(u) = dF_s/du (relation 5).
+- k1(Δy), k2(Δy): monotone piecewise-cubic Hermite (PCHIP, Fritsch–Carlson) interpolation over
+  the three tested offsets 0, 3.5, 7 mm: smooth (C¹), monotone, positive.
+- Interface contact: a linear unilateral spring F_c = k_c·max(δ, 0), δ = u_p − u_s.
+- PZT hysteresis: Prandtl–Ishlinskii, H(V) = (1 − λ)·V + λ·Σ w_i·play_{r_i}(V) − H_ref, starting
+  on the major loop at 0 V (closed at 0 V and at the span), normalised so that the rising branch
+  from 0 reaches H = V_span at V_span (so d_eff is the mean slope) and the widest gap of the
+  0→V_span→0 loop is `hysteresis_fraction` of the span.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,58 +69,59 @@ def pchip_interp(x_nodes: np.ndarray, y_nodes: np.ndarray, x: float) -> float:
 
 @dataclass(frozen=True)
 class StageCoefficients:
-    """The NSM's restoring-force coefficients at one offset Δy."""
+    """The stage's restoring-force law at one offset Δy (interface coordinate, µm; N)."""
 
     offset_mm: float
     k1_n_per_um: float
-    k3_n_per_um3: float
+    k2_n_per_um2: float
+    ks_n_per_um1p5: float
 
     def force_n(self, u_um: float | np.ndarray) -> float | np.ndarray:
-        """F_s(u) = k1·u + k3·u³, N (u from the unloaded rest position, µm)."""
-        return self.k1_n_per_um * u_um + self.k3_n_per_um3 * u_um**3
+        """F_s(u) = k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5, N (u from the unloaded rest, µm)."""
+        u = np.asarray(u_um, dtype=float)
+        up = np.maximum(u, 0.0)
+        out = self.k1_n_per_um * u + self.k2_n_per_um2 * u * np.abs(u) \
+            + self.ks_n_per_um1p5 * up * np.sqrt(up)
+        return float(out) if out.ndim == 0 else out
 
     def tangent_n_per_um(self, u_um: float) -> float:
-        """K_t(u) = dF_s/du = k1 + 3·k3·u², N/µm (relation 5)."""
-        return float(self.k1_n_per_um + 3.0 * self.k3_n_per_um3 * u_um * u_um)
+        """K_t(u) = dF_s/du = k1 + 2·k2·|u| + 1.5·κ_s·sqrt(max(u, 0)), N/µm (relation 5)."""
+        return float(self.k1_n_per_um + 2.0 * self.k2_n_per_um2 * abs(u_um)
+                     + 1.5 * self.ks_n_per_um1p5 * math.sqrt(max(u_um, 0.0)))
 
     def deflection_um(self, force_n: float) -> float:
-        """Invert F_s(u) = F for u >= 0 (Cardano's real root of k3·u³ + k1·u − F = 0), µm."""
+        """Invert F_s(u) = F for u >= 0 (Newton from above: F_s is convex and increasing), µm."""
         if force_n <= 0.0:
             return 0.0
-        a, c = self.k3_n_per_um3, self.k1_n_per_um
-        # Depressed cubic u³ + p·u + q = 0, with p = c/a > 0: one real root.
-        p = c / a
-        q = -force_n / a
-        disc = np.sqrt(q * q / 4.0 + p**3 / 27.0)
-        return float(np.cbrt(-q / 2.0 + disc) + np.cbrt(-q / 2.0 - disc))
+        u = force_n / self.k1_n_per_um  # F_s(u) >= k1·u, so this is at or above the root
+        for _ in range(100):
+            step = (float(self.force_n(u)) - force_n) / self.tangent_n_per_um(u)
+            u -= step
+            if abs(step) <= 1e-14 * max(u, 1e-12):
+                break
+        return float(u)
 
 
 def stage_coefficients(stage: StageParams, offset_mm: float) -> StageCoefficients:
-    """Interpolate k1 and k3 at any offset in [0, 7] mm (monotone PCHIP of ln k)."""
+    """Interpolate k1 and k2 at any offset in [0, 7] mm (monotone PCHIP over 0, 3.5, 7 mm)."""
     check_range("offset_mm", offset_mm, OFFSET_MIN_MM, OFFSET_MAX_MM, "mm")
     xs = np.asarray(TESTED_OFFSETS_MM)
-    k1 = np.exp(pchip_interp(xs, np.log(stage.stage_linear_stiffness_n_per_um), offset_mm))
-    k3 = np.exp(pchip_interp(xs, np.log(stage.stage_cubic_stiffness_n_per_um3), offset_mm))
-    return StageCoefficients(float(offset_mm), float(k1), float(k3))
+    k1 = pchip_interp(xs, np.asarray(stage.stage_linear_stiffness_n_per_um), offset_mm)
+    k2 = pchip_interp(xs, np.asarray(stage.stage_quadratic_stiffness_n_per_um2), offset_mm)
+    return StageCoefficients(float(offset_mm), float(k1), float(k2),
+                             stage.preload_path_hertz_n_per_um1p5)
 
 
-def contact_stiffness_n_per_um(stage: StageParams, preload_n: float) -> float:
-    """Contact stiffness set by the preload: k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3), N/µm.
-
-    Hertz's k = dF/dδ = 1.5·κ^(2/3)·F^(1/3) evaluated at the static seating force F_p + F_0
-    (F_0: residual seating force of the assembled, untightened joint), then held constant while
-    the stage moves: the contact is a linear unilateral spring F_c = k_c·max(δ, 0) about the
-    preload's seating (docs/model.md: why not the instantaneous Hertz law).
-    """
-    f = max(preload_n, 0.0) + stage.contact_seating_force_n
-    return float(1.5 * stage.contact_hertz_n_per_um1p5 ** (2.0 / 3.0) * f ** (1.0 / 3.0))
+def contact_stiffness_n_per_um(stage: StageParams) -> float:
+    """The interface's stiffness k_c (linear, unilateral), N/µm."""
+    return stage.contact_stiffness_n_per_um
 
 
-def contact_compression_um(stage: StageParams, preload_n: float, force_n: float) -> float:
-    """δ = F/k_c(F_p), µm (0 for F <= 0): the linear unilateral contact at preload F_p."""
+def contact_compression_um(stage: StageParams, force_n: float) -> float:
+    """δ = F/k_c, µm (0 for F <= 0)."""
     if force_n <= 0.0:
         return 0.0
-    return float(force_n / contact_stiffness_n_per_um(stage, preload_n))
+    return float(force_n / stage.contact_stiffness_n_per_um)
 
 
 def stage_damping_n_s_per_m(stage: StageParams) -> float:
@@ -139,41 +143,58 @@ def pzt_damping_n_s_per_m(stage: StageParams) -> float:
 
 @dataclass(frozen=True)
 class Hysteresis:
-    """Play thresholds r_i (V) and weights (already including λ), plus the linear weight."""
+    """Prandtl–Ishlinskii operator: play thresholds r_i (V), weights (λ included), linear weight.
+
+    H(V) = w_0·V + Σ w_i·z_i − H_ref with plays z_i <- clamp(z_i, V − r_i, V + r_i). The plays
+    start at z_i = r_i — the state at 0 V after the 0→span→0 major loop (a cycled actuator) — and
+    H_ref = Σ w_i·r_i, so H(0) = 0 there and the major loop is closed at 0 V and at the span
+    (a piezo's lens-shaped loop), with no remanent offset.
+    """
 
     thresholds_v: np.ndarray
     weights: np.ndarray
     linear_weight: float
 
+    @property
+    def reference(self) -> float:
+        """H_ref = Σ w_i·r_i."""
+        return float(self.weights @ self.thresholds_v)
+
+    def initial_state(self) -> np.ndarray:
+        """Play states at 0 V on the major loop (z_i = r_i)."""
+        return self.thresholds_v.copy()
+
     def rising_from_zero(self, voltage_v: float | np.ndarray) -> float | np.ndarray:
-        """H on the first rising branch from V = 0 with all plays at rest: plays give max(V−r,0)."""
+        """H on the rising branch from 0 V (initial state): plays give max(V − r_i, r_i)."""
         v = np.asarray(voltage_v, dtype=float)
-        plays = np.maximum(v[..., None] - self.thresholds_v, 0.0)
-        out = self.linear_weight * v + plays @ self.weights
+        plays = np.maximum(v[..., None] - self.thresholds_v, self.thresholds_v)
+        out = self.linear_weight * v + plays @ self.weights - self.reference
         return float(out) if np.ndim(out) == 0 else out
 
     def run(self, voltage_v: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
-        """H along a voltage history (plays start at `state`, default 0), for checks and docs."""
-        z = np.zeros(len(self.thresholds_v)) if state is None else state.copy()
+        """H along a voltage history (plays start at `state`, default the initial state)."""
+        z = self.initial_state() if state is None else state.copy()
         out = np.empty(len(voltage_v))
         for i, v in enumerate(voltage_v):
             z = np.minimum(np.maximum(z, v - self.thresholds_v), v + self.thresholds_v)
-            out[i] = self.linear_weight * v + float(z @ self.weights)
+            out[i] = self.linear_weight * v + float(z @ self.weights) - self.reference
         return out
 
 
 def _plays_only(n: int, span_v: float) -> tuple[np.ndarray, np.ndarray]:
-    """Uniform-weight plays with thresholds spread over [0, span/2), normalised to span at span."""
+    """Uniform-weight plays, thresholds spread over (0, span/2), normalised: H(span) = span."""
     r = (np.arange(n) + 0.5) / n * (0.5 * span_v)
     w = np.ones(n)
-    w = w * span_v / float(np.sum(w * (span_v - r)))
+    # Rising from the initial state: z_i goes r_i -> span − r_i, so H(span) = Σ w_i·(span − 2r_i).
+    w = w * span_v / float(np.sum(w * (span_v - 2.0 * r)))
     return r, w
 
 
-def _loop_width_fraction(r: np.ndarray, w: np.ndarray, lin: float, span_v: float) -> float:
-    v = np.linspace(0.0, span_v, 201)
-    up = lin * v + np.maximum(v[:, None] - r, 0.0) @ w
-    down = lin * v + np.minimum(span_v - r, v[:, None] + r) @ w
+def _loop_width_fraction(r: np.ndarray, w: np.ndarray, span_v: float) -> float:
+    """Widest gap between the falling and rising branches of the 0→span→0 loop, / span."""
+    v = np.linspace(0.0, span_v, 401)
+    up = np.maximum(v[:, None] - r, r) @ w
+    down = np.minimum(span_v - r, v[:, None] + r) @ w
     return float(np.max(down - up) / span_v)
 
 
@@ -181,7 +202,7 @@ def build_hysteresis(chain: ChainParams) -> Hysteresis:
     """Return the PI operator whose 0→span→0 loop gap is `hysteresis_fraction` of the span."""
     span = chain.hysteresis_span_v
     r, w = _plays_only(chain.hysteresis_plays, span)
-    width_plays = _loop_width_fraction(r, w, 0.0, span)
+    width_plays = _loop_width_fraction(r, w, span)
     lam = chain.hysteresis_fraction / width_plays
     if lam > 1.0:
         raise ValueError(

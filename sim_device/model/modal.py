@@ -6,8 +6,8 @@ the stiffnesses and masses of each body; relation 5 for the stage's tangent stif
     m_p·ü_p + k_p·u_p + k_c·(u_p − u_s) = k_p·x0(V)
     M·ü_s  + K_t·u_s − k_c·(u_p − u_s) = 0
 
-with K_t = dF_s/du at the operating point and k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3) the contact
-stiffness set by the preload. The FNF is the lower eigenfrequency f = sqrt(λ_min)/2π of M⁻¹K.
+with K_t = dF_s/du at the operating point (NSM plus the preload path's Hertz stiffness, which
+grows with the preload) and k_c the interface stiffness. The FNF is the lower eigenfrequency f = sqrt(λ_min)/2π of M⁻¹K.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def modal(
     st = static_state(stage, chain, offset_mm, preload_n, voltage_v)
     coeff = stage_coefficients(stage, offset_mm)
     kt = coeff.tangent_n_per_um(st.stage_um)
-    kc = contact_stiffness_n_per_um(stage, preload_n)
+    kc = contact_stiffness_n_per_um(stage)
     f1, f2 = coupled_frequencies_hz(
         stage.pzt_mass_kg, stage.stage_mass_kg, stage.pzt_stiffness_n_per_um, kc, kt
     )

@@ -78,12 +78,19 @@ class StageParams(BaseModel):
         "example (227.64 Hz, 500 Hz, 10 µm -> 7.31 N) through F = M·A·(ωd² − ωn²).",
     )
     stage_linear_stiffness_n_per_um: list[float] = Field(
-        description="Linear term k1 of the NSM restoring force F_s = k1·u + k3·u³ at Δy = 0, 3.5, "
-        "7 mm; k1(0) fitted from the criterion example (M·(2π·227.64 Hz)²), the others by the "
-        "static/modal tables.",
+        description="Linear term k1 of the NSM restoring force F_s = k1·u + k2·u·|u| + κ_s·u^1.5 "
+        "at Δy = 0, 3.5, 7 mm; k1(0) from the criterion example (M·(2π·227.64 Hz)²), the "
+        "others fitted to the static/modal tables.",
     )
-    stage_cubic_stiffness_n_per_um3: list[float] = Field(
-        description="Cubic (hardening) term k3 of F_s at Δy = 0, 3.5, 7 mm; fitted to the tables.",
+    stage_quadratic_stiffness_n_per_um2: list[float] = Field(
+        description="Hardening term k2 of the NSM (F = k2·u·|u|) at Δy = 0, 3.5, 7 mm; fitted "
+        "(the offset bends the NSM's beams, so the hardening grows with Δy).",
+    )
+    preload_path_hertz_n_per_um1p5: float = Field(
+        default=0.01, ge=0.0, le=10.0,
+        description="Hertz coefficient κ_s of the preload path, in parallel with the NSM "
+        "(relation 2's K_s): F = κ_s·max(u, 0)^1.5, stiffness 1.5·κ_s^(2/3)·F^(1/3) (choice: "
+        "makes the FNF rise steeply at low preload and flatten; the fit adjusts the rest).",
     )
     stage_damping_ratio: float = Field(
         default=0.02, gt=0.0, lt=1.0,
@@ -91,9 +98,15 @@ class StageParams(BaseModel):
         "aluminium flexure, 1–3 %); c_s = 2ζ·sqrt(k1(0)·M).",
     )
     stage_friction_n: float = Field(
-        default=0.15, ge=0.0, le=5.0,
-        description="Coulomb friction in the stage/preload path (choice; explains the separation "
-        "near the bottom of a slow triangle at ~zero preload, spec modelling notes).",
+        default=0.02, ge=0.0, le=5.0,
+        description="Coulomb friction in the stage/preload path (choice: small; with the damping "
+        "and the clearance it makes the stage lag the PZT near the bottom of a slow fall at "
+        "zero preload, spec modelling notes).",
+    )
+    assembly_clearance_um: float = Field(
+        default=0.3, ge=0.0, le=10.0,
+        description="Clearance between PZT end and stage at zero preload, interface µm (choice; "
+        "closed as soon as the screw is tightened, F_p > 0).",
     )
     friction_smoothing_um_per_s: float = Field(
         default=10.0, gt=0.0, le=1e4,
@@ -118,21 +131,16 @@ class StageParams(BaseModel):
         default=0.05, gt=0.0, lt=1.0,
         description="Viscous damping ratio of the PZT branch alone (choice); c_p = 2ζ·sqrt(k_p·m_p).",
     )
-    contact_hertz_n_per_um1p5: float = Field(
-        gt=0.0, le=1e6,
-        description="Hertz coefficient κ of the PZT/stage contact (F = κ·δ^1.5, δ in µm): its "
-        "stiffness k_c = 1.5·κ^(2/3)·(F_p + F_0)^(1/3) is set by the preload; fitted (gives the "
-        "steep-then-flat FNF rise with preload).",
-    )
-    contact_seating_force_n: float = Field(
-        default=0.1, gt=0.0, le=10.0,
-        description="Residual seating force F_0 of the assembled contact before tightening "
-        "(choice: keeps k_c finite at zero preload).",
+    contact_stiffness_n_per_um: float = Field(
+        gt=0.0, le=1e4,
+        description="Stiffness of the unilateral PZT/stage interface (stack end, seat and the "
+        "bridge's input compliance, seen at the interface), F_c = k_c·max(δ, 0); fitted (sets how "
+        "little the FNF grows with Δy).",
     )
     contact_damping_s_per_m: float = Field(
         default=0.5, ge=0.0, le=100.0,
-        description="Hunt–Crossley contact damping α: F_c = κ·δ^1.5·(1 + α·δ̇) (choice; sets the "
-        "restitution of impacts, e ≈ 1 − (2/3)·α·v_impact).",
+        description="Contact damping α (Hunt–Crossley form): F_c = k_c·δ·(1 + α·δ̇) (choice; "
+        "sets the restitution of impacts).",
     )
     max_preload_n: float = Field(
         default=50.0, gt=0.0, le=1000.0,
@@ -144,10 +152,10 @@ class StageParams(BaseModel):
     def _k1_ok(cls, v: list[float]) -> list[float]:
         return _increasing3("stage_linear_stiffness_n_per_um", v)
 
-    @field_validator("stage_cubic_stiffness_n_per_um3")
+    @field_validator("stage_quadratic_stiffness_n_per_um2")
     @classmethod
-    def _k3_ok(cls, v: list[float]) -> list[float]:
-        return _increasing3("stage_cubic_stiffness_n_per_um3", v)
+    def _k2_ok(cls, v: list[float]) -> list[float]:
+        return _increasing3("stage_quadratic_stiffness_n_per_um2", v)
 
 
 class ChainParams(BaseModel):

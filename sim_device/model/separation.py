@@ -63,7 +63,7 @@ def free_stroke_gain(
     """Linear transfer u_s/x0 at f_d about F_p's 0 V operating point (damped 2-DOF chain)."""
     op = operating_point(stage, offset_mm, preload_n)
     kt = stage_coefficients(stage, offset_mm).tangent_n_per_um(op.stage_um) * 1e6
-    kc = contact_stiffness_n_per_um(stage, preload_n) * 1e6
+    kc = contact_stiffness_n_per_um(stage) * 1e6
     kp = stage.pzt_stiffness_n_per_um * 1e6
     mp, ms = stage.pzt_mass_kg, stage.stage_mass_kg
     cp, cs = pzt_damping_n_s_per_m(stage), stage_damping_n_s_per_m(stage)
@@ -73,6 +73,16 @@ def free_stroke_gain(
     det = a11 * a22 - kc * kc
     # [a11 −kc; −kc a22]·[u_p; u_s] = [k_p·x0; 0]  ->  u_s = kc·k_p·x0/det.
     return complex(kc * kp / det)
+
+
+def _fundamental_um(u_um: np.ndarray, drive_hz: float, fs: float) -> float:
+    """Amplitude of the drive-frequency component of u over (about) one period, µm."""
+    t = np.arange(len(u_um)) / fs
+    ph = np.exp(-2j * math.pi * drive_hz * t)
+    # Least-squares fit of a + b·cos + c·sin (exact for a window of a whole number of periods).
+    basis = np.column_stack([np.ones_like(t), ph.real, ph.imag])
+    coef, *_ = np.linalg.lstsq(basis, u_um, rcond=None)
+    return float(math.hypot(coef[1], coef[2]))
 
 
 def run_ramp(
@@ -106,10 +116,9 @@ def run_ramp(
         lost = np.flatnonzero(~out.contact)
         if lost.size:
             k = int(lost[0])
-            seg = u[max(0, k - window):k + 1]
-            amp = 0.5 * float(np.ptp(seg)) if seg.size > 1 else 0.0
+            amp = _fundamental_um(u[max(0, k - window):k], drive_hz, fs) if k > window else 0.0
             return SeparationRun(preload_n, True, amp, amp, x_end)
-        final = 0.5 * float(np.ptp(u[-window:]))
+        final = _fundamental_um(u[-window:], drive_hz, fs)
         if final >= amplitude_um:
             return SeparationRun(preload_n, False, math.inf, final, x_end)
         # The ramp fell short of A (friction and nonlinearity make the linear gain optimistic):

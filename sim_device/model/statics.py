@@ -7,8 +7,10 @@ Chain (interface coordinate u, µm; forces N):
 
 - Preload F_p (screw tightened at 0 V): the stage sits at its operating point x_p with
   F_s(x_p) = F_p (relation 5's moving operating point), the contact is compressed by
-  δ_p = F_p/k_c(F_p) and the PZT branch by F_p/k_p, so the screw has moved the PZT's base to
+  δ_p = F_p/k_c and the PZT branch by F_p/k_p, so the screw has moved the PZT's base to
   b = x_p + δ_p + F_p/k_p.
+- At exactly zero preload the screw is loose: the PZT end rests a small assembly clearance g0
+  short of the stage (b = −g0); any tightening closes it.
 - A voltage V raised stepwise from 0 (rising hysteresis branch) gives the free stroke
   x0 = d_eff·H_up(V). Force balance along the chain (relation 2/3 generalised to the nonlinear
   stage and contact): k_p·(b + x0 − u_p) = F = F_s(u_s), with u_p = u_s + δ(F). The equilibrium
@@ -38,7 +40,7 @@ class OperatingPoint:
     preload_n: float
     stage_um: float  # x_p: stage deflection from its unloaded rest, F_s(x_p) = F_p
     contact_compression_um: float  # δ_p
-    pzt_end_um: float  # x_p + δ_p
+    pzt_end_um: float  # x_p + δ_p (−g0 at zero preload)
     base_um: float  # b: PZT base position set by the screw
     coefficients: StageCoefficients
 
@@ -67,9 +69,13 @@ def operating_point(stage: StageParams, offset_mm: float, preload_n: float) -> O
     check_preload(stage, preload_n)
     coeff = stage_coefficients(stage, offset_mm)
     x_p = coeff.deflection_um(preload_n)
-    d_p = contact_compression_um(stage, preload_n, preload_n)
+    d_p = contact_compression_um(stage, preload_n)
     b = x_p + d_p + preload_n / stage.pzt_stiffness_n_per_um
-    return OperatingPoint(offset_mm, preload_n, x_p, d_p, x_p + d_p, b, coeff)
+    pzt_end = x_p + d_p
+    if preload_n == 0.0:
+        # Untightened: the PZT end rests `assembly_clearance_um` short of the stage.
+        b = pzt_end = -stage.assembly_clearance_um
+    return OperatingPoint(offset_mm, preload_n, x_p, d_p, pzt_end, b, coeff)
 
 
 def _stage_position_um(op: OperatingPoint, force_n: float) -> float:
@@ -94,7 +100,7 @@ def static_state(
     def residual(force_n: float) -> float:
         # k_p·(b + x0 − u_p) − F, decreasing in F.
         u_s = _stage_position_um(op, force_n)
-        u_p = u_s + contact_compression_um(stage, preload_n, force_n)
+        u_p = u_s + contact_compression_um(stage, force_n)
         return kp * (op.base_um + x0 - u_p) - force_n
 
     if residual(0.0) <= 0.0:
@@ -118,7 +124,7 @@ def static_state(
             break
     force = 0.5 * (lo + hi)
     u_s = _stage_position_um(op, force)
-    u_p = u_s + contact_compression_um(stage, preload_n, force)
+    u_p = u_s + contact_compression_um(stage, force)
     stroke = u_s - op.stage_um
     return StaticState(voltage_v, x0, force, u_s, u_p, stage.lever_ratio * stroke, stroke, True)
 

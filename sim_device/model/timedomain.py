@@ -104,7 +104,7 @@ class TimeDomainModel:
         hyst = build_hysteresis(chain)
         self._r = np.ascontiguousarray(hyst.thresholds_v, dtype=np.float64)
         self._w = np.ascontiguousarray(hyst.weights, dtype=np.float64)
-        self._z = np.zeros(len(self._r))
+        self._z = np.ascontiguousarray(hyst.initial_state(), dtype=np.float64)
         self._p = np.zeros(K.N_PARAMS)
         self._s = np.zeros(K.N_STATE)
         self._fill_constant_params()
@@ -129,7 +129,9 @@ class TimeDomainModel:
         p[K.P_SLEW] = ch.current_limit_a / ch.pzt_capacitance_f * dt
         p[K.P_ENABLED] = 1.0
         p[K.P_D] = st.pzt_free_stroke_um_per_v * 1e-6
-        p[K.P_LIN] = build_hysteresis(ch).linear_weight
+        hyst = build_hysteresis(ch)
+        p[K.P_LIN] = hyst.linear_weight
+        p[K.P_HREF] = hyst.reference
         p[K.P_KP] = st.pzt_stiffness_n_per_um * 1e6
         p[K.P_MP] = st.pzt_mass_kg
         p[K.P_CP] = pzt_damping_n_s_per_m(st)
@@ -147,8 +149,10 @@ class TimeDomainModel:
         op = operating_point(self.stage, self._offset_mm, self._preload_n)
         p = self._p
         p[K.P_K1] = op.coefficients.k1_n_per_um * 1e6  # N/µm -> N/m
-        p[K.P_K3] = op.coefficients.k3_n_per_um3 * 1e18  # N/µm³ -> N/m³
-        p[K.P_KC] = contact_stiffness_n_per_um(self.stage, self._preload_n) * 1e6
+        p[K.P_K2] = op.coefficients.k2_n_per_um2 * 1e12  # N/µm² -> N/m²
+        # κ_s in N/µm^1.5 -> N/m^1.5: κ·(u_m·1e6)^1.5 = κ·1e9·u_m^1.5.
+        p[K.P_KS] = op.coefficients.ks_n_per_um1p5 * 1e9
+        p[K.P_KC] = contact_stiffness_n_per_um(self.stage) * 1e6
         p[K.P_BASE] = op.base_um * 1e-6
         p[K.P_XREF] = op.stage_um * 1e-6
         p[K.P_UPREF] = op.pzt_end_um * 1e-6
