@@ -12,10 +12,10 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.interfaces import AmplifierState, DaqStatus, SensorState, TorqueReading
 
@@ -289,3 +289,16 @@ class FakeEngine:
                 h.abort("emergency stop")
         self.session.daq.safe_stop()
         self.session.amplifier.disable()
+
+
+class SnapshotStaircase(BaseModel):
+    """A fixed protocol model for the snapshots, so they do not change when app.protocols'
+    defaults are tuned (the pilot tests use the real models)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["staircase"] = "staircase"
+    v_max_v: Annotated[float, Field(ge=0.0, le=150.0)] = 100.0
+    step_v: Annotated[float, Field(gt=0.0, le=150.0)] = 10.0
+    dwell_s: Annotated[float, Field(ge=0.001, le=60.0)] = 0.05
+    repeats: Annotated[int, Field(ge=1, le=100)] = 1
+    sample_rate_hz: Annotated[float, Field(ge=1000.0, le=345000.0)] = 50_000.0

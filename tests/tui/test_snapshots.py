@@ -13,12 +13,23 @@ import pytest
 from textual.pilot import Pilot
 
 from app.tui.app import ConsoleApp
+from app.tui.backend import ConsoleBackend
 from app.tui.liveview import LiveView
 
 from .conftest import wait_for
-from .fakes import LiveBlock, SeparationEvent
+from .fakes import LiveBlock, SeparationEvent, SnapshotStaircase
 
 pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def make_app(backend: ConsoleBackend) -> Callable[[], ConsoleApp]:
+    """The console with a fixed protocol model (see fakes.SnapshotStaircase)."""
+
+    def make() -> ConsoleApp:
+        return ConsoleApp(backend, protocols={"staircase": SnapshotStaircase}, poll_hz=10.0)
+
+    return make
 
 
 async def _polled(pilot: Pilot[object]) -> None:
