@@ -578,13 +578,24 @@ class RunHandle:
             path, protocol_name=name, channels=dict(CHANNELS),
             sample_rate_hz=compiled.sample_rate_hz, metadata=meta, sim=session.sim,
             flush_interval_s=0.5)
-        detector = eng.detector_factory(
-            compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
+        detector_error = ""
+        try:
+            detector = eng.detector_factory(
+                compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
+        except Exception as exc:  # another module: reported, and the run decides (see below)
+            log.exception("separation detector could not be made")
+            detector, detector_error = None, f"{type(exc).__name__}: {exc}"
+            if eng.on_separation == "abort":
+                # the run relies on detection to stop on separation: do not run blind
+                return RunResult(None, name, "failed", "refused: on_separation = abort but the "
+                                 f"separation detector failed: {detector_error}", check=report,
+                                 kind=protocol.kind)
         reset_truth = getattr(session.truth, "reset", None)
         if callable(reset_truth):
             reset_truth()  # a new waveform restarts the sample indices
         run = _Streamer(self, compiled, ao_v, recorder, detector)
         run.stage_config = run_stage_config
+        run.detector_error = detector_error
         with recorder:
             status, reason = run.stream()
             results = run.analyse(protocol, offset_mm, preload, status)
@@ -641,6 +652,7 @@ class _Streamer:
         self.gap_samples = 0
         self.separations = 0
         self.stage_config: dict[str, Any] = {}
+        self.detector_error = ""
 
     # -- AO loading -------------------------------------------------------------------------
 
@@ -834,10 +846,37 @@ class _Streamer:
 
     def _feed_detector(self, first: int, command_v: np.ndarray, displacement_um: np.ndarray,
                        amplifier_v: np.ndarray) -> list[Any]:
-        return self._record_events(self.det.feed(first, command_v, displacement_um, amplifier_v))
+        """Feed the detector; a detector failure is recorded, and stops the run only when the
+        run relies on it (on_separation = abort). Acquisition and safety never depend on it."""
+        if self.det is None:
+            return []
+        try:
+            events = self.det.feed(first, command_v, displacement_um, amplifier_v)
+        except Exception as exc:  # another module: reported, never silent
+            self._detector_failed(exc, first)
+            return []
+        return self._record_events(events)
+
+    def _detector_failed(self, exc: Exception, first: int) -> None:
+        log.exception("separation detector failed")
+        self.det = None
+        self.detector_error = f"{type(exc).__name__}: {exc}"
+        t = first / self.rate
+        self.rec.add_event("fault", t, t, 0.0, f"detector failed: {self.detector_error}"[:250])
+        if self.eng.on_separation == "abort":
+            raise _Stop("aborted", f"separation detector failed: {self.detector_error}")
 
     def _finish_detector(self) -> None:
-        self._record_events(self.det.finish())
+        if self.det is None:
+            return
+        try:
+            events = self.det.finish()
+        except Exception as exc:  # another module: reported, never silent
+            self.det = None
+            self.detector_error = f"{type(exc).__name__}: {exc}"
+            log.exception("separation detector failed at finish")
+            return
+        self._record_events(events)
 
     def _record_events(self, events: list[Any]) -> list[Any]:
         """Keep every new event; completed events go into the record (once per event id)."""
@@ -935,6 +974,8 @@ class _Streamer:
             "detected_separations": self.separations,
             "gap_samples": self.gap_samples,
         }
+        if self.detector_error:
+            results["detector_error"] = self.detector_error
         if self.memory_truncated:
             results["analysis_skipped"] = (f"run longer than {self.eng.max_memory_samples} "
                                            "samples; analyse the file with `stagelab analyze`")

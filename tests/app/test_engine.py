@@ -246,3 +246,39 @@ def test_progress_reports_fraction_segment_and_remaining(tmp_path: Path) -> None
     assert fractions == sorted(fractions) and 0 < fractions[0] < 0.2
     assert any(p.segment.startswith("r1 up") for p in seen)
     assert all(p.state == "running" for p in seen)
+
+
+class _BrokenDetector:
+    def feed(self, first, command_v, displacement_um, amplifier_v):
+        if first >= 1000:
+            raise ValueError("detector broke")
+        return []
+
+    def finish(self):
+        return []
+
+
+def _broken_factory(rate, ctx):
+    raise RuntimeError("no detector today")
+
+
+@pytest.mark.parametrize("policy", ["warn", "abort"])
+def test_a_failing_detector_never_blocks_acquisition_unless_the_run_relies_on_it(
+        policy: str, tmp_path: Path) -> None:
+    rig = make_fake_rig()
+    eng = RunEngine(rig.session, tmp_path, analyzer=simple_analyzer, block_samples=500,
+                    detector_factory=lambda r, c: _BrokenDetector(), on_separation=policy,
+                    clock=_counter_clock())
+    res = eng.run(PROTOCOLS["sine"])
+    rec = read_run(res.file)
+    assert any(e["kind"] == "fault" and "detector broke" in e["detail"] for e in rec.events)
+    if policy == "warn":
+        assert res.status == "complete" and res.results["detector_error"].endswith("broke")
+    else:
+        assert res.status == "aborted" and "detector failed" in res.abort_reason
+    eng.detector_factory = _broken_factory
+    res = eng.run(PROTOCOLS["sine"])
+    if policy == "warn":
+        assert res.status == "complete" and "no detector today" in res.results["detector_error"]
+    else:
+        assert res.status == "failed" and res.file is None
