@@ -177,6 +177,16 @@ def test_reconnect_after_the_rig_process_dies(tmp_path: Path) -> None:
         s.close()
 
 
+def _flushed_rows(out: Path) -> int:
+    """Rows a live (SWMR) record in out/ holds so far (0 if none is readable yet)."""
+    for f in out.glob("*.h5"):
+        try:
+            return int(read_run(f).data["sample_index"].size)
+        except (OSError, KeyError, ValueError):
+            return 0
+    return 0
+
+
 def test_sigint_aborts_the_cli_run_and_leaves_an_aborted_record(tmp_path: Path) -> None:
     import os
     import signal
@@ -191,7 +201,7 @@ def test_sigint_aborts_the_cli_run_and_leaves_an_aborted_record(tmp_path: Path) 
                             cwd=Path(__file__).resolve().parents[2])
     try:
         deadline = time.monotonic() + 120
-        while not list(out.glob("*.h5")):  # the record exists once the run streams
+        while not _flushed_rows(out):  # wait until the live record holds data
             assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
             assert time.monotonic() < deadline, "the run never started"
             time.sleep(0.05)
