@@ -85,6 +85,9 @@ class FpgaDaq:
         self._ao_ranges = [daq.ao_range(c) for c in myrio.ao_order]
         self._ai_ranges = [daq.ai_range(c) for c in myrio.ai_order]
         self._pending = np.zeros((0, len(myrio.ao_order)), dtype=np.uint16)  # codes to send
+        #: every AO code of the waveform from the start index on, to report what each block played
+        self._wave = self._pending
+        self._base_index = 0
         self._last_ao_v: np.ndarray | None = None
         self._scans_total = 0  # scans the FPGA is told to play (ScanCount)
         self._scans_read = 0   # AI scans received since start
@@ -267,6 +270,7 @@ class FpgaDaq:
                           enumerate(self._ao_ranges)], axis=1)
         if append:
             self._pending = np.concatenate([self._pending, codes])
+            self._wave = np.concatenate([self._wave, codes])
             self._scans_total = total
             if self._running:
                 self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
@@ -276,6 +280,7 @@ class FpgaDaq:
                 raise DeviceError(self.name, req, "stop before loading a new waveform",
                                   code="state")
             self._pending = codes
+            self._wave = codes
             self._scans_total = total
         self._last_ao_v = arr[-1].copy()
 
@@ -291,6 +296,7 @@ class FpgaDaq:
         s = self._s(req)
         skip = int(start_sample_index)
         self._pending = self._pending[skip:]
+        self._wave = self._wave[skip:]
         self._scans_total -= skip
         self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
         depth = self.myrio.fifo_depth_scans
@@ -395,9 +401,13 @@ class FpgaDaq:
         overflow = bool(self._reg(req, self.myrio.reg_ai_overflow).read()) or lost > 0
         underflow = bool(self._reg(req, self.myrio.reg_ao_underflow).read())
         n = int(codes.shape[0])
+        # the FPGA plays the AO FIFO in order: this block's scans played these queued codes
+        k = first - self._base_index
+        ao_v = codes_to_volts_2d(self._wave[k:k + n], [r.low_v for r in self._ao_ranges],
+                                 [r.lsb_v for r in self._ao_ranges])
         block = AiBlock(first_sample_index=first, seq=self._seq, data_v=data_v,
                         channels=tuple(self.myrio.ai_order), lost_samples=lost,
-                        overflow=overflow, underflow=underflow)
+                        overflow=overflow, underflow=underflow, ao_v=ao_v)
         self._seq += 1
         self._scans_read += n
         self._expect_index = first + n
@@ -408,16 +418,25 @@ class FpgaDaq:
         s.fifos[self.myrio.ai_fifo].stop()
         s.fifos[self.myrio.ao_fifo].stop()
         self._running = False
-
-    def stop(self) -> None:
-        """Stop the sample clock; the AO holds its last value."""
-        self._reg("stop", self.myrio.reg_stop).write(True)
-        if self._running:
-            self._finish_fifos()
-        self._pending = self._pending[:0]
-        if self._last_ao_v is not None:
+        if self._last_ao_v is not None:  # the DACs hold the last scan played
             for j, ch in enumerate(self.myrio.ao_order):
                 self._held_ao_v[ch] = float(self._last_ao_v[j])
+
+    def stop(self) -> None:
+        """Stop the sample clock; the AO holds the last value it played."""
+        req = "stop"
+        self._reg(req, self.myrio.reg_stop).write(True)
+        was_running = self._running
+        if was_running:
+            self._finish_fifos()
+            # the DACs hold the last scan played: ScansPlayed counts them (in FIFO order)
+            played = int(self._reg(req, self.myrio.reg_scans_played).read()) - self._played0
+            if 0 < played <= self._wave.shape[0]:
+                codes = self._wave[played - 1]
+                for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges,
+                                                  strict=True)):
+                    self._held_ao_v[ch] = float(rng.low_v + int(codes[j]) * rng.lsb_v)
+        self._pending = self._pending[:0]
 
     def safe_stop(self, ramp_s: float = 0.05) -> None:
         """Stop, then ramp every AO channel linearly to 0 V within ramp_s (single-point steps).

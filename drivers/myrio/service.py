@@ -530,21 +530,33 @@ def load_myrio_config(path: str | Path) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m drivers.myrio.service --rig RIG.toml --myrio MYRIO.toml` (on the myRIO)."""
+    """`python -m drivers.myrio.service --rig RIG.toml --myrio MYRIO.toml [--emulate]`."""
     ap = argparse.ArgumentParser(prog="python -m drivers.myrio.service",
                                  description="Serve the myRIO's FPGA DAQ with the DAQ twin's "
                                              "wire protocol.")
     ap.add_argument("--rig", default=None, help="rig config (endpoints, watchdog, security, daq)")
-    ap.add_argument("--myrio", required=True, help="MyRioConfig TOML (bitfile, resource, names)")
+    ap.add_argument("--myrio", default=None,
+                    help="MyRioConfig TOML (bitfile, resource, names); default: MyRioConfig()")
+    ap.add_argument("--emulate", action="store_true",
+                    help="no hardware: serve drivers/myrio/emulator.py's software FPGA with a "
+                         "linear-stage plant (to exercise the host chain)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     args = ap.parse_args(argv)
     try:
         config = load_rig_config(args.rig, args.set)
-        myrio = load_myrio_config(args.myrio)
+        from drivers.myrio.config import MyRioConfig
         from drivers.myrio.fpga import FpgaDaq
 
-        daq = FpgaDaq(myrio, config.daq, hal=config.hal,
-                      amplifier_gain_v_per_v=float(config.amplifier.gain_v_per_v))
+        myrio = load_myrio_config(args.myrio) if args.myrio else MyRioConfig()
+        gain = float(config.amplifier.gain_v_per_v)
+        module: Any = None
+        if args.emulate:
+            from drivers.myrio.emulator import EmulatedFpga, emulated_nifpga, linear_stage_plant
+
+            module = emulated_nifpga(EmulatedFpga(myrio, linear_stage_plant(
+                gain_v_per_v=gain, monitor_ratio=float(config.amplifier.monitor_ratio))))
+        daq = FpgaDaq(myrio, config.daq, hal=config.hal, amplifier_gain_v_per_v=gain,
+                      nifpga_module=module)
         service = DaqService(daq, config)
         ports = service.bind()
     except (ConfigError, DeviceError, ValueError) as exc:

@@ -1,16 +1,16 @@
 """FpgaDaq against a fake nifpga Session. NO myRIO IS HERE: these tests check the driver's use of
 the nifpga API (exactly the calls it makes: Session(bitfile=, resource=), registers[..].read/write,
 fifos[..].configure/start/stop/read/write, close) and the FPGA interface documented in
-docs/myrio-fpga.md, against a fake FPGA that plays AO scans into AI scans (AI sensor = AO code
-looped back, AI monitor = a constant code). They cannot show that a real bitfile behaves so.
+docs/myrio-fpga.md, against drivers/myrio/emulator.py's software FPGA with a loopback plant
+(AI sensor = AO code looped back, AI monitor = a constant code). They cannot show that a real
+bitfile behaves so.
 """
 
 from __future__ import annotations
 
 import sys
-from collections import deque
 from collections.abc import Iterator
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,137 +18,20 @@ import pytest
 from drivers.config import DaqConfig, HalLimits
 from drivers.errors import DeviceError, LimitError, NotConnected, StreamError
 from drivers.interfaces import AcquisitionConfig, Daq
+from drivers.myrio.emulator import EmulatedFpga, emulated_nifpga, loopback_plant
 from drivers.myrio.fpga import FpgaDaq, MyRioConfig, sample_ticks
 
-MONITOR_CODE = 1234
+MONITOR_CODE = 1234  # the loopback plant's constant ai_monitor code
 
 
-class FakeFifoTimeoutError(RuntimeError):
-    """Stands for nifpga.FifoTimeoutError (status -50400)."""
+def make_fpga(n_ai: int = 2, n_ao: int = 1, missing: tuple[str, ...] = ()) -> EmulatedFpga:
+    """The emulated FPGA with a loopback plant: AI sensor = AO code, AI monitor = a constant."""
+    assert (n_ai, n_ao) == (2, 1), "the default MyRioConfig layout"
+    return EmulatedFpga(MyRioConfig(), loopback_plant(MONITOR_CODE), missing=missing)
 
 
-class ReadValues(NamedTuple):
-    data: list[int]
-    elements_remaining: int
-
-
-class FakeRegister:
-    def __init__(self, fpga: FakeFpga, name: str) -> None:
-        self.fpga, self.name = fpga, name
-
-    def read(self) -> Any:
-        return self.fpga.regs[self.name]
-
-    def write(self, value: Any) -> None:
-        self.fpga.writes.append((self.name, value))
-        self.fpga.regs[self.name] = value
-        if self.name == "Start" and value:
-            # flags clear at Start; ScansPlayed and AiLostScans are free-running counters
-            self.fpga.regs.update(Running=True, AoUnderflow=False, AiOverflow=False)
-            self.fpga.run_played = 0
-        if self.name == "Stop" and value:
-            self.fpga.regs["Running"] = False
-
-
-class FakeFifo:
-    def __init__(self, fpga: FakeFpga, name: str, n_channels: int) -> None:
-        self.fpga, self.name, self.n = fpga, name, n_channels
-        self.depth = 0
-        self.buf: deque[int] = deque()
-        self.started = False
-        self.write_sizes: list[int] = []
-
-    def configure(self, requested_depth: int) -> int:
-        self.depth = requested_depth
-        return requested_depth
-
-    def start(self) -> None:
-        self.started = True
-
-    def stop(self) -> None:
-        self.started = False
-
-    def write(self, data: list[int], timeout_ms: int = 0) -> int:
-        if len(self.buf) + len(data) > self.depth:
-            raise FakeFifoTimeoutError("no room in the host-to-target FIFO")
-        self.buf.extend(int(x) for x in data)
-        self.write_sizes.append(len(data))
-        return self.depth - len(self.buf)
-
-    def read(self, number_of_elements: int, timeout_ms: int = 0) -> ReadValues:
-        self.fpga.play(number_of_elements // self.n)
-        if self.fpga.stall or len(self.buf) < number_of_elements:
-            raise FakeFifoTimeoutError("elements did not arrive")
-        data = [self.buf.popleft() for _ in range(number_of_elements)]
-        return ReadValues(data, len(self.buf))
-
-
-class FakeFpga:
-    """The FPGA behind the fake session: plays AO scans, writes AI scans, keeps the flags."""
-
-    def __init__(self, n_ai: int, n_ao: int, missing: tuple[str, ...] = ()) -> None:
-        cfg = MyRioConfig()
-        self.regs: dict[str, Any] = {r: 0 for r in cfg.register_names() if r not in missing}
-        self.regs.update(Running=False, AoUnderflow=False, AiOverflow=False, C_AI0=2048,
-                         A_AI0=MONITOR_CODE)
-        self.writes: list[tuple[str, Any]] = []
-        self.fifos = {"AO_FIFO": FakeFifo(self, "AO_FIFO", n_ao),
-                      "AI_FIFO": FakeFifo(self, "AI_FIFO", n_ai)}
-        self.n_ai, self.n_ao = n_ai, n_ao
-        self.stall = False
-        self.lose_next = 0
-        self.last_ao = [0] * n_ao
-        self.run_played = 0
-
-    def play(self, scans: int) -> None:
-        """Advance the sample clock by up to `scans`, within ScanCount."""
-        if not self.regs["Running"]:
-            return
-        for _ in range(scans):
-            if self.run_played >= self.regs["ScanCount"]:
-                self.regs["Running"] = False
-                return
-            ao = self.fifos["AO_FIFO"]
-            if len(ao.buf) >= self.n_ao:
-                self.last_ao = [ao.buf.popleft() for _ in range(self.n_ao)]
-            else:
-                self.regs["AoUnderflow"] = True  # hold the last value
-            self.regs["ScansPlayed"] += 1
-            self.run_played += 1
-            if self.lose_next:
-                self.lose_next -= 1
-                self.regs["AiLostScans"] += 1
-                self.regs["AiOverflow"] = True
-                continue
-            self.fifos["AI_FIFO"].buf.extend([self.last_ao[0], MONITOR_CODE][: self.n_ai])
-
-
-class FakeSession:
-    opened: list[FakeSession] = []
-
-    def __init__(self, bitfile: str, resource: str, fpga: FakeFpga) -> None:
-        self.bitfile, self.resource = bitfile, resource
-        self.registers = {n: FakeRegister(fpga, n) for n in fpga.regs}
-        self.fifos = fpga.fifos
-        self.closed = False
-
-    def close(self) -> None:
-        self.closed = True
-
-
-class FakeNifpga:
-    """The module stand-in: Session(bitfile=..., resource=...) and FifoTimeoutError."""
-
-    FifoTimeoutError = FakeFifoTimeoutError
-
-    def __init__(self, fpga: FakeFpga) -> None:
-        self.fpga = fpga
-        self.sessions: list[FakeSession] = []
-
-    def Session(self, bitfile: str, resource: str) -> FakeSession:
-        s = FakeSession(bitfile, resource, self.fpga)
-        self.sessions.append(s)
-        return s
+def make_nifpga(fpga: EmulatedFpga) -> Any:
+    return emulated_nifpga(fpga)
 
 
 class Sleeps:
@@ -160,9 +43,9 @@ class Sleeps:
 
 
 @pytest.fixture
-def rig() -> Iterator[tuple[FpgaDaq, FakeNifpga, Sleeps]]:
-    fpga = FakeFpga(n_ai=2, n_ao=1)
-    mod = FakeNifpga(fpga)
+def rig() -> Iterator[tuple[FpgaDaq, Any, Sleeps]]:
+    fpga = make_fpga(n_ai=2, n_ao=1)
+    mod = make_nifpga(fpga)
     sleeps = Sleeps()
     daq = FpgaDaq(MyRioConfig(fifo_depth_scans=1024), DaqConfig(), hal=HalLimits(),
                   nifpga_module=mod, sleep=sleeps)
@@ -184,7 +67,7 @@ def test_session_opened_once_with_the_configured_bitfile_and_resource(rig) -> No
 
 
 def test_missing_register_is_a_bitfile_mismatch_and_the_session_is_closed() -> None:
-    mod = FakeNifpga(FakeFpga(2, 1, missing=("AiLostScans",)))
+    mod = make_nifpga(make_fpga(2, 1, missing=("AiLostScans",)))
     daq = FpgaDaq(MyRioConfig(), DaqConfig(), nifpga_module=mod)
     with pytest.raises(DeviceError, match="lacks \\['AiLostScans'\\]") as e:
         daq.connect()
@@ -200,7 +83,7 @@ def test_missing_nifpga_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> Non
 
 
 def test_requests_before_connect_are_refused() -> None:
-    daq = FpgaDaq(MyRioConfig(), DaqConfig(), nifpga_module=FakeNifpga(FakeFpga(2, 1)))
+    daq = FpgaDaq(MyRioConfig(), DaqConfig(), nifpga_module=make_nifpga(make_fpga(2, 1)))
     with pytest.raises(NotConnected):
         daq.read_ai_v("ai_sensor")
 
@@ -284,6 +167,19 @@ def test_lost_scans_are_reported_never_silent(rig) -> None:  # type: ignore[no-u
     assert sum(b.n_samples for b in blocks) + 37 == 3000
 
 
+def test_blocks_report_the_ao_played_and_stop_holds_the_last_scan(rig) -> None:  # type: ignore[no-untyped-def]
+    daq, mod, _ = rig
+    ao_v = np.linspace(0.5, 4.5, 3000)
+    daq.load_waveform(ao_v)
+    daq.start()
+    first = daq.read_block()
+    assert first is not None and first.ao_v is not None
+    np.testing.assert_allclose(first.ao_v[:, 0], ao_v[:500], atol=5.0 / 4095 / 2 + 1e-12)
+    daq.stop()  # after 500 scans: the DACs hold scan 499, not the waveform's end
+    assert daq.status().ao_v["ao0"] == pytest.approx(ao_v[499], abs=5.0 / 4095)
+    assert mod.fpga.held_ao[0] == round(ao_v[499] / (5.0 / 4095))
+
+
 def test_underflow_flag_is_reported(rig) -> None:  # type: ignore[no-untyped-def]
     daq, mod, _ = rig
     daq.load_waveform(np.full(1500, 1.0))
@@ -308,12 +204,12 @@ def test_waveform_limits_are_refused_not_clipped(rig) -> None:  # type: ignore[n
     with pytest.raises(LimitError, match="AO ao0 voltage of 5.5 V is not in range \\[0, 5\\] V"):
         daq.load_waveform(np.array([0.0, 5.5]))
     capped = FpgaDaq(MyRioConfig(), DaqConfig(), hal=HalLimits(pzt_max_v=80.0),
-                     nifpga_module=FakeNifpga(FakeFpga(2, 1)))
+                     nifpga_module=make_nifpga(make_fpga(2, 1)))
     with pytest.raises(LimitError, match="PZT voltage of 90 V .AO × 20. is not in range"):
         capped.load_waveform(np.array([0.0, 4.5]))  # 4.5 V × 20 V/V = 90 V > 80 V
     with pytest.raises(LimitError, match="PZT slew"):  # 0 → 100 V in one sample: 1e7 V/s
         FpgaDaq(MyRioConfig(), DaqConfig(), hal=HalLimits(max_slew_v_per_s=1e6),
-                nifpga_module=FakeNifpga(FakeFpga(2, 1))).load_waveform(np.array([0.0, 5.0]))
+                nifpga_module=make_nifpga(make_fpga(2, 1))).load_waveform(np.array([0.0, 5.0]))
     with pytest.raises(LimitError, match="non-finite"):
         daq.load_waveform(np.array([0.0, np.nan]))
 

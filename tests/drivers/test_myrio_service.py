@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zmq
-from test_fpga_daq import MONITOR_CODE, FakeFpga, FakeNifpga
+from test_fpga_daq import MONITOR_CODE, make_fpga, make_nifpga
 
 from drivers import wire
 from drivers.config import EndpointsConfig, RigConfig
@@ -43,9 +43,9 @@ class FakeClock:
 class Served:
     def __init__(self, clock: Any = time.monotonic) -> None:
         self.config = RigConfig()
-        self.fpga = FakeFpga(n_ai=2, n_ao=1)
+        self.fpga = make_fpga(n_ai=2, n_ao=1)
         self.daq = FpgaDaq(MyRioConfig(fifo_depth_scans=8192), self.config.daq,
-                           hal=self.config.hal, nifpga_module=FakeNifpga(self.fpga),
+                           hal=self.config.hal, nifpga_module=make_nifpga(self.fpga),
                            sleep=lambda s: None)
         self.service = DaqService(self.daq, self.config, random_ports=True, clock=clock)
         ports = self.service.bind()
@@ -167,3 +167,38 @@ def test_watchdog_ramps_the_output_to_zero_when_the_controller_goes_quiet() -> N
         assert [w for w in served.fpga.writes if w[0] == "A_AO0"][-1] == ("A_AO0", 0)
     finally:
         served.stop()
+
+
+def test_service_process_with_the_emulated_fpga_serves_a_twin_client() -> None:
+    """`python -m drivers.myrio.service --emulate` in its own process, stopped by SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import free_tcp_port
+
+    daq_port, stream_port = free_tcp_port(), free_tcp_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "drivers.myrio.service", "--emulate",
+         "--set", f"endpoints.daq_port={daq_port}", "--set", f"endpoints.daq_stream_port={stream_port}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        ready = proc.stdout.readline()  # the service prints its endpoints once bound
+        assert f"tcp://127.0.0.1:{daq_port}" in ready, proc.stderr.read() if proc.stderr else ""
+        ep = EndpointsConfig(daq_port=daq_port, daq_stream_port=stream_port)
+        with TwinDaq(ep, RigConfig(), timeout_s=5.0) as client:
+            client.load_waveform(np.linspace(0.0, 2.5, 6000))  # 0 -> 50 V at the PZT
+            client.start()
+            blocks = []
+            while (b := client.read_block(timeout_s=5.0)) is not None:
+                blocks.append(b)
+        assert sum(b.n_samples for b in blocks) == 6000
+        # the linear-stage plant: monitor = PZT / 30 -> 50 V / 30 at the end
+        assert blocks[-1].channel("ai_monitor")[-1] == pytest.approx(50.0 / 30.0, abs=0.002)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10.0) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5.0)
