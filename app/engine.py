@@ -261,6 +261,7 @@ class RunEngine:
         self.operator = operator
         self.clock = clock
         self._handle: RunHandle | None = None
+        self._warmed_rates: set[float] = set()
         self._estop = threading.Event()
         self._lock = threading.Lock()
 
@@ -590,6 +591,9 @@ class RunHandle:
                 return RunResult(None, name, "failed", "refused: on_separation = abort but the "
                                  f"separation detector failed: {detector_error}", check=report,
                                  kind=protocol.kind)
+        if detector is not None:
+            self._warm_detector(compiled.sample_rate_hz,
+                                _detector_context(protocol, offset_mm, preload, gain))
         reset_truth = getattr(session.truth, "reset", None)
         if callable(reset_truth):
             reset_truth()  # a new waveform restarts the sample indices
@@ -606,6 +610,27 @@ class RunHandle:
                             analysis=results, sim_truth=truth)
         return RunResult(path, name, status, reason, results, run.events, check=report,
                          kind=protocol.kind)
+
+    def _warm_detector(self, rate_hz: float, context: dict[str, Any]) -> None:
+        """Feed a throwaway detector one block of zeros before playback starts (once per rate).
+
+        A compiled (numba) detector compiles or loads its kernels on the first feed, holding
+        the GIL for up to seconds; during playback that would starve the DAQ link's heartbeat
+        thread, the twin's watchdog would expire the lease and ramp the output to 0 V. Paying
+        it here, while nothing plays, keeps the stream's first blocks on time.
+        """
+        eng = self.engine
+        if rate_hz in eng._warmed_rates:
+            return
+        n = eng.block_samples
+        try:
+            det = eng.detector_factory(rate_hz, context)
+            zeros = np.zeros(n)
+            det.feed(0, zeros, zeros, zeros)
+            det.finish()
+        except Exception as exc:  # the run's own detector reports real failures
+            log.warning("detector warm-up failed: %s", exc)
+        eng._warmed_rates.add(rate_hz)
 
     def _record_path(self, name: str) -> Path:
         out = self.engine.out_dir

@@ -109,3 +109,38 @@ def test_refused_run_in_a_campaign_is_reported_and_the_rest_goes_on(tmp_path: Pa
     results = _engine(rig, tmp_path).run(camp)
     assert [r.status for r in results] == ["failed", "complete"]
     assert results[0].file is None and "PZT voltage" in results[0].abort_reason
+
+
+@pytest.mark.timeout(300)
+def test_paper_campaign_end_to_end_on_the_simulated_rig(tmp_path: Path) -> None:
+    """The shipped paper campaign through the whole chain: every run recorded, the staircases
+    and sweeps agree with the model for the offset and true preload each step set."""
+    from app.api import run_experiment
+    from sim_device.model.modal import modal
+    from sim_device.model.params import load_model_params
+    from sim_device.model.statics import static_displacement_um
+
+    results = run_experiment("paper-campaign", sim=True, out_dir=tmp_path, seed=2)
+    assert len(results) == 13
+    stage, chain = load_model_params()
+    seen = set()
+    for r in results:
+        assert r.file is not None and r.status in ("complete", "aborted"), r.abort_reason
+        rec = read_run(r.file)
+        assert rec.status == r.status
+        offset_mm = rec.metadata["offset_mm"]
+        true_n = rec.sim["true_preload_n"]
+        if r.kind == "staircase":
+            assert r.status == "complete", r.abort_reason
+            want = static_displacement_um(stage, chain, offset_mm, true_n, 100.0)
+            assert r.results["max_displacement_um"] == pytest.approx(want, rel=0.02), r.protocol
+            seen.add(("staircase", offset_mm, true_n))
+        elif r.kind == "sweep":
+            assert r.status == "complete", r.abort_reason
+            bias_v = rec.metadata["protocol_config"]["bias_v"]
+            want = modal(stage, chain, offset_mm, true_n, bias_v).fnf_hz
+            assert r.results["fnf_hz"] == pytest.approx(want, rel=0.02), r.protocol
+            seen.add(("sweep", offset_mm, true_n))
+    assert {k for k in seen if k[0] == "staircase"} == {
+        ("staircase", o, p) for o in (0.0, 3.5, 7.0) for p in (0.0, 10.0)}
+    assert {k for k in seen if k[0] == "sweep"} == {("sweep", o, 10.0) for o in (0.0, 3.5, 7.0)}
