@@ -15,7 +15,7 @@ Hysteresis (Prandtl–Ishlinskii, rate independent): z_i <- clamp(z_i, V − r_i
 PZT branch (mass m_p): m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p − F_c.
 Contact (unilateral, stiffness k_c set by the preload, Hunt–Crossley-type damping), δ = u_p − u_s:
     F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (the contact cannot pull).
-Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·tanh(u̇_s/v_f),
+Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·u̇_s/(|u̇_s| + v_f),
     F_s(u) = k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5 (NSM plus the preload path, mechanics.py).
 Integrator: semi-implicit (symplectic) Euler — velocities first, with the linear damping and the
     linearised friction taken implicitly (stable for any dt), then positions with the new
@@ -95,6 +95,9 @@ def step_block(
     cap = p[P_CAP]
     ts = p[P_TS]
     free_stroke_mode = p[P_MODE] > 0.5
+    mp_dt = mp / dt
+    inv_p = 1.0 / (mp_dt + cp)
+    ms_dt = m_s / dt
     n_play = z.shape[0]
 
     v_amp = s[S_VAMP]
@@ -147,16 +150,17 @@ def step_block(
                     fc = 0.0
             # PZT branch: implicit viscous damping.
             f_p = kp * (base + x0 - u_p) - fc
-            v_p = (mp * v_p / dt + f_p) / (mp / dt + cp)
+            v_p = (mp_dt * v_p + f_p) * inv_p
             # Stage: hardening spring explicit; damping and linearised friction implicit.
             spring = k1 * u_s + k2 * u_s * abs(u_s)
             if u_s > 0.0:
                 spring += ks * u_s * math.sqrt(u_s)
             f_s = fc - spring
-            th = math.tanh(v_s / vf)
-            fr = ff * th
-            dfr = ff * (1.0 - th * th) / vf
-            v_s = (m_s * v_s / dt + f_s - fr + dfr * v_s) / (m_s / dt + cs + dfr)
+            # Smoothed Coulomb friction F_f·v/(|v| + v_f) and its slope F_f·v_f/(|v| + v_f)².
+            den = 1.0 / (abs(v_s) + vf)
+            fr = ff * v_s * den
+            dfr = ff * vf * den * den
+            v_s = (ms_dt * v_s + f_s - fr + dfr * v_s) / (ms_dt + cs + dfr)
             u_p += v_p * dt
             u_s += v_s * dt
         x_out = lever * (u_s - x_ref) * 1e6
@@ -179,7 +183,19 @@ def step_block(
 _GOLDEN = 0x9E3779B97F4A7C15
 _MIX1 = 0xBF58476D1CE4E5B9
 _MIX2 = 0x94D049BB133111EB
-_TWO53_INV = 1.0 / 9007199254740992.0
+#: Size of the per-seed table of normal deviates the sensor noise is drawn from (a power of 2;
+#: 2¹⁶ doubles = 512 KiB stays in cache).
+NOISE_TABLE_SIZE = 1 << 16
+
+
+def noise_table(seed: int) -> np.ndarray:
+    """The seed's table of standard normal deviates (numpy PCG64, deterministic)."""
+    return np.random.Generator(np.random.PCG64(seed)).standard_normal(NOISE_TABLE_SIZE)
+
+
+def noise_key(seed: int) -> int:
+    """A 64-bit key mixing the seed into the sample-index hash."""
+    return int(_splitmix64(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))[0])
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -190,24 +206,15 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
-def counter_normals_numpy(seed: int, first_index: int, n: int) -> np.ndarray:
-    """Standard normal deviates for samples first_index … first_index+n−1 (Box–Muller).
+def counter_normals_numpy(table: np.ndarray, key: int, first_index: int, n: int) -> np.ndarray:
+    """Sensor-noise deviates for samples first_index … first_index+n−1 (plain numpy).
 
-    Each value depends only on (seed, absolute sample index), so any block split gives the same
-    samples. Plain-numpy reference of `counter_normals`.
+    Sample i takes table[splitmix64(i ^ key) mod size]: a function of (seed, absolute index)
+    only, so any split of a run into blocks gives the same values.
     """
     idx = np.arange(first_index, first_index + n, dtype=np.uint64)
-    pair = idx >> np.uint64(1)
-    key = _splitmix64(np.full(n, np.uint64(seed & 0xFFFFFFFFFFFFFFFF)))
-    h1 = _splitmix64((pair << np.uint64(1)) ^ key)
-    h2 = _splitmix64(((pair << np.uint64(1)) | np.uint64(1)) ^ key)
-    # 53-bit uniforms in (0, 1] and [0, 1); even samples take r·cos θ, odd ones r·sin θ.
-    u1 = ((h1 >> np.uint64(11)).astype(np.float64) + 1.0) * _TWO53_INV
-    u2 = (h2 >> np.uint64(11)).astype(np.float64) * _TWO53_INV
-    rad = np.sqrt(-2.0 * np.log(u1))
-    theta = 2.0 * np.pi * u2
-    odd = (idx & np.uint64(1)).astype(bool)
-    return np.where(odd, rad * np.sin(theta), rad * np.cos(theta))
+    h = _splitmix64(idx ^ np.uint64(key))
+    return table[(h & np.uint64(len(table) - 1)).astype(np.intp)]
 
 
 @njit(cache=True)
@@ -219,27 +226,17 @@ def _mix_scalar(x: np.uint64) -> np.uint64:
 
 
 @njit(cache=True)
-def _counter_normals_jit(seed: np.uint64, first_index: np.uint64, out: np.ndarray) -> None:
-    key = _mix_scalar(seed)
-    one = np.uint64(1)
-    rad = 0.0
-    theta = 0.0
+def _counter_normals_jit(
+    table: np.ndarray, key: np.uint64, first_index: np.uint64, out: np.ndarray
+) -> None:
+    mask = np.uint64(table.shape[0] - 1)
     for k in range(out.shape[0]):
-        idx = first_index + np.uint64(k)
-        odd = (idx & one) == one
-        if k == 0 or not odd:
-            pair = idx >> one
-            h1 = _mix_scalar((pair << one) ^ key)
-            h2 = _mix_scalar(((pair << one) | one) ^ key)
-            u1 = (float(h1 >> np.uint64(11)) + 1.0) * _TWO53_INV
-            u2 = float(h2 >> np.uint64(11)) * _TWO53_INV
-            rad = math.sqrt(-2.0 * math.log(u1))
-            theta = 2.0 * math.pi * u2
-        out[k] = rad * math.sin(theta) if odd else rad * math.cos(theta)
+        h = _mix_scalar((first_index + np.uint64(k)) ^ key)
+        out[k] = table[h & mask]
 
 
-def counter_normals(seed: int, first_index: int, n: int) -> np.ndarray:
-    """Compiled `counter_normals_numpy` (same values): normals for samples first_index…+n−1."""
+def counter_normals(table: np.ndarray, key: int, first_index: int, n: int) -> np.ndarray:
+    """Compiled `counter_normals_numpy` (bit-identical values)."""
     out = np.empty(n)
-    _counter_normals_jit(np.uint64(seed & 0xFFFFFFFFFFFFFFFF), np.uint64(first_index), out)
+    _counter_normals_jit(table, np.uint64(key), np.uint64(first_index), out)
     return out

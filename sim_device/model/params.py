@@ -87,15 +87,15 @@ class StageParams(BaseModel):
         "(the offset bends the NSM's beams, so the hardening grows with Δy).",
     )
     preload_path_hertz_n_per_um1p5: float = Field(
-        default=0.01, ge=0.0, le=10.0,
+        default=0.005, ge=0.0, le=10.0,
         description="Hertz coefficient κ_s of the preload path, in parallel with the NSM "
         "(relation 2's K_s): F = κ_s·max(u, 0)^1.5, stiffness 1.5·κ_s^(2/3)·F^(1/3) (choice: "
         "makes the FNF rise steeply at low preload and flatten; the fit adjusts the rest).",
     )
     stage_damping_ratio: float = Field(
-        default=0.02, gt=0.0, lt=1.0,
-        description="Viscous damping ratio of the stage alone at Δy = 0 (choice: lightly damped "
-        "aluminium flexure, 1–3 %); c_s = 2ζ·sqrt(k1(0)·M).",
+        default=0.05, gt=0.0, lt=1.0,
+        description="Viscous damping ratio of the stage alone at Δy = 0 (choice: an aluminium "
+        "flexure with its PZT and preload path, a few %); c_s = 2ζ·sqrt(k1(0)·M).",
     )
     stage_friction_n: float = Field(
         default=0.02, ge=0.0, le=5.0,
@@ -110,7 +110,8 @@ class StageParams(BaseModel):
     )
     friction_smoothing_um_per_s: float = Field(
         default=10.0, gt=0.0, le=1e4,
-        description="Velocity scale of the smoothed friction law F_f·tanh(v/v_s) (numerical choice).",
+        description="Velocity scale v_f of the smoothed friction law F_f·v/(|v| + v_f) (numerical "
+        "choice: small against the stage's speeds, so the law is nearly Coulomb's).",
     )
     pzt_free_stroke_um_per_v: float = Field(
         gt=0.0, le=10.0,
@@ -128,8 +129,9 @@ class StageParams(BaseModel):
         "Δy = 0, 10 N is below the structure-alone 227.64 Hz, so the branch adds mass).",
     )
     pzt_damping_ratio: float = Field(
-        default=0.05, gt=0.0, lt=1.0,
-        description="Viscous damping ratio of the PZT branch alone (choice); c_p = 2ζ·sqrt(k_p·m_p).",
+        default=0.10, gt=0.0, lt=1.0,
+        description="Viscous damping ratio of the PZT branch alone (choice: the stack and its "
+        "seat are lossy); c_p = 2ζ_p·sqrt(k_p·m_p).",
     )
     contact_stiffness_n_per_um: float = Field(
         gt=0.0, le=1e4,

@@ -14,7 +14,7 @@ Chain (interface coordinate u, µm; forces N):
 - A voltage V raised stepwise from 0 (rising hysteresis branch) gives the free stroke
   x0 = d_eff·H_up(V). Force balance along the chain (relation 2/3 generalised to the nonlinear
   stage and contact): k_p·(b + x0 − u_p) = F = F_s(u_s), with u_p = u_s + δ(F). The equilibrium
-  is the settled one: the smoothed friction law of the time-domain model, F_f·tanh(v/v_f),
+  is the settled one: the smoothed friction law of the time-domain model, F_f·v/(|v| + v_f),
   vanishes at rest, so after each step the stage creeps to this friction-free equilibrium.
 - The output displacement is measured from the 0 V operating point: lever·(u_s − x_p).
 """

@@ -107,6 +107,8 @@ class TimeDomainModel:
         self._z = np.ascontiguousarray(hyst.initial_state(), dtype=np.float64)
         self._p = np.zeros(K.N_PARAMS)
         self._s = np.zeros(K.N_STATE)
+        self._noise_table = K.noise_table(self.seed)
+        self._noise_key = K.noise_key(self.seed)
         self._fill_constant_params()
         self._op = self._apply_operating_point()
         # Start at rest at the 0 V operating point.
@@ -220,7 +222,8 @@ class TimeDomainModel:
             self._p[K.P_MODE] = K.MODE_VOLTAGE
         sigma = self.chain.sensor_noise_um_rms
         if sigma > 0.0:
-            out.sensor_um += sigma * K.counter_normals(self.seed, self.samples_done, n)
+            out.sensor_um += sigma * K.counter_normals(self._noise_table, self._noise_key,
+                                                       self.samples_done, n)
         self.samples_done += n
         return out
 
@@ -277,7 +280,10 @@ class TimeDomainModel:
         z = np.asarray(d["plays"], dtype=np.float64)
         if s.shape != self._s.shape or z.shape != self._z.shape:
             raise ValueError("snapshot does not match this model's state layout")
-        self.seed = int(d["seed"])
+        if int(d["seed"]) != self.seed:
+            self.seed = int(d["seed"])
+            self._noise_table = K.noise_table(self.seed)
+            self._noise_key = K.noise_key(self.seed)
         self._offset_mm = float(d["offset_mm"])
         self._preload_n = float(d["preload_n"])
         self._op = self._apply_operating_point()
