@@ -22,9 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_device.model import kernel as K  # noqa: E402
-from sim_device.model.params import load_model_params  # noqa: E402
-from sim_device.model.timedomain import TimeDomainModel  # noqa: E402
+from sim_device.model import kernel as K
+from sim_device.model.params import load_model_params
+from sim_device.model.timedomain import TimeDomainModel
 
 
 def _drive(n: int, fs: float) -> np.ndarray:
