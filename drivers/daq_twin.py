@@ -243,8 +243,11 @@ class TwinDaq:
 
     def __init__(self, endpoints: EndpointsConfig, config: RigConfig | None = None, *,
                  name: str = "daq", timeout_s: float = 5.0, curve: CurveClientKeys | None = None,
-                 session: str | None = None, context: zmq.Context[Any] | None = None) -> None:
+                 session: str | None = None, context: zmq.Context[Any] | None = None,
+                 stream_queue_blocks: int = 1000) -> None:
         self.name = name
+        #: AI blocks this client queues before the rig's sends back up (realtime: then drops)
+        self.stream_queue_blocks = stream_queue_blocks
         self.config = config or RigConfig()
         self.endpoints = endpoints
         self._ctx = context or zmq.Context.instance()
@@ -275,7 +278,7 @@ class TwinDaq:
                                      tuple(hello["ai_channels"]), int(hello["block_samples"]))
         s = self._ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.RCVHWM, 0)
+        s.setsockopt(zmq.RCVHWM, self.stream_queue_blocks)
         s.setsockopt(zmq.MAXMSGSIZE, wire.MAX_MESSAGE_BYTES)
         if self.link.curve is not None:
             self.link.curve.apply(s)

@@ -575,13 +575,19 @@ class SimRig:
     def set_offset_mm(self, offset_mm: float) -> None:
         """Turn the NSM bolt (0–7 mm); takes effect from the next sample."""
         check_range("sim_control", "set_offset", "offset_mm", offset_mm, 0.0, 7.0, "mm")
-        self.model.set_offset_mm(offset_mm)
+        try:
+            self.model.set_offset_mm(offset_mm)
+        except ValueError as exc:  # the model's own bound, with its message
+            raise LimitError("sim_control", "set_offset", str(exc)) from None
         self.offset_mm = offset_mm
 
     def set_preload_n(self, preload_n: float) -> None:
         """Tighten (or loosen) the preload screw; the torque tool twin sees the new preload."""
         check_range("sim_control", "set_preload", "preload_n", preload_n, 0.0, 200.0, "N")
-        self.model.set_preload_n(preload_n)
+        try:
+            self.model.set_preload_n(preload_n)
+        except ValueError as exc:  # the model's own bound (max_preload_n), with its message
+            raise LimitError("sim_control", "set_preload", str(exc)) from None
         self.preload_n = preload_n
         if self.torque is not None:
             self.torque.set_true_preload_n(preload_n)  # type: ignore[attr-defined]

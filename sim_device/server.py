@@ -189,6 +189,7 @@ class RigServer:
         self.errors_sent = 0
         self.replies_dropped = 0
         self.truth_subscribers = 0
+        self._pending_end: RigBlock | None = None
         self._ctx = context or zmq.Context()
         self._own_ctx = context is None
         self._auth: ThreadAuthenticator | None = None
@@ -294,10 +295,25 @@ class RigServer:
                 if s in ready:
                     self._drain_socket(name, s)
             now = self.clock()
-            self._check_leases(now)
-            self._produce(now)
-            self._flush_outbox()
-            self._stream_heartbeat(now)
+            try:
+                self._check_leases(now)
+                if self._pending_end is not None:
+                    blk, self._pending_end = self._pending_end, None
+                    self._send_block(blk)
+                self._produce(now)
+                self._flush_outbox()
+                self._stream_heartbeat(now)
+            except Exception:  # a bug in the rig must not take the server down: stop safely
+                traceback.print_exc(file=sys.stderr)
+                self._fail_safe()
+
+    def _fail_safe(self) -> None:
+        """After an internal error: end the waveform and ramp to 0 V; the server keeps serving."""
+        self.rig.outbox.clear()
+        if self.rig.playing:
+            self.rig.stop("error")
+        self.rig.safe_stop(self.config.watchdog.ramp_s, reason="error")
+        self.rig.outbox.clear()
 
     def _poll_timeout_ms(self) -> int:
         rig = self.rig
@@ -410,6 +426,7 @@ class RigServer:
         self._rt_t0 = self.clock()
         self._rt_played0 = self.rig.samples_played
         self.stats.pending_overflow = False
+        self._pending_end = None
         # fast pace: credit counts blocks of this waveform; the client grants its window after
         # the start reply, so leftovers of an earlier waveform are discarded here
         self.stats.credit = 0
@@ -503,6 +520,11 @@ class RigServer:
             self._socks["daq_stream"].send_multipart([self.stream_identity, *frames],
                                                      zmq.NOBLOCK, copy=False)
         except zmq.Again:
+            if blk.end:
+                # the last block is never dropped: it is re-sent when the consumer has room
+                # (nothing follows it, so the order holds and the client always sees the end)
+                self._pending_end = blk
+                return
             self._dropped(blk)
             return
         except zmq.ZMQError as exc:

@@ -142,3 +142,57 @@ def test_heartbeat_keeps_the_lease_across_the_timeout() -> None:
         t_end = time.monotonic() + 3 * cfg.watchdog.timeout_s
         wait_until(lambda: time.monotonic() > t_end, timeout_s=5.0)
         assert tr.rig.watchdog.trips == 0 and daq.status().controller
+
+
+def _realtime_rig(clock: FakeClock, block: int, fifo_blocks: int) -> ThreadedRig:
+    # a long lease, so the fake clock's jumps do not trip the watchdog between heartbeats
+    cfg = RigConfig.model_validate({"sim": {"block_samples": block, "fifo_blocks": fifo_blocks},
+                                    "watchdog": {"timeout_s": 5.0, "safe_state_max_s": 5.1}})
+    return ThreadedRig(cfg, "realtime", plant_factory=linear_factory, clock=clock)
+
+
+def _advance(tr: ThreadedRig, clock: FakeClock, dt_s: float, step_s: float = 2.0) -> None:
+    """Move the fake clock in steps, each followed by a heartbeat seen at the new time."""
+    while dt_s > 0:
+        clock.advance(min(step_s, dt_s))
+        dt_s -= step_s
+        wait_until(lambda: tr.server.leases["daq"].last_seen >= clock())
+
+
+def test_slow_consumer_loses_samples_and_every_loss_is_reported() -> None:
+    clock = FakeClock()
+    block, n_blocks = 65_536, 40
+    with _realtime_rig(clock, block, 2) as tr, \
+            TwinDaq(tr.endpoints, tr.server.config, stream_queue_blocks=2) as daq:
+        daq.load_waveform(np.full(block * n_blocks, 1.0))
+        daq.start()
+        _advance(tr, clock, block * n_blocks / 100_000.0 + 1.0)  # all due while nobody reads
+        wait_until(lambda: not tr.rig.playing, timeout_s=30.0)  # produced while nobody reads
+        blocks = list(iter(lambda: daq.read_block(timeout_s=5.0), None))
+        dropped = daq.raw_status()["stream"]["samples_dropped"]
+    received = sum(b.n_samples for b in blocks)
+    lost = sum(b.lost_samples for b in blocks)
+    assert dropped > 0, "the test did not overflow the consumer"
+    assert lost == dropped and received + lost == block * n_blocks
+    assert all(b.overflow for b in blocks if b.lost_samples)
+    assert daq.lost_samples == lost and daq.duplicated_samples == 0
+
+
+def test_stream_stall_in_realtime_is_a_reported_gap() -> None:
+    clock = FakeClock()
+    with _realtime_rig(clock, 1000, 64) as tr, TwinDaq(tr.endpoints, tr.server.config) as daq:
+        daq.load_waveform(np.full(20_000, 1.0))
+        daq.start()
+        _advance(tr, clock, 0.0505)  # 5 blocks due
+        first = [daq.read_block(timeout_s=5.0) for _ in range(5)]
+        tr.rig.inject_fault("stream_stall")
+        _advance(tr, clock, 0.05)  # 5 more, dropped
+        wait_until(lambda: tr.rig.samples_played >= 10_000)
+        with pytest.raises(StreamError, match="stalled"):
+            daq.read_block(timeout_s=0.2)
+        tr.rig.inject_fault("clear")
+        _advance(tr, clock, 1.0)
+        rest = list(iter(lambda: daq.read_block(timeout_s=5.0), None))
+    assert all(b is not None and b.lost_samples == 0 for b in first)
+    assert rest[0].lost_samples == 5_000 and rest[0].overflow and rest[0].first_sample_index == 10_000
+    assert sum(b.n_samples for b in rest) == 10_000
