@@ -216,3 +216,15 @@ def test_sigint_aborts_the_cli_run_and_leaves_an_aborted_record(tmp_path: Path) 
     assert run["status"] == "aborted" and run["abort_reason"] == "interrupted (SIGINT)"
     rec = read_run(run["file"])
     assert rec.status == "aborted" and rec.data["sample_index"].size > 0
+
+
+def test_python_api_runs_a_protocol_object_on_an_open_session(session, tmp_path: Path) -> None:
+    from app.api import check_protocol, run_protocol
+
+    rep = check_protocol(Staircase(v_max_v=120))
+    assert not rep.ok and "PZT voltage" in rep.errors[0].message
+    res = run_protocol(Staircase(dwell_s=0.01), session=session, out_dir=tmp_path,
+                       metadata={"notebook": "demo"})
+    assert res.status == "complete" and res.file.parent == tmp_path
+    assert read_run(res.file).metadata["notebook"] == "demo"
+    assert session.daq.status() is not None  # the caller's session stays open
