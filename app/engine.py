@@ -460,6 +460,7 @@ class RunHandle:
         offset_mm: float | None = session.offset_mm()
         k = 0
         for item in campaign.items:
+            self._hold_between_runs()
             reason = self._aborting()
             if reason is not None:
                 break
@@ -485,6 +486,15 @@ class RunHandle:
             # aborted between runs: say so in the result list
             results.append(RunResult(None, campaign.name, "aborted", reason, kind="campaign"))
         return results
+
+    def _hold_between_runs(self) -> None:
+        """A pause asked for between two items of a campaign holds here until resume/abort."""
+        if not self._pause.is_set():
+            return
+        self._set(state="paused", segment="paused between campaign items")
+        while self._pause.is_set() and not self._abort_event.wait(0.05):
+            pass
+        self._set(state="running")
 
     def _settle_sim(self, settle_s: float = 0.25, rate_hz: float = 20_000.0) -> None:
         """Let the simulated stage settle after sim control moved the bolt or the screw.
@@ -544,7 +554,10 @@ class RunHandle:
             offset_mm = session.offset_mm()
         preload = session.last_preload
         if preload is None:
-            preload = session.read_preload()
+            try:
+                preload = session.read_preload()
+            except DeviceError as exc:  # the checks then warn "preload unknown"
+                log.warning("no preload estimate (torque tool): %s", exc)
         report = check(protocol, session.limits(), preload, eng.criterion_model,
                        criterion_policy=eng.criterion_policy,  # type: ignore[arg-type]
                        offset_mm=offset_mm)

@@ -144,3 +144,34 @@ def test_paper_campaign_end_to_end_on_the_simulated_rig(tmp_path: Path) -> None:
     assert {k for k in seen if k[0] == "staircase"} == {
         ("staircase", o, p) for o in (0.0, 3.5, 7.0) for p in (0.0, 10.0)}
     assert {k for k in seen if k[0] == "sweep"} == {("sweep", o, 10.0) for o in (0.0, 3.5, 7.0)}
+
+
+def test_pause_between_campaign_items_holds_until_resume(tmp_path: Path) -> None:
+
+    rig = make_fake_rig(sim=True)
+    eng = _engine(rig, tmp_path)
+    camp = Campaign(name="pausing", items=[
+        Sine(name="a", cycles=5, frequency_hz=100, sample_rate_hz=RATE),
+        Message(text="check the stage"),
+        Sine(name="b", cycles=5, frequency_hz=100, sample_rate_hz=RATE),
+    ])
+    holder: dict = {}
+
+    def operator(step) -> bool:  # called from the worker at the message step
+        holder["h"].pause()
+        return True
+
+    handle = eng.start(camp, operator_step=operator)
+    holder["h"] = handle
+    seen = []
+    for _ in range(4000):  # bounded wait for the hold
+        p = handle.progress()
+        if p.state == "paused":
+            seen.append(p.segment)
+            break
+        handle._done.wait(0.005)
+    assert seen == ["paused between campaign items"]
+    assert not handle.done
+    handle.resume()
+    results = handle.wait(30)
+    assert [r.status for r in results] == ["complete", "complete"]
