@@ -176,6 +176,8 @@ def calibrate(
                             ftol=1e-12, gtol=1e-12, max_nfev=3000)
         if best is None or sol.cost < best.cost:
             best = sol
+        if best.cost < 1e-16:  # exact to round-off: no need for another start
+            break
     assert best is not None
     stage = _stage_from(best.x, template)
     rows = evaluate(stage, chain)

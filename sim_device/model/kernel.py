@@ -20,8 +20,10 @@ Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·u̇_s/(|u̇_s
 Integrator: semi-implicit (symplectic) Euler — velocities first, with the linear damping and the
     linearised friction taken implicitly (stable for any dt), then positions with the new
     velocities. Stable for the contact's stiffness at the chosen max step (params.max_step_s).
-Sensor: first-order low-pass of the true output per sample, y += (x − y)·(1 − e^(−2π·f_s·T));
-    the white noise is added outside (counter-based, block-size invariant).
+Sensor: first-order low-pass of the true output (time constant τ = 1/(2π·f_s)), discretised
+    exactly for an input linear between samples: y_k = y_{k−1} + a·(x_{k−1} − y_{k−1})
+    + b·(x_k − x_{k−1}), a = 1 − e^(−T/τ), b = 1 − a·τ/T; the white noise is added outside
+    (counter-based, block-size invariant).
 """
 
 from __future__ import annotations
@@ -36,11 +38,11 @@ P_DT, P_NSUB, P_GAIN, P_VLO, P_VHI, P_ABW, P_SLEW, P_ENABLED = 0, 1, 2, 3, 4, 5,
 P_D, P_LIN, P_KP, P_MP, P_CP, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
 P_M, P_CS, P_K1, P_K2, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
 P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25, 26, 27, 28, 29
-P_KS = 30
-N_PARAMS = 31
+P_KS, P_BSENS = 30, 31
+N_PARAMS = 32
 # Indices into the state vector `s` (float64).
-S_VAMP, S_UP, S_VP, S_US, S_VS, S_YSENS = 0, 1, 2, 3, 4, 5
-N_STATE = 6
+S_VAMP, S_UP, S_VP, S_US, S_VS, S_YSENS, S_XPREV = 0, 1, 2, 3, 4, 5, 6
+N_STATE = 7
 #: P_MODE values: the input is the amplifier's input voltage (the rig), or the PZT free stroke in
 #: µm directly (ideal drive: no amplifier, no hysteresis; used by the separation threshold).
 MODE_VOLTAGE = 0.0
@@ -92,6 +94,7 @@ def step_block(
     x_ref = p[P_XREF]
     up_ref = p[P_UPREF]
     a_sens = p[P_ASENS]
+    b_sens = p[P_BSENS]
     cap = p[P_CAP]
     ts = p[P_TS]
     free_stroke_mode = p[P_MODE] > 0.5
@@ -106,6 +109,7 @@ def step_block(
     u_s = s[S_US]
     v_s = s[S_VS]
     y_sens = s[S_YSENS]
+    x_prev = s[S_XPREV]
     fc = 0.0
     for k in range(drive.shape[0]):
         v_start = v_amp
@@ -164,7 +168,10 @@ def step_block(
             u_p += v_p * dt
             u_s += v_s * dt
         x_out = lever * (u_s - x_ref) * 1e6
-        y_sens += (x_out - y_sens) * a_sens
+        # Sensor: exact discretisation of the first-order low-pass for an input varying
+        # linearly between samples (first-order hold), so a ramp lags by exactly 1/(2π·f_c).
+        y_sens += (x_prev - y_sens) * a_sens + (x_out - x_prev) * b_sens
+        x_prev = x_out
         amp_v[k] = v_amp
         pzt_um[k] = (u_p - up_ref) * 1e6
         disp_um[k] = x_out
@@ -178,6 +185,7 @@ def step_block(
     s[S_US] = u_s
     s[S_VS] = v_s
     s[S_YSENS] = y_sens
+    s[S_XPREV] = x_prev
 
 
 _GOLDEN = 0x9E3779B97F4A7C15

@@ -143,7 +143,10 @@ class TimeDomainModel:
         p[K.P_FF] = st.stage_friction_n
         p[K.P_VF] = st.friction_smoothing_um_per_s * 1e-6
         p[K.P_LEVER] = st.lever_ratio
-        p[K.P_ASENS] = 1.0 - math.exp(-2.0 * math.pi * ch.sensor_bandwidth_hz * ts)
+        a_sens = 1.0 - math.exp(-2.0 * math.pi * ch.sensor_bandwidth_hz * ts)
+        tau_sens = 1.0 / (2.0 * math.pi * ch.sensor_bandwidth_hz)
+        p[K.P_ASENS] = a_sens
+        p[K.P_BSENS] = 1.0 - a_sens * tau_sens / ts
         p[K.P_CAP] = ch.pzt_capacitance_f
         p[K.P_MODE] = K.MODE_VOLTAGE
 

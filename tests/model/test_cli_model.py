@@ -1,0 +1,91 @@
+"""`stagelab model ...`: one JSON object on stdout with --json; user errors without tracebacks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from app.cli.main import main
+from sim_device.model.params import load_stage_params
+
+
+def _json(capsys: pytest.CaptureFixture[str], argv: list[str]) -> dict:
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_predict(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _json(capsys, ["model", "predict", "--offset-mm", "0", "--preload-n", "10", "--json"])
+    assert out["displacement_um"] == pytest.approx(189.33, rel=0.03)
+    assert out["fnf_hz"] == pytest.approx(214.21, rel=0.03)
+    half = _json(capsys, ["model", "predict", "--offset-mm", "0", "--preload-n", "10",
+                          "--voltage-v", "50", "--json"])
+    assert 0.3 * out["displacement_um"] < half["displacement_um"] < 0.7 * out["displacement_um"]
+
+
+def test_min_preload_both_forms(capsys: pytest.CaptureFixture[str]) -> None:
+    paper = _json(capsys, ["model", "min-preload", "--drive-hz", "500", "--amplitude-um", "10",
+                           "--fn-hz", "227.64", "--json"])
+    assert paper["min_preload_n"] == pytest.approx(7.31, abs=0.05)
+    assert paper["form"] == "paper"
+    own = _json(capsys, ["model", "min-preload", "--drive-hz", "500", "--amplitude-um", "10",
+                         "--offset-mm", "3.5", "--json"])
+    assert own["form"] == "model" and own["offset_mm"] == 3.5
+    assert 0.0 < own["min_preload_n"] < paper["min_preload_n"]
+
+
+def test_separation_threshold(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _json(capsys, ["model", "separation-threshold", "--drive-hz", "500",
+                         "--amplitude-um", "10", "--json"])
+    assert out["threshold_n"] == pytest.approx(7.31, rel=0.10)
+    assert out["threshold_n"] == pytest.approx(out["criterion_n"], rel=0.10)
+
+
+def test_simulate_writes_traces(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    h5 = tmp_path / "run.h5"
+    out = _json(capsys, ["model", "simulate", "--waveform", "square", "--drive-hz", "20",
+                         "--low-v", "0", "--high-v", "100", "--preload-n", "1",
+                         "--offset-mm", "0", "--duration-s", "0.1", "--out", str(h5), "--json"])
+    assert out["separation_events"] > 0
+    assert out["min_contact_force_n"] == 0.0
+    with h5py.File(h5, "r") as f:
+        g = f["simulation"]
+        d = np.asarray(g["displacement_um"])
+        assert len(d) == 10_000 and g["displacement_um"].attrs["units"] == "um"
+        assert float(np.max(d)) == pytest.approx(out["max_displacement_um"])
+    tight = _json(capsys, ["model", "simulate", "--waveform", "triangle", "--drive-hz", "20",
+                           "--low-v", "0", "--high-v", "100", "--preload-n", "10",
+                           "--offset-mm", "0", "--duration-s", "0.1", "--json"])
+    assert tight["separation_events"] == 0 and tight["min_contact_force_n"] > 5.0
+    sine = _json(capsys, ["model", "simulate", "--waveform", "sine", "--drive-hz", "100",
+                          "--amplitude-um", "3", "--preload-n", "5", "--offset-mm", "3.5",
+                          "--duration-s", "0.05", "--json"])
+    assert sine["drive"]["low_v"] == 0.0 and sine["max_amplifier_v"] <= sine["drive"]["high_v"]
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["model", "predict", "--offset-mm", "9", "--preload-n", "1"], "offset_mm"),
+    (["model", "predict", "--offset-mm", "1", "--preload-n", "-2"], "preload_n"),
+    (["model", "simulate", "--waveform", "square", "--drive-hz", "20", "--low-v", "0",
+      "--high-v", "200", "--preload-n", "1", "--offset-mm", "0", "--duration-s", "0.01"],
+     "high_v"),
+    (["model", "simulate", "--waveform", "sine", "--drive-hz", "800", "--amplitude-um", "15",
+      "--preload-n", "1", "--offset-mm", "0", "--duration-s", "0.01"], "beyond the amplifier"),
+])
+def test_user_errors_are_one_line(capsys: pytest.CaptureFixture[str], argv: list[str],
+                                  needle: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_calibrate_dry_run_reproduces_the_file(capsys: pytest.CaptureFixture[str]) -> None:
+    out = _json(capsys, ["model", "calibrate", "--dry-run", "--json"])
+    assert out["written"] is None and out["all_within_tolerance"]
+    stage = load_stage_params()
+    for name, value in out["fitted"].items():
+        assert np.allclose(value, getattr(stage, name), rtol=1e-6), name

@@ -1,0 +1,70 @@
+"""The no-separation criterion against the time-domain separation threshold (the Figure 7 check)."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim_device.model.criterion import contact_margin_n, model_min_preload, paper_min_preload
+from sim_device.model.params import ChainParams, StageParams
+from sim_device.model.separation import run_ramp, separation_threshold
+
+PAPER_MIN_PRELOAD_N = 7.31
+
+
+def test_figure7_case_separates_below_and_holds_above(stage: StageParams,
+                                                      chain: ChainParams) -> None:
+    r = separation_threshold(stage, chain, 0.0, 500.0, 10.0)
+    assert r.threshold_n == pytest.approx(PAPER_MIN_PRELOAD_N, rel=0.10)
+    assert r.threshold_n == pytest.approx(r.criterion_n, rel=0.10)
+    below = run_ramp(stage, chain, 0.0, 0.9 * r.threshold_n, 500.0, 10.0)
+    above = run_ramp(stage, chain, 0.0, 1.1 * r.threshold_n, 500.0, 10.0)
+    assert below.separated and below.amplitude_at_separation_um < 10.0
+    assert above.amplitude_at_separation_um > 10.0
+
+
+# Sine drives 300–800 Hz, 2–15 µm at every tested offset. At Δy = 7 mm the stage's whole static
+# stroke is ±3.2 µm (0–100 V); there, 10 and 15 µm near and below the stage's own resonance
+# (300 Hz; 500 Hz at 15 µm) drive the hardening spring far beyond its working range and the
+# first-harmonic criterion departs by 18–30 % (docs/model.md, "Limits"): those cases are listed
+# there, not here.
+CASES = [
+    (dy, f, a)
+    for dy in (0.0, 3.5, 7.0)
+    for f in (300.0, 500.0, 800.0)
+    for a in (2.0, 10.0, 15.0)
+    if not (dy == 7.0 and ((f == 300.0 and a > 2.0) or (f == 500.0 and a == 15.0)))
+]
+
+
+@pytest.mark.parametrize("offset_mm,drive_hz,amplitude_um", CASES)
+def test_simulated_threshold_agrees_with_the_criterion(stage: StageParams, chain: ChainParams,
+                                                       offset_mm: float, drive_hz: float,
+                                                       amplitude_um: float) -> None:
+    r = separation_threshold(stage, chain, offset_mm, drive_hz, amplitude_um)
+    assert r.criterion_n > 0.0
+    assert r.threshold_n == pytest.approx(r.criterion_n, rel=0.10)
+
+
+def test_model_criterion_reduces_to_the_paper_form_for_a_linear_stage(stage: StageParams) -> None:
+    linear = stage.model_copy(update={
+        "stage_quadratic_stiffness_n_per_um2": [1e-12, 1e-12, 1e-12],
+        "preload_path_hertz_n_per_um1p5": 0.0,
+        "stage_friction_n": 0.0,
+        "stage_damping_ratio": 1e-9,
+    })
+    fn = 227.64  # k1(0) = M·(2π·227.64)²
+    mine = model_min_preload(linear, 0.0, 500.0, 10.0).min_preload_n
+    paper = paper_min_preload(linear, 500.0, 10.0, fn).min_preload_n
+    assert mine == pytest.approx(paper, rel=1e-3)
+    assert paper == pytest.approx(PAPER_MIN_PRELOAD_N, abs=0.05)
+
+
+def test_margin_grows_with_preload_and_shrinks_with_amplitude(stage: StageParams) -> None:
+    m = [contact_margin_n(stage, 3.5, f, 500.0, 5.0) for f in (1.0, 3.0, 6.0, 12.0)]
+    assert m == sorted(m)
+    a = [contact_margin_n(stage, 3.5, 6.0, 500.0, amp) for amp in (1.0, 4.0, 8.0)]
+    assert a == sorted(a, reverse=True)
+    with pytest.raises(ValueError, match="drive_hz"):
+        model_min_preload(stage, 0.0, 0.0, 10.0)
+    with pytest.raises(ValueError, match="amplitude_um"):
+        model_min_preload(stage, 0.0, 500.0, 1000.0)

@@ -1,0 +1,174 @@
+"""Time-domain model: reference agreement, chain limits and the qualitative behaviours of the spec."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_device.model import kernel as K
+from sim_device.model.params import ChainParams, StageParams
+from sim_device.model.statics import static_displacement_um
+from sim_device.model.timedomain import BlockOutput, TimeDomainModel
+
+FS = 100_000.0
+PERIOD_S = 0.05  # 20 Hz: the paper's square and triangle drives
+
+
+def _quiet(chain: ChainParams) -> ChainParams:
+    return chain.model_copy(update={"sensor_noise_um_rms": 0.0})
+
+
+def _phase(n_periods: int) -> np.ndarray:
+    t = np.arange(int(n_periods * PERIOD_S * FS)) / FS
+    return (t / PERIOD_S) % 1.0
+
+
+def _square_ao(n_periods: int = 3) -> np.ndarray:
+    """0/100 V at the amplifier (AO 0/5 V, gain 20): high over the first half period."""
+    return np.where(_phase(n_periods) < 0.5, 5.0, 0.0)
+
+
+def _triangle_ao(n_periods: int = 3) -> np.ndarray:
+    """0→100 V over 25 ms, 100→0 V over the next 25 ms."""
+    ph = _phase(n_periods)
+    return 5.0 * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
+
+
+def _run(stage: StageParams, chain: ChainParams, ao: np.ndarray, preload_n: float,
+         offset_mm: float = 0.0) -> BlockOutput:
+    return TimeDomainModel(stage, _quiet(chain), FS, offset_mm, preload_n).advance(ao)
+
+
+def test_compiled_kernel_matches_the_python_reference(stage: StageParams,
+                                                      chain: ChainParams) -> None:
+    ao = _square_ao(1)[:3000] + 0.3 * np.sin(np.arange(3000) * 0.01)
+    jit = TimeDomainModel(stage, chain, FS, 0.0, 1.0, seed=5)
+    ref = TimeDomainModel(stage, chain, FS, 0.0, 1.0, seed=5)
+    a = jit.advance(ao)
+    # The same equations through the interpreter (numba's .py_func) and the numpy noise.
+    n = len(ao)
+    ref_out = BlockOutput(*(np.empty(n) for _ in range(4)), np.empty(n, dtype=bool),
+                          np.empty(n), np.empty(n))
+    K.step_block.py_func(ao, ref._p, ref._s, ref._z, ref._r, ref._w, ref_out.amplifier_v,
+                         ref_out.pzt_um, ref_out.displacement_um, ref_out.sensor_um,
+                         ref_out.contact, ref_out.contact_force_n, ref_out.amplifier_current_a)
+    ref_out.sensor_um += chain.sensor_noise_um_rms * K.counter_normals_numpy(
+        ref._noise_table, ref._noise_key, 0, n)
+    assert not a.contact.all()
+    for name in BlockOutput.__dataclass_fields__:
+        np.testing.assert_allclose(getattr(a, name), getattr(ref_out, name), rtol=1e-12,
+                                   atol=1e-12, err_msg=name)
+
+
+def test_slow_rise_settles_on_the_static_prediction(stage: StageParams, chain: ChainParams) -> None:
+    n = int(0.3 * FS)
+    ao = np.concatenate([np.linspace(0.0, 5.0, n), np.full(n, 5.0)])
+    for dy, fp in ((0.0, 0.0), (3.5, 10.0), (7.0, 4.0)):
+        out = _run(stage, chain, ao, fp, dy)
+        want = static_displacement_um(stage, chain, dy, fp, 100.0)
+        assert out.displacement_um[-1] == pytest.approx(want, rel=2e-3)
+        assert out.contact[-1]
+
+
+def test_amplifier_slew_rails_and_enable(stage: StageParams, chain: ChainParams) -> None:
+    m = TimeDomainModel(stage, _quiet(chain), FS, 0.0, 10.0)
+    out = m.advance(np.full(2000, 5.0))  # a 0 -> 100 V step
+    slew = chain.current_limit_a / chain.pzt_capacitance_f
+    t10 = np.argmax(out.amplifier_v >= 10.0) / FS
+    t90 = np.argmax(out.amplifier_v >= 90.0) / FS
+    assert t90 - t10 == pytest.approx(80.0 / slew, rel=0.05)  # slew-limited: I_max/C
+    assert np.max(np.abs(out.amplifier_current_a)) <= chain.current_limit_a * (1 + 1e-9)
+    big = m.advance(np.full(2000, 40.0))  # 800 V asked: the amplifier saturates at its rail
+    assert np.max(big.amplifier_v) <= chain.output_high_v
+    assert big.amplifier_v[-1] == pytest.approx(chain.output_high_v)
+    m.amplifier_enabled = False
+    off = m.advance(np.full(3000, 5.0))
+    assert off.amplifier_v[-1] == pytest.approx(0.0, abs=1e-6)
+    assert np.all(np.diff(off.amplifier_v) <= 1e-12)  # it ramps down within its slew
+
+
+def test_bad_inputs_are_refused(stage: StageParams, chain: ChainParams) -> None:
+    m = TimeDomainModel(stage, chain, FS, 0.0, 1.0)
+    with pytest.raises(ValueError, match="offset_mm"):
+        m.set_offset_mm(7.5)
+    with pytest.raises(ValueError, match="preload_n"):
+        m.set_preload_n(-1.0)
+    with pytest.raises(ValueError, match="not finite"):
+        m.advance(np.array([0.0, np.nan]))
+    with pytest.raises(ValueError, match="sample_rate_hz"):
+        TimeDomainModel(stage, chain, 10.0, 0.0, 1.0)
+    assert m.offset_mm == 0.0 and m.preload_n == 1.0 and m.samples_done == 0
+
+
+def test_sensor_noise_and_bandwidth(stage: StageParams, chain: ChainParams) -> None:
+    ao = np.zeros(50_000)
+    a = TimeDomainModel(stage, chain, FS, 0.0, 5.0, seed=1).advance(ao)
+    b = TimeDomainModel(stage, chain, FS, 0.0, 5.0, seed=2).advance(ao)
+    noise = a.sensor_um - a.displacement_um
+    assert np.std(noise) == pytest.approx(chain.sensor_noise_um_rms, rel=0.05)
+    assert abs(np.corrcoef(noise[:-1], noise[1:])[0, 1]) < 0.05  # white
+    assert not np.array_equal(a.sensor_um, b.sensor_um)
+    # First-order bandwidth: on a slow ramp the sensor lags the output by tau = 1/(2π·f_c).
+    n = int(0.2 * FS)
+    ramp = TimeDomainModel(stage, _quiet(chain), FS, 0.0, 10.0).advance(np.linspace(0, 5, n))
+    k = slice(n // 2, n // 2 + 1000)
+    slope_um_per_s = np.gradient(ramp.displacement_um, 1 / FS)[k]
+    lag_s = (ramp.displacement_um[k] - ramp.sensor_um[k]) / slope_um_per_s
+    tau_s = 1.0 / (2 * np.pi * chain.sensor_bandwidth_hz)
+    assert np.median(lag_s) == pytest.approx(tau_s, rel=0.05)
+
+
+def test_square_at_low_preload_separates_rings_and_decays(stage: StageParams,
+                                                          chain: ChainParams) -> None:
+    ao = _square_ao(3)
+    low = _run(stage, chain, ao, 1.0)
+    high = _run(stage, chain, ao, 10.0)
+    losses = np.flatnonzero(np.diff(low.contact.astype(np.int8)) == -1)
+    # Repeated loss of contact and impact after each falling edge (3 periods): the stage flies
+    # off the retracting PZT, lands, bounces off again.
+    p = int(PERIOD_S * FS)
+    per_period = np.bincount(losses // p, minlength=3)
+    assert np.all(per_period >= 2), per_period
+    assert np.all(_phase(3)[losses] > 0.5)  # all on the falling edge
+    assert high.contact.all() and len(np.flatnonzero(~high.contact)) == 0
+    # Output amplitude decays cycle by cycle after the rising edge: d1 > d2 > d3.
+    half = int(PERIOD_S / 2 * FS)
+    d = low.displacement_um[:half]
+    peaks = [i for i in range(1, half - 1) if d[i] > d[i - 1] and d[i] >= d[i + 1]]
+    tops = d[peaks][:3]
+    assert len(tops) == 3 and tops[0] > tops[1] > tops[2]
+    # Impacts bring high-frequency content (> 1 kHz) that the 10 N response lacks.
+    def hf_fraction(x: np.ndarray) -> float:
+        spec = np.abs(np.fft.rfft(x - x.mean())) ** 2
+        f = np.fft.rfftfreq(len(x), 1 / FS)
+        return float(np.sum(spec[f > 1000.0]) / np.sum(spec))
+    assert hf_fraction(low.displacement_um) > 1.3 * hf_fraction(high.displacement_um)
+    # At 10 N the response repeats period after period (clean, repeatable).
+    span = np.ptp(high.displacement_um)
+    assert np.max(np.abs(high.displacement_um[p:2 * p] - high.displacement_um[2 * p:])) < 0.03 * span
+
+
+def test_triangle_at_zero_preload_separates_near_the_bottom_of_the_fall(
+        stage: StageParams, chain: ChainParams) -> None:
+    ao = _triangle_ao(3)
+    ph = _phase(3)
+    loose = _run(stage, chain, ao, 0.0)
+    tight = _run(stage, chain, ao, 10.0)
+    p = int(PERIOD_S * FS)
+    lost = np.flatnonzero(~loose.contact[p:]) + p  # after the first rise from rest
+    assert lost.size > 0
+    # Contact holds on the rise and the fall, and is lost only around the bottom of the stroke.
+    assert np.all((ph[lost] > 0.9) | (ph[lost] < 0.1))
+    assert tight.contact.all()
+    # While separated the stage lags above the retracted PZT end (absolute positions).
+    m = TimeDomainModel(stage, _quiet(chain), FS, 0.0, 0.0)
+    u_s = loose.displacement_um[lost] / stage.lever_ratio + m.operating.stage_um
+    u_p = loose.pzt_um[lost] + m.operating.pzt_end_um
+    assert np.max(u_s - u_p) > 0.05
+
+
+def test_separation_is_reported_as_ground_truth(stage: StageParams, chain: ChainParams) -> None:
+    out = _run(stage, chain, _square_ao(1), 1.0)
+    assert np.all(out.contact_force_n >= 0.0)
+    assert np.all(out.contact_force_n[~out.contact] == 0.0)
+    assert np.all(out.contact_force_n[out.contact] > 0.0)
