@@ -195,6 +195,24 @@ def _detector_context(protocol: Any, offset_mm: float | None, preload: PreloadEs
     return ctx
 
 
+def _criterion_vs_detection(report: CheckReport, preload: PreloadEstimate | None,
+                            detected: int) -> dict[str, Any]:
+    """The pre-run criterion's prediction beside what the detector saw in the run."""
+    need_n = report.min_preload_n
+    predicted: bool | None = None
+    if preload is not None:
+        # conservative, as in the check: the estimate minus its standard uncertainty
+        predicted = preload.preload_n - preload.uncertainty_n < need_n
+    return {
+        "min_preload_n": need_n,
+        "preload_n": preload.preload_n if preload is not None else None,
+        "preload_uncertainty_n": preload.uncertainty_n if preload is not None else None,
+        "predicted_separation": predicted,
+        "detected_separation": detected > 0,
+        "agrees": None if predicted is None else predicted == (detected > 0),
+    }
+
+
 def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-") or "run"
 
@@ -616,6 +634,7 @@ class RunHandle:
         with recorder:
             status, reason = run.stream()
             results = run.analyse(protocol, offset_mm, preload, status)
+            results["criterion"] = _criterion_vs_detection(report, preload, run.separations)
             truth = session.sim_truth() if session.sim else None
             if truth is not None and run.contact_samples:
                 truth["contact_fraction"] = run.contact_true / run.contact_samples

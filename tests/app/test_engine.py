@@ -222,6 +222,9 @@ def test_detected_separation_is_recorded_and_aborts_by_config(policy: str, tmp_p
     seps = [e for e in rec.events if e["kind"] == "separation"]
     assert len(seps) == 1 and seps[0]["start_s"] == pytest.approx(2100 / 20_000)
     assert len(res.events) == 1 and res.results["detected_separations"] == 1
+    crit = res.results["criterion"]
+    assert crit["detected_separation"] is True and crit["preload_n"] == pytest.approx(10.0)
+    assert crit["agrees"] == crit["predicted_separation"]  # detected: agrees iff predicted
     assert res.status == ("aborted" if policy == "abort" else "complete")
 
 
