@@ -484,13 +484,20 @@ class RunHandle:
                 break
             if isinstance(item, SetOffset | SetPreload | Message):
                 self._set(state="running", segment=item.describe())
-                if not self._operator(item):
-                    self.abort(f"operator declined: {item.describe()}")
+                try:
+                    if not self._operator(item):
+                        self.abort(f"operator declined: {item.describe()}")
+                        break
+                    if session.sim and isinstance(item, SetOffset | SetPreload):
+                        self._settle_sim()
+                except (DeviceError, RuntimeError, ValueError) as exc:
+                    # the step could not be carried out: stop here, keep what was recorded
+                    msg = exc.message if isinstance(exc, DeviceError) else str(exc)
+                    results.append(RunResult(None, item.describe(), "failed",
+                                             f"operator step failed: {msg}", kind=item.kind))
                     break
                 if isinstance(item, SetOffset):
                     offset_mm = item.offset_mm
-                if session.sim and isinstance(item, SetOffset | SetPreload):
-                    self._settle_sim()
                 continue
             self._later_s = sum(durations[k + 1:])
             result = self._run_one(item, offset_mm, k, len(runs),

@@ -69,8 +69,26 @@ def test_campaign_on_hardware_asks_the_operator_and_stops_when_declined(tmp_path
 def test_campaign_on_hardware_without_an_operator_fails_clearly(tmp_path: Path) -> None:
     rig = make_fake_rig(sim=False)
     results = _engine(rig, tmp_path).run(_campaign())
-    assert results[-1].status == "failed"
-    assert "needs an operator" in results[-1].abort_reason
+    assert [r.status for r in results] == ["failed"] and results[0].file is None
+    assert "needs an operator" in results[0].abort_reason
+
+
+def test_a_failing_step_keeps_the_records_made_before_it(tmp_path: Path) -> None:
+    rig = make_fake_rig(sim=True)
+
+    def broken(offset_mm: float) -> None:
+        from drivers.errors import DeviceTimeout
+
+        raise DeviceTimeout("sim_control", "set_offset", "no reply")
+
+    rig.sim_control.set_offset_mm = broken  # type: ignore[method-assign]
+    camp = Campaign(items=[Sine(name="a", cycles=5, frequency_hz=100, sample_rate_hz=RATE),
+                           SetOffset(offset_mm=3.5),
+                           Sine(name="b", cycles=5, frequency_hz=100, sample_rate_hz=RATE)])
+    results = _engine(rig, tmp_path).run(camp)
+    assert [r.status for r in results] == ["complete", "failed"]
+    assert read_run(results[0].file).status == "complete"
+    assert "operator step failed: no reply" in results[1].abort_reason
 
 
 def test_abort_during_a_campaign_stops_it_and_keeps_the_finished_records(tmp_path: Path) -> None:
