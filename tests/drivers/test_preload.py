@@ -134,3 +134,27 @@ def test_config_refuses_out_of_range_nut_factor() -> None:
     with pytest.raises(ValidationError) as e:
         PreloadConfig(nut_factor=0.9)
     assert e.value.errors()[0]["loc"] == ("nut_factor",) and e.value.errors()[0]["input"] == 0.9
+
+
+def test_first_order_uncertainty_agrees_with_monte_carlo_for_small_scatter() -> None:
+    """GUM first order vs sampling F = T / (K·d) with K ~ N(K0, (δK0)²), δ = 5 % (seeded)."""
+    cfg = PreloadConfig(nut_factor_rel_scatter=0.05, nut_factor_distribution="normal",
+                        tool_rel_accuracy=0.0, tool_resolution_nm=0.0)
+    t = torque_for_preload_nm(10.0, cfg)
+    est = estimate_preload([t], cfg)
+    rng = np.random.default_rng(20261213)
+    k = rng.normal(cfg.nut_factor, cfg.nut_factor * 0.05, 200_000)
+    f = t / (k * cfg.screw_diameter_m)
+    assert est.uncertainty_n == pytest.approx(float(np.std(f)), rel=0.02)
+
+
+@given(st.floats(100.0, 3000.0), st.floats(0.0, 1.0), st.floats(0.0005, 0.0095))
+def test_exact_linear_table_inverts(slope_n_per_nm: float, offset_n: float, t_nm: float) -> None:
+    """A table on the line F = F0 + s·T gives back F0 + s·T between its points, with the
+    table's residual scatter zero, so only the reading's u_T·s remains."""
+    torques = [0.0, 0.0025, 0.005, 0.0075, 0.01]
+    cfg = _table([(t, offset_n + slope_n_per_nm * t) for t in torques])
+    est = estimate_preload([t_nm], cfg)
+    assert est.preload_n == pytest.approx(offset_n + slope_n_per_nm * t_nm, rel=1e-9, abs=1e-9)
+    u_t = torque_uncertainty_nm([t_nm], cfg)
+    assert est.uncertainty_n == pytest.approx(slope_n_per_nm * u_t, rel=1e-6, abs=1e-9)
