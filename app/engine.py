@@ -783,11 +783,11 @@ class _Streamer:
                     if self.loaded >= self.limit and self.limit < self.n:
                         self._hold_paused()
                         continue
-                    st = s.daq.status()
+                    ds = s.daq.status()
                     raise _Stop("failed", f"the DAQ ended the waveform at sample {self.acquired} "
                                 f"of {self.n} with {self.loaded} loaded (played "
-                                f"{st.samples_played}, underflow {st.underflow}"
-                                + (f", {st.detail}" if st.detail else "") + ")")
+                                f"{ds.samples_played}, underflow {ds.underflow}"
+                                + (f", {ds.detail}" if ds.detail else "") + ")")
                 self._handle_block(block)
                 if self.h._pause.is_set():
                     if self.limit == self.n:

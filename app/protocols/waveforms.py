@@ -407,7 +407,7 @@ class Sweep(_DriveProtocol):
                 n_meas = int(round(self.cycles_per_step * rate / f))
                 idx = np.arange(n_settle + n_meas)
                 # Continue the phase from the previous step so the drive has no jump.
-                phase = phase0 + 2 * np.pi * f * idx / rate
+                phase = np.asarray(phase0 + 2 * np.pi * f * idx / rate, dtype=np.float64)
                 start, end = b.add(self.bias_v + self.amplitude_v * np.sin(phase), f"{f:.1f} Hz")
                 phase0 = float(phase[-1] + 2 * np.pi * f / rate)
                 steps.append({"start": start, "measure_start": start + n_settle, "end": end,
