@@ -56,7 +56,7 @@ class DetectorConfig(BaseModel):
         0.25e-3, ge=2e-5, le=0.05, description="leak time of the v/g evidence integrators, s"
     )
     stats_tau_s: float = Field(0.02, ge=1e-3, le=10.0, description="noise statistics memory, s")
-    onset_threshold: float = Field(6.0, ge=1.0, le=100.0, description="score that raises an alarm")
+    onset_threshold: float = Field(5.0, ge=1.0, le=100.0, description="score that raises an alarm")
     end_threshold: float = Field(3.0, ge=0.5, le=100.0, description="|ε| below this is quiet")
     quiet_s: float = Field(0.3e-3, ge=2e-5, le=0.1, description="quiet time that ends an event, s")
     learn_gate: float = Field(4.0, ge=1.0, le=100.0, description="|ε| above this is not learned")
@@ -64,8 +64,17 @@ class DetectorConfig(BaseModel):
     output_error_tau_s: float = Field(
         1e-3, ge=5e-5, le=1.0, description="anchoring time of the output-error simulation, s"
     )
-    output_error_scale: float = Field(1.0, ge=0.1, le=100.0, description="r_oe/σ / this joins the score")
+    output_error_scale: float = Field(
+        100.0, ge=0.1, le=100.0,
+        description="r_oe/σ / this joins the score (100: off — the equation-error fit's static "
+        "gain is too loose for a long simulation on slow drives)",
+    )
     impact_scale: float = Field(2.5, ge=0.1, le=100.0, description="|ε| / this joins the score")
+    use_arx_evidence: bool | None = Field(
+        None, description="let the online ARX residuals raise alarms; None: only when the "
+        "held-contact reference is unavailable (they raise false alarms on fast drives, where "
+        "the reference is far better)",
+    )
     use_reference: bool = Field(
         True, description="use the calibrated model with the contact held closed as evidence"
     )
@@ -74,21 +83,35 @@ class DetectorConfig(BaseModel):
         2e-3, ge=1e-4, le=10.0,
         description="time constant of the observer keeping the reference on the measured path, s",
     )
+    reference_timing_floor: float = Field(
+        0.25, ge=0.0, le=10.0,
+        description="reference error allowed as a fraction of its own step (decimation timing)",
+    )
+    rearm_max_s: float = Field(
+        3e-3, ge=0.0, le=1.0, description="longest re-acquisition of the reference after an event, s"
+    )
     stage_path: str | None = Field(None, description="model config (default configs/stage.toml)")
     warmup_s: float = Field(5e-3, ge=0.0, le=10.0, description="no alarm before this, s")
     excitation_v_per_s: float = Field(
         600.0, gt=0.0, le=1e7, description="mean |dV/dt| above which the input teaches the model"
     )
     excitation_hold_s: float = Field(
-        5e-3, ge=0.0, le=1.0, description="learning continues this long after the input stops, s"
+        10e-3, ge=0.0, le=1.0, description="learning continues this long after the input stops, s"
     )
-    mature_s: float = Field(2e-3, ge=0.0, le=1.0, description="excited learning before alarms, s")
+    mature_s: float = Field(10e-3, ge=0.0, le=1.0, description="excited learning before alarms, s")
     event_learning_weight: float = Field(
         0.1, ge=0.0, le=1.0, description="learning weight inside events (a false alarm must not "
         "freeze the model that caused it)"
     )
     max_event_s: float = Field(0.05, ge=1e-3, le=10.0, description="longest event, s")
-    cooldown_s: float = Field(2e-3, ge=0.0, le=1.0, description="no learning after an event, s")
+    cooldown_s: float = Field(
+        1e-3, ge=0.0, le=1.0,
+        description="after an event: no new alarm and reduced learning while the models resync, s",
+    )
+    relative_error_floor: float = Field(
+        0.2, ge=0.0, le=1.0,
+        description="model error allowed as a fraction of the predicted step (nonlinearity)",
+    )
     noise_floor_um: float = Field(0.01, ge=1e-5, le=10.0, description="floor of the innovation σ, µm")
     prior_weight: float = Field(
         0.15, ge=0.0, le=0.5,
@@ -153,8 +176,19 @@ class StreamingDetector:
         c[K.C_REF_SCALE] = cfg.reference_scale
         c[K.C_REF_GAIN] = min(1.0, 1.0 / (cfg.reference_observer_tau_s * fs_d))
         c[K.C_FS_D] = fs_d
+        c[K.C_REL_FLOOR] = cfg.relative_error_floor
+        c[K.C_REF_REL] = cfg.reference_timing_floor
+        c[K.C_REARM_MAX] = round(cfg.rearm_max_s * fs_d)
         self.notes: list[str] = []
         self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
+        arx = cfg.use_arx_evidence
+        if arx is None:
+            arx = c[K.C_REF_ON] < 0.5
+        c[K.C_ARX_ON] = 1.0 if arx else 0.0
+        parts = (["held-contact reference"] if c[K.C_REF_ON] > 0.5 else []) + (
+            ["online ARX residuals"] if arx else [])
+        #: which evidence raises alarms in this run (for the record and the console)
+        self.evidence = " + ".join(parts) or "none"
         # Rails: a sample within a hundredth of the range of a rail counts as saturated.
         if context.sensor_range_um is not None:
             lo, hi = context.sensor_range_um
@@ -174,6 +208,7 @@ class StreamingDetector:
         st[K.S_SV2] = 1.0 / (1.0 - lam2)
         st[K.S_SG2] = (1.0 + lam2) / (1.0 - lam2) ** 3
         self._st = st
+        st[K.S_REF_PREV] = self._ref_arrays[1][K.Q_Y]
         self._yh = np.zeros(na)
         self._vh = np.zeros(max(1, nb - 1))
         self._sh = np.zeros(na)
@@ -202,10 +237,12 @@ class StreamingDetector:
         from app.detection.reference import load_reference
 
         try:
-            ref = load_reference(fs_d, context.offset_mm or 0.0, context.preload_estimate_n,
+            ref = load_reference(self.sample_rate_hz, context.offset_mm or 0.0, context.preload_estimate_n,
                                  cfg.stage_path)
-        except (OSError, ValueError) as exc:  # no or bad configs/stage.toml: run without it
-            self.notes.append(f"held-contact reference off: {exc}")
+        except (OSError, ValueError, AttributeError) as exc:  # no/bad stage.toml: run without
+            text = str(exc)
+            self.notes.append("held-contact reference off: "
+                              + (text if len(text) <= 200 else text[:200] + "…"))
             return empty
         q = np.zeros(K.N_REF_STATE)
         q[: ref.state.shape[0]] = ref.state

@@ -87,6 +87,7 @@ SWEEP_START_HZ = 50.0
 STAIRCASE_STEP_V = 10.0
 LEAD_IN_S = 0.02  # ramp from 0 V and hold before the drive starts, s (the detector settles)
 FADE_CYCLES = 3.0  # sine and sweep amplitudes fade in over this many cycles
+PRELOAD_ESTIMATE_ERROR = 0.1  # relative rms error of the preload estimate handed to the detector
 
 
 def staircase_period_s(amplitude_v: float, step_rate_hz: float) -> float:
@@ -429,7 +430,13 @@ def run_case(case: Case, plant_factory: PlantFactory, daq: DaqView, sample_rate_
     """
     plant = plant_factory(case, sample_rate_hz)
     pzt_v = waveform_v(case, sample_rate_hz)
-    est = case.preload_n if preload_estimate_n is None else preload_estimate_n
+    if preload_estimate_n is None:
+        # The detector gets a torque-tool ESTIMATE, not the true preload: relative error drawn
+        # per case (deterministic, from the case's seed), PRELOAD_ESTIMATE_ERROR rms.
+        rng = np.random.default_rng(case.seed + 7919)
+        est = max(0.0, case.preload_n * (1.0 + PRELOAD_ESTIMATE_ERROR * rng.standard_normal()))
+    else:
+        est = preload_estimate_n
     ctx = case.context(daq.gain_v_per_v, est,
                        (daq.sensor_range_low_um, daq.sensor_range_high_um))
     det = make_detector(sample_rate_hz, ctx, config)
@@ -531,6 +538,7 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
             "block_ms": block_samples / sample_rate_hz * 1e3,
             "min_separation_ms": min_separation_s * 1e3, "merge_gap_ms": merge_gap_s * 1e3,
             "match_tolerance_ms": match_tolerance_s * 1e3,
+            "preload_estimate_error_rms": PRELOAD_ESTIMATE_ERROR,
             "latency": "true onset → end of the block in which the alarm was raised",
         },
         "matrix": {

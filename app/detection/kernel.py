@@ -25,10 +25,10 @@ The RLS and the noise statistics learn only outside events and below a gate.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
-
-from app.detection.reference import reference_nudge, reference_resync, reference_step
 
 # Indices into the float state vector `st`.
 S_ACC_Y = 0
@@ -64,7 +64,11 @@ S_ACC_SAT = 29  # raw samples at a rail in the current decimation group
 S_SAT = 30  # steps since the last saturated one
 S_OE_Y = 31  # output-error simulation: displacement, µm
 S_OE_R2 = 32  # EWMA of the output error² in contact, µm²
-N_STATE = 36
+S_ACC_REF = 33  # sum of the reference's raw outputs in the current decimation group
+S_REF_PREV = 34  # the reference's previous decimated output
+S_REARM = 35  # steps of re-acquisition so far
+S_REF_LAST_OK = 36  # last step where the reference agreed with the measurement
+N_STATE = 40
 
 # Indices into the float config vector `cfg`.
 C_D = 0  # decimation factor
@@ -98,7 +102,11 @@ C_REF_ON = 27  # 1: the held-contact reference (calibrated model) is used
 C_REF_SCALE = 28  # reference score divisor
 C_REF_GAIN = 29  # observer gain that keeps the reference on the measured path in contact
 C_FS_D = 30  # decimated rate, Hz
-N_CFG = 32
+C_REL_FLOOR = 31  # relative model-error floor (fraction of the predicted step)
+C_REF_REL = 32  # the reference's timing floor (fraction of its own step)
+C_ARX_ON = 33  # 1: the online ARX evidence joins the score
+C_REARM_MAX = 34  # longest re-acquisition after an event, steps
+N_CFG = 36
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
 # indices 0..4).
@@ -117,9 +125,102 @@ O_MIN_EPS = 7
 N_OUT = 8
 
 
+# ------------------------------------------------------------------------------------------------
+# The held-contact reference (app/detection/reference.py builds its parameters from the model).
+# Kept in this file on purpose: numba's on-disk cache of run_block is only invalidated by changes
+# to this file, so everything run_block calls lives here and reads only constants defined here.
+# ------------------------------------------------------------------------------------------------
+R_DT, R_NSUB, R_D, R_LIN, R_HREF, R_KP, R_MP, R_CP, R_KC, R_ALPHA = range(10)
+R_M, R_CS, R_K1, R_K2, R_KS, R_FF, R_VF, R_BASE, R_LEVER, R_XREF, R_ASENS = range(10, 21)
+N_RPAR = 21
+Q_UP, Q_VP, Q_US, Q_VS, Q_Y = range(5)
+N_RSTATE = 5
+
+
+@njit(cache=True)
+def reference_step(v_amp: float, p: np.ndarray, q: np.ndarray, z: np.ndarray, r: np.ndarray,
+                   w: np.ndarray, free_pzt: bool) -> float:  # pragma: no cover - numba
+    """Advance the held-contact reference by one sample; return its output, µm.
+
+    free_pzt (during an event): the PZT branch moves on its own (no contact force) and the stage
+    is not integrated — the stage is where the sensor says; at the event's end
+    `reference_resync` puts the stage back at the measurement with the PZT where it got to.
+    """
+    dt = p[R_DT]
+    u_p, v_p, u_s, v_s = q[Q_UP], q[Q_VP], q[Q_US], q[Q_VS]
+    # Rate-independent hysteresis on the (held) amplifier voltage.
+    h = p[R_LIN] * v_amp - p[R_HREF]
+    for i in range(z.shape[0]):
+        lo = v_amp - r[i]
+        hi = v_amp + r[i]
+        if z[i] < lo:
+            z[i] = lo
+        elif z[i] > hi:
+            z[i] = hi
+        h += w[i] * z[i]
+    x0 = p[R_D] * h
+    kp, mp, cp, kc, alpha = p[R_KP], p[R_MP], p[R_CP], p[R_KC], p[R_ALPHA]
+    m_s, cs, k1, k2, ks = p[R_M], p[R_CS], p[R_K1], p[R_K2], p[R_KS]
+    ff, vf, base = p[R_FF], p[R_VF], p[R_BASE]
+    for _ in range(int(p[R_NSUB])):
+        if free_pzt:
+            v_p = (mp * v_p / dt + kp * (base + x0 - u_p)) / (mp / dt + cp)
+            u_p += v_p * dt
+            continue
+        delta = u_p - u_s
+        fc = kc * delta + kc * alpha * abs(delta) * (v_p - v_s)  # held closed: may pull
+        f_p = kp * (base + x0 - u_p) - fc
+        v_p = (mp * v_p / dt + f_p) / (mp / dt + cp)
+        spring = k1 * u_s + k2 * u_s * abs(u_s)
+        if u_s > 0.0:
+            spring += ks * u_s * math.sqrt(u_s)
+        th = math.tanh(v_s / vf)
+        dfr = ff * (1.0 - th * th) / vf
+        v_s = (m_s * v_s / dt + fc - spring - ff * th + dfr * v_s) / (m_s / dt + cs + dfr)
+        u_p += v_p * dt
+        u_s += v_s * dt
+    q[Q_UP], q[Q_VP], q[Q_US], q[Q_VS] = u_p, v_p, u_s, v_s
+    x_out = p[R_LEVER] * (u_s - p[R_XREF]) * 1e6
+    q[Q_Y] += (x_out - q[Q_Y]) * p[R_ASENS]
+    return q[Q_Y]
+
+
+@njit(cache=True)
+def reference_nudge(p: np.ndarray, q: np.ndarray, error_um: float, gain: float) -> None:  # pragma: no cover
+    """Observer correction: move both bodies (the contact unchanged) by gain × the output error.
+
+    Keeps the reference on the measured path while in contact, so calibration and preload
+    errors cannot build up; never applied during an event (the separation is not absorbed).
+    """
+    du = gain * error_um * 1e-6 / p[R_LEVER]
+    q[Q_US] += du
+    q[Q_UP] += du
+    q[Q_Y] += gain * error_um
+
+
+@njit(cache=True)
+def reference_resync(p: np.ndarray, q: np.ndarray, z: np.ndarray, w: np.ndarray, v_amp: float,
+                     y_um: float, dy_um_per_s: float) -> None:  # pragma: no cover
+    """Restart the held contact at re-contact: the stage at the measured position and velocity,
+    the PZT end moving with it (v_p = v_s) at its quasi-static place between its own spring and
+    the contact, k_p·(b + x0 − u_p) = k_c·(u_p − u_s)."""
+    u_s = p[R_XREF] + y_um * 1e-6 / p[R_LEVER]
+    v_s = dy_um_per_s * 1e-6 / p[R_LEVER]
+    h = p[R_LIN] * v_amp - p[R_HREF]
+    for i in range(z.shape[0]):
+        h += w[i] * z[i]
+    x0 = p[R_D] * h
+    kp, kc = p[R_KP], p[R_KC]
+    q[Q_US] = u_s
+    q[Q_VS] = v_s
+    q[Q_UP] = (kp * (p[R_BASE] + x0) + kc * u_s) / (kp + kc)
+    q[Q_VP] = v_s
+    q[Q_Y] = y_um
+
+
 @njit(cache=True)
 def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, out, n_out,
-          trace, t_i, rp, rq, rz, rr, rw):  # pragma: no cover
+          trace, t_i, rp, rq, rz, rr, rw, y_ref):  # pragma: no cover
     na = int(cfg[C_NA])
     nb = int(cfg[C_NB])
     npl = int(cfg[C_NPLAY])
@@ -170,7 +271,10 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
     for i in range(npar):
         q += phi[i] * pphi[i]
     s2 = max(st[S_S2], cfg[C_S2_FLOOR])
-    eps = e / np.sqrt(s2 * (1.0 + q))
+    # A linear model of a nonlinear stage is only good to a few per cent of the step it
+    # predicts: that relative error joins the noise, so fast motion in contact cannot alarm.
+    rel = cfg[C_REL_FLOOR] * yhat
+    eps = e / np.sqrt(s2 * (1.0 + q) + rel * rel)
     # Output-error simulation: the same contact model run on its own past steps (not the
     # measured ones), driven by the input only, and pulled gently towards the measurement
     # (gain κ per step). While in contact it follows the stage; once the stage flies free or
@@ -191,16 +295,31 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
     # Held-contact reference (the calibrated model driven by the measured voltage): the measured
     # output leaves it when the stage leaves the PZT. An observer keeps it on the measured path
     # while in contact (calibration and preload-estimate errors), never during an event.
+    # (y_ref: the reference's output averaged over the same raw samples as y; run_block steps
+    # it at the raw sample rate with the raw measured voltage.)
     e_ref = 0.0
     s_ref = 0.0
-    y_ref = 0.0
     ref_on = cfg[C_REF_ON] > 0.5
     if ref_on:
-        y_ref = reference_step(v, rp, rq, rz, rr, rw)
         e_ref = y_level - y_ref
-        s_ref = e_ref / (cfg[C_REF_SCALE] * np.sqrt(max(rq[F_S2], cfg[C_S2_FLOOR])))
+        # Timing within a decimation group is uncertain (sensor lag, AI sampling): a fraction
+        # of the reference's own step joins the noise.
+        rel_ref = cfg[C_REF_REL] * (y_ref - st[S_REF_PREV])
+        st[S_REF_PREV] = y_ref
+        s_ref = e_ref / (cfg[C_REF_SCALE]
+                         * np.sqrt(max(rq[F_S2], cfg[C_S2_FLOOR]) + rel_ref * rel_ref))
+        if s_ref <= 1.0:
+            st[S_REF_LAST_OK] = k  # change-point estimate: the reference last agreed here
         if st[S_IN_EVENT] < 0.5 and not sat:
-            reference_nudge(rp, rq, e_ref, cfg[C_REF_GAIN])
+            # After an event (cooldown) the reference re-acquires the measured path fast, and
+            # the cooldown lasts until it has (bounded by C_REARM_MAX steps).
+            gain = cfg[C_REF_GAIN]
+            if st[S_COOLDOWN] > 0.0:
+                gain = min(1.0, 10.0 * gain)
+                if abs(s_ref) > cfg[C_H_END] and st[S_REARM] < cfg[C_REARM_MAX]:
+                    st[S_COOLDOWN] = max(st[S_COOLDOWN], 2.0)
+                st[S_REARM] += 1.0
+            reference_nudge(rp, rq, e_ref, gain)
     # 4. leaky integrals of the standardised innovation (one-sided evidence)
     leak = cfg[C_LEAK]
     vv = leak * st[S_V] + eps
@@ -211,8 +330,10 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         st[S_LAST_NONPOS] = k
     sv = np.sqrt(st[S_SV2])
     sg = np.sqrt(st[S_SG2])
-    score = max(vv / sv, gg / sg, eps / cfg[C_EPS_SCALE], abs(eps) / cfg[C_IMPACT_SCALE], s_oe,
-                s_ref)
+    score = s_ref
+    if cfg[C_ARX_ON] > 0.5:
+        score = max(score, vv / sv, gg / sg, eps / cfg[C_EPS_SCALE],
+                    abs(eps) / cfg[C_IMPACT_SCALE], s_oe)
     if t_i < trace.shape[0]:
         trace[t_i, 0] = e
         trace[t_i, 1] = eps
@@ -251,7 +372,7 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         st[S_EV_STEPS] += 1.0
         st[S_EV_GAP_V] += e
         st[S_EV_GAP] += st[S_EV_GAP_V]
-        if st[S_EV_GAP] > st[S_EV_MAX_GAP]:
+        if not ref_on and st[S_EV_GAP] > st[S_EV_MAX_GAP]:
             st[S_EV_MAX_GAP] = st[S_EV_GAP]
         if score > st[S_EV_PEAK_SCORE]:
             st[S_EV_PEAK_SCORE] = score
@@ -259,7 +380,16 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             st[S_EV_MAX_EPS] = eps
         if eps < st[S_EV_MIN_EPS]:
             st[S_EV_MIN_EPS] = eps
-        if abs(eps) > cfg[C_H_END]:
+        if ref_on:
+            # Gap observer: the PZT end moves freely (reference_step, free_pzt) while the stage
+            # is where the sensor puts it; the event lasts while the stage is beyond the PZT.
+            gap_um = y_level - rp[R_LEVER] * (rq[Q_UP] - rp[R_XREF]) * 1e6
+            if gap_um > st[S_EV_MAX_GAP]:
+                st[S_EV_MAX_GAP] = gap_um
+            active = gap_um > 0.0
+        else:
+            active = abs(eps) > cfg[C_H_END]
+        if active:
             st[S_EV_LAST_ACTIVE] = k
             st[S_EV_QUIET] = 0.0
         else:
@@ -282,9 +412,10 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
                 reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D])
             st[S_LAST_NONPOS] = k
             st[S_COOLDOWN] = cfg[C_COOLDOWN]
-    elif warm and score > cfg[C_H_ON]:
+            st[S_REARM] = 0.0
+    elif warm and score > cfg[C_H_ON] and st[S_COOLDOWN] <= 0.0:
         st[S_IN_EVENT] = 1.0
-        st[S_EV_START] = st[S_LAST_NONPOS] + 1.0
+        st[S_EV_START] = (st[S_REF_LAST_OK] if ref_on else st[S_LAST_NONPOS]) + 1.0
         st[S_EV_ALARM_K] = k
         st[S_EV_LAST_ACTIVE] = k
         st[S_EV_PEAK_SCORE] = score
@@ -375,11 +506,16 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
         st[S_ACC_Y] += y_raw[i]
         st[S_ACC_V] += v_raw[i]
         st[S_ACC_N] += 1.0
+        if cfg[C_REF_ON] > 0.5:
+            st[S_ACC_REF] += reference_step(v_raw[i], rp, rq, rz, rr, rw,
+                                            st[S_IN_EVENT] > 0.5)
         if y_raw[i] <= cfg[C_Y_LOW] or y_raw[i] >= cfg[C_Y_HIGH]:
             st[S_ACC_SAT] += 1.0
         if st[S_ACC_N] >= d:
             sat = st[S_ACC_SAT] > 0.0
             st[S_ACC_SAT] = 0.0
+            y_ref = st[S_ACC_REF] / st[S_ACC_N]
+            st[S_ACC_REF] = 0.0
             y = st[S_ACC_Y] / st[S_ACC_N]
             v = st[S_ACC_V] / st[S_ACC_N]
             st[S_ACC_Y] = 0.0
@@ -387,6 +523,6 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
             st[S_ACC_N] = 0.0
             # `out` has one row per decimated step of the block: it cannot overflow.
             n_out = _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, out, n_out,
-                          trace, t_i, rp, rq, rz, rr, rw)
+                          trace, t_i, rp, rq, rz, rr, rw, y_ref)
             t_i += 1
     return n_out
