@@ -109,6 +109,7 @@ class RunResult:
             "abort_reason": self.abort_reason,
             "results": self.results,
             "events": [_event_dict(e) for e in self.events],
+            "warnings": [i.message for i in self.check.warnings] if self.check else [],
         }
 
 

@@ -147,6 +147,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = _ProgressBar()
     try:
         engine = RunEngine.from_settings(session, Path(args.out), exp.run)
+        # the pre-run checks' warnings (e.g. the minimum preload) go to stderr before anything
+        # moves; errors refuse the run below
+        for item in engine.check(exp.protocol).warnings:
+            print(f"stagelab: warning: {item.message}", file=sys.stderr)
         try:
             handle = engine.start(exp.protocol, metadata={"experiment": str(args.experiment)})
         except RunRefused as exc:
