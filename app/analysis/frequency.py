@@ -6,8 +6,9 @@ Frequency response H(f) = displacement / PZT voltage, µm/V:
   γ² = |P_xy|² / (P_xx·P_yy), over the sweep's band;
 - stepped sine: a lock-in (least-squares sine fit) of voltage and displacement at each step's
   frequency over its measured cycles; the fit's R² stands for the coherence.
-- fnf_hz: the peak of |H| over points with coherence ≥ 0.5, refined by a parabola through the
-  peak and its two neighbours; damping_ratio from the half-power bandwidth,
+- fnf_hz: the peak of |H| over points with coherence ≥ 0.8 (for a chirp, inside the band less
+  5 % at each end, where the estimate is poor), refined by a parabola through the peak and its
+  two neighbours; damping_ratio from the half-power bandwidth,
   ζ = (f₂ − f₁) / (2·f_n), with f₁, f₂ where |H| = |H|max/√2 (linear interpolation).
   A single-mode fit, H(f) = A / (f_n² − f² + 2jζ·f_n·f) + C (complex least squares around the
   peak), gives fit_fnf_hz and fit_damping_ratio beside them.
@@ -23,7 +24,11 @@ from scipy import optimize, signal
 
 from app.analysis.signals import IndexMap, displacement, lock_in, parabolic_peak, voltage_channel
 
-MIN_COHERENCE = 0.5
+#: The FNF is searched only where the coherence is at least this ...
+MIN_COHERENCE = 0.8
+#: ... and, for a chirp, away from the sweep's ends (this fraction of the band on each side),
+#: where Welch segments see the drive only partly and the estimate is poor.
+CHIRP_EDGE_FRACTION = 0.05
 
 
 def analyze_sine(data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
@@ -157,12 +162,19 @@ def _modal_fit(f: np.ndarray, h: np.ndarray, fn0: float, zeta0: float) -> tuple[
     return float(res.x[0]), float(res.x[1])
 
 
-def frf_summary(f: np.ndarray, h: np.ndarray, coh: np.ndarray) -> dict[str, Any]:
-    """fnf_hz, damping_ratio and the modal fit from a frequency response."""
+def frf_summary(f: np.ndarray, h: np.ndarray, coh: np.ndarray,
+                search_hz: tuple[float, float] | None = None) -> dict[str, Any]:
+    """fnf_hz, damping_ratio and the modal fit from a frequency response.
+
+    search_hz: the band in which the peak is looked for (default: all of f); only points with
+    coherence ≥ MIN_COHERENCE count, unless fewer than 3 do.
+    """
     mag = np.abs(h)
-    good = coh >= MIN_COHERENCE
+    lo, hi = search_hz if search_hz is not None else (float(f[0]), float(f[-1]))
+    in_band = (f >= lo) & (f <= hi)
+    good = in_band & (coh >= MIN_COHERENCE)
     if np.count_nonzero(good) < 3:
-        good = np.ones_like(mag, dtype=bool)
+        good = in_band if np.count_nonzero(in_band) >= 3 else np.ones_like(mag, dtype=bool)
     idx = np.flatnonzero(good)
     i_pk = int(idx[np.argmax(mag[idx])])
     fn, peak = parabolic_peak(f, mag, i_pk)
@@ -200,12 +212,17 @@ def analyze_sweep(data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str
         method = "H1 (Welch csd/psd)"
     if f.size < 3:
         raise ValueError("sweep analysis: fewer than 3 frequency points recorded")
+    search: tuple[float, float] | None = None
+    if mode != "stepped":
+        margin = CHIRP_EDGE_FRACTION * (float(f[-1]) - float(f[0]))
+        search = (float(f[0]) + margin, float(f[-1]) - margin)
     out: dict[str, Any] = {
         "kind": "sweep",
         "mode": mode,
         "method": method,
         "voltage_channel": vname,
-        **frf_summary(f, h, coh),
+        **frf_summary(f, h, coh, search),
+        "search_hz": list(search) if search else [float(f[0]), float(f[-1])],
         "frf": {
             "frequency_hz": f.tolist(),
             "magnitude_um_per_v": np.abs(h).tolist(),

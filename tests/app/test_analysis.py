@@ -124,6 +124,12 @@ def test_sweep_finds_the_known_resonance(mode: str) -> None:
     comp = proto.compile(RATE_HZ)
     v = comp.pzt_v
     d = _realistic(_respond(_resonator(f_n, zeta, gain), v), np.random.default_rng(3))
+    if mode == "chirp":
+        # An artefact at the end of the chirp (its last 5 %, above 952 Hz) with a large apparent
+        # gain, as the twin showed once: outside the search band, it is not taken for the FNF.
+        end = comp.metadata["sweep_starts"][0] + comp.metadata["sweep_samples"]
+        n_art = int(0.05 * comp.metadata["sweep_samples"])
+        d[end - n_art:end] += 30.0 * (v[end - n_art:end] - 50.0)
     r = analyze("sweep", _data(v, d), dict(comp.metadata))
     f_peak, zeta_hp = _expected_peak_and_half_power(f_n, zeta)
     assert r["fnf_hz"] == pytest.approx(f_peak, rel=0.01)
