@@ -4,9 +4,11 @@
 
 Runs the numba kernel on S simulated seconds (default 10 s at 100 kHz) in the rig's typical
 1000-sample blocks and in 65536-sample blocks, best of three, and the very same equations run by
-the Python interpreter (`step_block.py_func`, with the numpy noise reference) on a short stretch,
+the Python interpreter (`step_block.py_func`) on a short stretch,
 in the same process. The JIT's first call (compile, or load from numba's on-disk cache) is timed
-separately and excluded. Prints the measurements and the baseline; --json prints one JSON object.
+separately and excluded. Prints the measurements and the baseline; --json prints one JSON object. `realtime_factor` is
+simulated time over wall time (1000-sample blocks); `realtime_factor_cpu_time` divides by the
+process's CPU time instead, less sensitive to other load on a shared machine.
 """
 
 from __future__ import annotations
@@ -34,16 +36,15 @@ def _drive(n: int, fs: float) -> np.ndarray:
 
 
 class ReferenceModel(TimeDomainModel):
-    """The same model stepped by the plain-Python kernel and the numpy noise (the baseline)."""
+    """The same model stepped by the plain-Python kernel (numba's .py_func): the baseline."""
 
     def _run(self, drive: np.ndarray, mode: float):  # type: ignore[no-untyped-def]
-        orig_step, orig_noise = K.step_block, K.counter_normals
+        orig_step = K.step_block
         K.step_block = K.step_block.py_func  # type: ignore[assignment]
-        K.counter_normals = K.counter_normals_numpy
         try:
             return super()._run(drive, mode)
         finally:
-            K.step_block, K.counter_normals = orig_step, orig_noise
+            K.step_block = orig_step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,18 +63,21 @@ def main(argv: list[str] | None = None) -> int:
     TimeDomainModel(stage, chain, fs, 0.0, 1.0).advance(drive[:16])
     first_call_s = time.perf_counter() - t0
 
-    def timed(block: int) -> float:
-        best = float("inf")
+    def timed(block: int) -> tuple[float, float]:
+        """Best-of-three wall time and the CPU time of that run, s."""
+        best, best_cpu = float("inf"), float("inf")
         for _ in range(3):
             m = TimeDomainModel(stage, chain, fs, 0.0, 1.0)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for i in range(0, n, block):
                 m.advance(drive[i:i + block])
-            best = min(best, time.perf_counter() - t)
-        return best
+            wall = time.perf_counter() - t
+            if wall < best:
+                best, best_cpu = wall, time.process_time() - c
+        return best, best_cpu
 
-    wall_1000 = timed(1000)
-    wall_65536 = timed(65536)
+    wall_1000, cpu_1000 = timed(1000)
+    wall_65536, _ = timed(65536)
 
     nb = args.baseline_samples
     ref = ReferenceModel(stage, chain, fs, 0.0, 1.0)
@@ -90,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         "simulated_s": sim_s,
         "realtime_factor": sim_s / wall_1000,
         "realtime_factor_block_65536": sim_s / wall_65536,
+        "realtime_factor_cpu_time": sim_s / cpu_1000,
         "ns_per_sample": 1e9 * wall_1000 / n,
         "wall_s_block_1000": wall_1000,
         "wall_s_block_65536": wall_65536,

@@ -38,8 +38,11 @@ P_DT, P_NSUB, P_GAIN, P_VLO, P_VHI, P_ABW, P_SLEW, P_ENABLED = 0, 1, 2, 3, 4, 5,
 P_D, P_LIN, P_KP, P_MP, P_CP, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
 P_M, P_CS, P_K1, P_K2, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
 P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25, 26, 27, 28, 29
-P_KS, P_BSENS = 30, 31
-N_PARAMS = 32
+P_KS, P_BSENS, P_SIGMA = 30, 31, 32
+N_PARAMS = 33
+# Rows of the output array `out` (float64, shape (6, n)); `contact` is a separate bool array.
+O_AMP, O_PZT, O_DISP, O_SENS, O_FORCE, O_CURRENT = 0, 1, 2, 3, 4, 5
+N_OUT = 6
 # Indices into the state vector `s` (float64).
 S_VAMP, S_UP, S_VP, S_US, S_VS, S_YSENS, S_XPREV = 0, 1, 2, 3, 4, 5, 6
 N_STATE = 7
@@ -47,6 +50,19 @@ N_STATE = 7
 #: µm directly (ideal drive: no amplifier, no hysteresis; used by the separation threshold).
 MODE_VOLTAGE = 0.0
 MODE_FREE_STROKE = 1.0
+
+
+_GOLDEN = 0x9E3779B97F4A7C15
+_MIX1 = 0xBF58476D1CE4E5B9
+_MIX2 = 0x94D049BB133111EB
+
+
+@njit(cache=True)
+def _mix_scalar(x: np.uint64) -> np.uint64:
+    x = x + np.uint64(_GOLDEN)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(_MIX1)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(_MIX2)
+    return x ^ (x >> np.uint64(31))
 
 
 @njit(cache=True)
@@ -57,15 +73,16 @@ def step_block(
     z: np.ndarray,
     r: np.ndarray,
     w: np.ndarray,
-    amp_v: np.ndarray,
-    pzt_um: np.ndarray,
-    disp_um: np.ndarray,
-    sens_um: np.ndarray,
+    table: np.ndarray,
+    ctr: np.ndarray,
+    out: np.ndarray,
     contact: np.ndarray,
-    force_n: np.ndarray,
-    current_a: np.ndarray,
 ) -> None:
-    """Advance the state (s, z) over len(drive) samples, writing one output value per sample."""
+    """Advance the state (s, z) over len(drive) samples, writing one output value per sample.
+
+    table: the seed's noise deviates; ctr: uint64 [noise key, absolute index of drive[0]];
+    out: (N_OUT, n) float64 rows O_*; contact: (n,) bool.
+    """
     dt = p[P_DT]
     n_sub = int(p[P_NSUB])
     gain = p[P_GAIN]
@@ -95,6 +112,10 @@ def step_block(
     up_ref = p[P_UPREF]
     a_sens = p[P_ASENS]
     b_sens = p[P_BSENS]
+    sigma = p[P_SIGMA]
+    key = ctr[0]
+    first = ctr[1]
+    mask = np.uint64(table.shape[0] - 1)
     cap = p[P_CAP]
     ts = p[P_TS]
     free_stroke_mode = p[P_MODE] > 0.5
@@ -172,13 +193,15 @@ def step_block(
         # linearly between samples (first-order hold), so a ramp lags by exactly 1/(2π·f_c).
         y_sens += (x_prev - y_sens) * a_sens + (x_out - x_prev) * b_sens
         x_prev = x_out
-        amp_v[k] = v_amp
-        pzt_um[k] = (u_p - up_ref) * 1e6
-        disp_um[k] = x_out
-        sens_um[k] = y_sens
+        # White noise: a function of (seed, absolute sample index) only.
+        h = _mix_scalar((first + np.uint64(k)) ^ key)
+        out[O_AMP, k] = v_amp
+        out[O_PZT, k] = (u_p - up_ref) * 1e6
+        out[O_DISP, k] = x_out
+        out[O_SENS, k] = y_sens + sigma * table[h & mask]
+        out[O_FORCE, k] = fc
+        out[O_CURRENT, k] = cap * (v_amp - v_start) / ts
         contact[k] = fc > 0.0
-        force_n[k] = fc
-        current_a[k] = cap * (v_amp - v_start) / ts
     s[S_VAMP] = v_amp
     s[S_UP] = u_p
     s[S_VP] = v_p
@@ -188,9 +211,6 @@ def step_block(
     s[S_XPREV] = x_prev
 
 
-_GOLDEN = 0x9E3779B97F4A7C15
-_MIX1 = 0xBF58476D1CE4E5B9
-_MIX2 = 0x94D049BB133111EB
 #: Size of the per-seed table of normal deviates the sensor noise is drawn from (a power of 2;
 #: 2¹⁶ doubles = 512 KiB stays in cache).
 NOISE_TABLE_SIZE = 1 << 16
@@ -217,34 +237,9 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
 def counter_normals_numpy(table: np.ndarray, key: int, first_index: int, n: int) -> np.ndarray:
     """Sensor-noise deviates for samples first_index … first_index+n−1 (plain numpy).
 
-    Sample i takes table[splitmix64(i ^ key) mod size]: a function of (seed, absolute index)
-    only, so any split of a run into blocks gives the same values.
+    Sample i takes table[splitmix64(i ^ key) mod size], as the kernel does: a function of
+    (seed, absolute index) only, so any split of a run into blocks gives the same values.
     """
     idx = np.arange(first_index, first_index + n, dtype=np.uint64)
     h = _splitmix64(idx ^ np.uint64(key))
     return table[(h & np.uint64(len(table) - 1)).astype(np.intp)]
-
-
-@njit(cache=True)
-def _mix_scalar(x: np.uint64) -> np.uint64:
-    x = x + np.uint64(_GOLDEN)
-    x = (x ^ (x >> np.uint64(30))) * np.uint64(_MIX1)
-    x = (x ^ (x >> np.uint64(27))) * np.uint64(_MIX2)
-    return x ^ (x >> np.uint64(31))
-
-
-@njit(cache=True)
-def _counter_normals_jit(
-    table: np.ndarray, key: np.uint64, first_index: np.uint64, out: np.ndarray
-) -> None:
-    mask = np.uint64(table.shape[0] - 1)
-    for k in range(out.shape[0]):
-        h = _mix_scalar((first_index + np.uint64(k)) ^ key)
-        out[k] = table[h & mask]
-
-
-def counter_normals(table: np.ndarray, key: int, first_index: int, n: int) -> np.ndarray:
-    """Compiled `counter_normals_numpy` (bit-identical values)."""
-    out = np.empty(n)
-    _counter_normals_jit(table, np.uint64(key), np.uint64(first_index), out)
-    return out

@@ -149,6 +149,7 @@ class TimeDomainModel:
         p[K.P_BSENS] = 1.0 - a_sens * tau_sens / ts
         p[K.P_CAP] = ch.pzt_capacitance_f
         p[K.P_MODE] = K.MODE_VOLTAGE
+        p[K.P_SIGMA] = ch.sensor_noise_um_rms
 
     def _apply_operating_point(self) -> OperatingPoint:
         op = operating_point(self.stage, self._offset_mm, self._preload_n)
@@ -205,30 +206,26 @@ class TimeDomainModel:
     # ------------------------------------------------------------------------------------------
     def _run(self, drive: np.ndarray, mode: float) -> BlockOutput:
         n = int(drive.shape[0])
-        out = BlockOutput(
-            amplifier_v=np.empty(n),
-            pzt_um=np.empty(n),
-            displacement_um=np.empty(n),
-            sensor_um=np.empty(n),
-            contact=np.empty(n, dtype=np.bool_),
-            contact_force_n=np.empty(n),
-            amplifier_current_a=np.empty(n),
-        )
-        if n == 0:
-            return out
-        self._p[K.P_MODE] = mode
-        try:
-            K.step_block(drive, self._p, self._s, self._z, self._r, self._w, out.amplifier_v,
-                         out.pzt_um, out.displacement_um, out.sensor_um, out.contact,
-                         out.contact_force_n, out.amplifier_current_a)
-        finally:
-            self._p[K.P_MODE] = K.MODE_VOLTAGE
-        sigma = self.chain.sensor_noise_um_rms
-        if sigma > 0.0:
-            out.sensor_um += sigma * K.counter_normals(self._noise_table, self._noise_key,
-                                                       self.samples_done, n)
+        rows = np.empty((K.N_OUT, n))
+        contact = np.empty(n, dtype=np.bool_)
+        if n > 0:
+            self._p[K.P_MODE] = mode
+            ctr = np.array([self._noise_key, self.samples_done], dtype=np.uint64)
+            try:
+                K.step_block(drive, self._p, self._s, self._z, self._r, self._w,
+                             self._noise_table, ctr, rows, contact)
+            finally:
+                self._p[K.P_MODE] = K.MODE_VOLTAGE
         self.samples_done += n
-        return out
+        return BlockOutput(
+            amplifier_v=rows[K.O_AMP],
+            pzt_um=rows[K.O_PZT],
+            displacement_um=rows[K.O_DISP],
+            sensor_um=rows[K.O_SENS],
+            contact=contact,
+            contact_force_n=rows[K.O_FORCE],
+            amplifier_current_a=rows[K.O_CURRENT],
+        )
 
     @staticmethod
     def _as_drive(values: np.ndarray, name: str) -> np.ndarray:

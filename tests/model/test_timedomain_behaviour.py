@@ -45,19 +45,25 @@ def test_compiled_kernel_matches_the_python_reference(stage: StageParams,
     jit = TimeDomainModel(stage, chain, FS, 0.0, 1.0, seed=5)
     ref = TimeDomainModel(stage, chain, FS, 0.0, 1.0, seed=5)
     a = jit.advance(ao)
-    # The same equations through the interpreter (numba's .py_func) and the numpy noise.
+    # The same equations through the interpreter (numba's .py_func).
     n = len(ao)
-    ref_out = BlockOutput(*(np.empty(n) for _ in range(4)), np.empty(n, dtype=bool),
-                          np.empty(n), np.empty(n))
-    K.step_block.py_func(ao, ref._p, ref._s, ref._z, ref._r, ref._w, ref_out.amplifier_v,
-                         ref_out.pzt_um, ref_out.displacement_um, ref_out.sensor_um,
-                         ref_out.contact, ref_out.contact_force_n, ref_out.amplifier_current_a)
-    ref_out.sensor_um += chain.sensor_noise_um_rms * K.counter_normals_numpy(
-        ref._noise_table, ref._noise_key, 0, n)
+    rows = np.empty((K.N_OUT, n))
+    contact = np.empty(n, dtype=bool)
+    ctr = np.array([ref._noise_key, 0], dtype=np.uint64)
+    K.step_block.py_func(ao, ref._p, ref._s, ref._z, ref._r, ref._w, ref._noise_table, ctr,
+                         rows, contact)
     assert not a.contact.all()
-    for name in BlockOutput.__dataclass_fields__:
-        np.testing.assert_allclose(getattr(a, name), getattr(ref_out, name), rtol=1e-12,
-                                   atol=1e-12, err_msg=name)
+    np.testing.assert_array_equal(a.contact, contact)
+    for name, row in (("amplifier_v", K.O_AMP), ("pzt_um", K.O_PZT),
+                      ("displacement_um", K.O_DISP), ("sensor_um", K.O_SENS),
+                      ("contact_force_n", K.O_FORCE), ("amplifier_current_a", K.O_CURRENT)):
+        np.testing.assert_allclose(getattr(a, name), rows[row], rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
+    # The noise is the numpy reference's counter-based draw.
+    noise = a.sensor_um - TimeDomainModel(stage, _quiet(chain), FS, 0.0, 1.0).advance(ao).sensor_um
+    want = chain.sensor_noise_um_rms * K.counter_normals_numpy(jit._noise_table, jit._noise_key,
+                                                               0, n)
+    np.testing.assert_allclose(noise, want, atol=1e-12)
 
 
 def test_slow_rise_settles_on_the_static_prediction(stage: StageParams, chain: ChainParams) -> None:
