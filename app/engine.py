@@ -803,13 +803,29 @@ class _Streamer:
             self._finish_detector()
             return "complete", ""
         except _Stop as stop:
+            reason = self._root_cause(stop.reason)
             self._safe_stop()
             self._finish_detector()
-            return stop.status if stop.status == "failed" else "aborted", stop.reason
+            return stop.status if stop.status == "failed" else "aborted", reason
         except DeviceError as exc:
             self._safe_stop()
             self._finish_detector()
             return "aborted", f"{exc.device}: {exc.request}: {exc.message}"
+
+    def _root_cause(self, reason: str) -> str:
+        """Name an amplifier trip as the cause when it shows up first as another symptom.
+
+        A trip drops the PZT voltage at once; the stage then rings past the sensor's range
+        before the next amplifier poll. One extra poll at the stop says which came first.
+        """
+        if "amplifier" in reason:
+            return reason
+        try:
+            st = self.s.amplifier.state()
+        except DeviceError as exc:
+            log.warning("amplifier state at the stop: %s", exc)
+            return reason
+        return f"amplifier tripped ({reason})" if st.tripped else reason
 
     def _poll_control(self) -> None:
         reason = self.h._aborting()

@@ -228,3 +228,33 @@ def test_python_api_runs_a_protocol_object_on_an_open_session(session, tmp_path:
     assert res.status == "complete" and res.file.parent == tmp_path
     assert read_run(res.file).metadata["notebook"] == "demo"
     assert session.daq.status() is not None  # the caller's session stays open
+
+
+@pytest.mark.parametrize("fault,reason", [("sensor_unplugged", "sensor over range"),
+                                          ("amplifier_trip", "amplifier tripped"),
+                                          ("stream_stall", "stream stalled")])
+def test_injected_faults_stop_the_run_safely_with_a_recorded_reason(
+        session, tmp_path: Path, fault: str, reason: str) -> None:
+    _scenario(session, 0.0, 10.0)
+    eng = RunEngine(session, tmp_path, stall_timeout_s=0.5)
+    proto = Sine(frequency_hz=50, cycles=100)  # 2 s: the fault comes well before the end
+    handle = eng.start(proto)
+    injected: list[int] = []
+
+    def inject(block) -> None:
+        if not injected and block.first_sample_index >= 20_000:
+            injected.append(block.first_sample_index)
+            session.sim_control.inject_fault(fault)
+
+    handle.subscribe(inject)
+    try:
+        res = handle.wait(60)
+    finally:
+        session.sim_control.inject_fault("clear")
+        if session.amplifier.state().tripped:
+            session.amplifier.reset_trip()
+    assert res.status == "aborted" and reason in res.abort_reason, res.abort_reason
+    rec = read_run(res.file)
+    assert rec.status == "aborted" and reason in rec.attrs["abort_reason"]
+    assert rec.data["sample_index"].size >= injected[0]
+    assert all(abs(v) < 1e-9 for v in session.daq.status().ao_v.values())
