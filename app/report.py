@@ -73,6 +73,8 @@ class RunReport:
     analysis_error: str = ""
     #: the stage file's calibration tolerance (stage_config [calibration] tolerance_pct), %
     calibration_tolerance_pct: float | None = None
+    #: separation events in the record (the detector's, as recorded)
+    separations_recorded: int = 0
 
     def key_results(self) -> dict[str, Any]:
         keys = KEY_RESULTS.get(self.kind, ())
@@ -277,7 +279,8 @@ def report_run(path: Path, out_dir: Path) -> RunReport:
     r = RunReport(file=path, kind=run.protocol_kind, status=run.status, protocol=run.protocol,
                   offset_mm=float(off) if off is not None else None, preload_n=pre,
                   preload_uncertainty_n=unc, results={},
-                  calibration_tolerance_pct=float(tol) if isinstance(tol, (int, float)) else None)
+                  calibration_tolerance_pct=float(tol) if isinstance(tol, (int, float)) else None,
+                  separations_recorded=sum(1 for e in run.events if e["kind"] == "separation"))
     try:
         r.results = analyse_record(run)
     except ValueError as exc:
@@ -367,10 +370,12 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, Any]:
             "runs": [r.file.name for r in hits]})
     dynamic_rows = []
     for r in runs:
-        if r.kind not in ("square", "triangle") or r.status != "complete":
-            continue
+        if r.kind not in ("square", "triangle"):
+            continue  # aborted runs stay in: a run stopped by a separation or over-range counts
         n_sep = r.results.get("separation_events")
-        expected = None
+        if n_sep is None:  # no analysis (e.g. stopped inside the first cycle): the record's events
+            n_sep = r.separations_recorded
+        expected: bool | None = None
         if r.preload_n is not None:
             # The paper: too little preload (0 N) separates under both drives; 10 N does not.
             if r.preload_n <= PAPER_TOO_LITTLE_PRELOAD_N:
@@ -379,7 +384,7 @@ def comparison_tables(runs: list[RunReport]) -> dict[str, Any]:
                 expected = False
         seen = None if n_sep is None else bool(n_sep)
         dynamic_rows.append({
-            "file": r.file.name, "kind": r.kind, "offset_mm": r.offset_mm,
+            "file": r.file.name, "kind": r.kind, "status": r.status, "offset_mm": r.offset_mm,
             "preload_n": r.preload_n, "separation_events": n_sep,
             "amplitude_decay_pct": _num(r.results.get("amplitude_decay_pct")),
             "ringing_hz": _num(r.results.get("ringing_hz")),
@@ -441,6 +446,10 @@ def plot_campaign(runs: list[RunReport], out_dir: Path) -> list[Path]:
     return figs
 
 
+def _pct_cell(v: float | None) -> str:
+    return "—" if v is None else f"{_fmt(v)} %"
+
+
 def _yes_no(v: bool | None) -> str:
     return "—" if v is None else ("yes" if v else "**no**")
 
@@ -476,15 +485,15 @@ def _campaign_markdown(runs: list[RunReport], tables: dict[str, Any], figs: list
     lines += ["", "## Dynamic: square and triangle drives", "",
               "The paper: with too little preload the stage separates (amplitude decays, "
               "ringing, asymmetric fall); with 10 N the responses are clean.", "",
-              "| file | kind | Δy (mm) | preload (N) | separations | amplitude decay | "
+              "| file | kind | status | Δy (mm) | preload (N) | separations | amplitude decay | "
               "ringing (Hz) | rise/fall asymmetry | paper expects separation | agrees |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in tables["dynamic"]:
         exp = row["paper_expects_separation"]
         agrees = row["agrees"]
-        lines.append(f"| {row['file']} | {row['kind']} | {_fmt(row['offset_mm'])} | "
+        lines.append(f"| {row['file']} | {row['kind']} | {row['status']} | {_fmt(row['offset_mm'])} | "
                      f"{_fmt(row['preload_n'])} | {_fmt(row['separation_events'])} | "
-                     f"{_fmt(row['amplitude_decay_pct'])} % | {_fmt(row['ringing_hz'])} | "
+                     f"{_pct_cell(row['amplitude_decay_pct'])} | {_fmt(row['ringing_hz'])} | "
                      f"{_fmt(row['rise_fall_asymmetry'])} | "
                      f"{'—' if exp is None else ('yes' if exp else 'no')} | {_yes_no(agrees)} |")
     lines += ["", "## Runs", "", "| file | kind | status | Δy (mm) | preload (N) | key results |",
