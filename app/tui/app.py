@@ -127,6 +127,7 @@ class ConsoleApp(App[int]):
         self.estop_count = 0
         self.estop_active = False
         self._polling = False
+        self._poll_ticks = 0
         self._starting = False
         self._run_events = 0
         self._run_started_s = 0.0
@@ -319,8 +320,12 @@ class ConsoleApp(App[int]):
     def _poll_tick(self) -> None:
         if self._polling:
             return
+        self._poll_ticks += 1
+        if self.run_active and self._poll_ticks % 2:
+            return  # half rate while a run streams: the links and the CPU are the run's
         self._polling = True
-        running = self.handle is not None
+        # While a run starts or streams, no single-point AI reads: the DAQ is the engine's.
+        running = self.run_active
         snap = self.live.snapshot(0.05) if running else None
         kwargs = {}
         if snap is not None and not snap.empty:

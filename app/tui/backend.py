@@ -143,7 +143,7 @@ class ConsoleBackend:
             self._poll_daq(snap, rows, running, live_command_v)
             self._poll_amplifier(snap, rows, running, live_amplifier_v)
             self._poll_sensor(snap, rows, running, live_displacement_um)
-            self._poll_torque(snap, rows)
+            self._poll_torque(snap, rows, running)
             self._poll_sim(snap, rows)
             snap.devices = list(rows.values())
             return snap
@@ -219,12 +219,14 @@ class ConsoleBackend:
         except DeviceError as exc:
             self._fail(snap, rows, "sensor", exc)
 
-    def _poll_torque(self, snap: RigSnapshot, rows: dict[str, DeviceRow]) -> None:
+    def _poll_torque(self, snap: RigSnapshot, rows: dict[str, DeviceRow], running: bool) -> None:
         torque = getattr(self.session, "torque", None)
         if torque is None:
             return
-        due = self._polls % self._torque_every == 1 or (self._preload is None
-                                                         and not self._torque_readings_nm)
+        # The preload stays fixed while the stage runs: no torque readings during a run (they
+        # would only load the links the run needs).
+        due = not running and (self._polls % self._torque_every == 1
+                               or (self._preload is None and not self._torque_readings_nm))
         if due:
             try:
                 read_preload = getattr(self.session, "read_preload", None)

@@ -58,13 +58,17 @@ def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:
     return wrapper
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def sim_session() -> Iterator[object]:
     """The embedded simulated rig (its own process, random loopback ports, realtime pace),
-    started once per test module and stopped at its end."""
+    started for one test and stopped at its end (state never leaks between tests)."""
     from app.rig_session import open_rig
 
-    session = open_rig(None, sim=True, pace="realtime", seed=1234)
+    # The watchdog's 0.3 s default is for the rig; this shared 2-core test machine can starve
+    # a heartbeat thread that long under load, so the tests give it 2 s (the watchdog itself is
+    # tested in tests/sim).
+    session = open_rig(None, sim=True, pace="realtime", seed=1234,
+                       overrides=["watchdog.timeout_s=2.0", "watchdog.safe_state_max_s=2.5"])
     try:
         yield session
     finally:
@@ -73,7 +77,7 @@ def sim_session() -> Iterator[object]:
 
 @pytest.fixture
 def sim_backend(sim_session: object, tmp_path: Path) -> Iterator[ConsoleBackend]:
-    """A console backend on the embedded sim, reset to Δy 0 mm, preload 10 N, no faults."""
+    """A console backend on a fresh embedded sim at Δy 0 mm, preload 10 N, no faults."""
     from app.engine import RunEngine
 
     s: object = sim_session

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import pytest
 from textual.content import Content
-from textual.widgets import Static
+from textual.widgets import Input, Static
 
 from app.tui.app import ConsoleApp
 from app.tui.form import ProtocolForm
@@ -117,11 +117,13 @@ async def test_bad_parameter_is_shown_at_the_field_and_nothing_starts(
     app = make_app()
     async with app.run_test(size=(100, 30)) as pilot:
         form = await _choose(app, pilot, "staircase")
-        app.query_one("#in-v_max_v").focus()
-        await pilot.press("ctrl+a", "backspace", *"200")
+        field = app.query_one("#in-v_max_v", Input)
+        field.focus()
+        field.value = ""
+        await pilot.press(*"200")
         await wait_for(pilot, lambda: "v_max_v" in form.errors(), what="the field error")
         err = form.errors()["v_max_v"]
-        assert "200" in err and "not in range [0, 150]" in err
+        assert "Value of 200" in err and "not in range [0, 150]" in err
         assert app.query_one("#in-v_max_v").has_class("-invalid")
         await pilot.press("f5")
         await pilot.pause(0.2)
@@ -152,3 +154,12 @@ async def test_low_preload_shows_the_separation_indicator(
         await wait_for(pilot, lambda: bool(app.history), what="run end")
         assert app.history[-1].separations > 0
         assert banner.has_class("-separated")
+        # Preload back to 10 N: the next run shows contact, and the indicator clears.
+        app.backend.session.sim_control.set_preload_n(10.0)
+        n_runs = len(app.history)
+        app.action_tab("tab-run")
+        await pilot.press("f5")
+        await wait_for(pilot, lambda: len(app.history) > n_runs, what="second run end")
+        assert app.history[-1].separations == 0
+        assert not banner.has_class("-separated")
+        assert "no separation" in _text(app, "#sep-banner")
