@@ -33,9 +33,12 @@ import numpy as np
 
 from app.detection.events import DetectorContext, SeparationEvent
 
-#: Spec (stage-model.md): structure-alone f_n at Δy = 0 and the interface mass it implies.
+#: Spec (stage-model.md): structure-alone f_n at Δy = 0, and the interface mass its criterion
+#: example fixes (500 Hz, 10 µm → 7.31 N): M = F / (A·((2π·500)² − (2π·227.64)²)) ≈ 93.4 g.
 SPEC_FN_HZ = 227.64
-SPEC_MASS_KG = 0.093
+SPEC_EXAMPLE_PRELOAD_N = 7.31
+SPEC_MASS_KG = SPEC_EXAMPLE_PRELOAD_N / (
+    10e-6 * ((2 * math.pi * 500.0) ** 2 - (2 * math.pi * SPEC_FN_HZ) ** 2))
 LEVER_RATIO = 10.8
 #: Measured FNF at 10 N by offset (spec table) — its ratio scales f_n with Δy.
 _FNF_OFFSETS_MM = np.array([0.0, 3.5, 7.0])
@@ -132,7 +135,7 @@ def criterion_check(context: DetectorContext, *, fn_hz: float | None = None,
         return CriterionCheck(fmin, head + "; no preload estimate", None, None, None, f_eq,
                               amp_um, fn, mass)
     unc = context.preload_uncertainty_n or 0.0
-    predicted = est < fmin
+    predicted = bool(est < fmin)
     verdict = "separation expected" if predicted else "contact expected"
     if abs(est - fmin) <= unc:
         verdict += " (within the estimate's uncertainty)"

@@ -109,7 +109,7 @@ class DetectorConfig(BaseModel):
         description="after an event: no new alarm and reduced learning while the models resync, s",
     )
     relative_error_floor: float = Field(
-        0.2, ge=0.0, le=1.0,
+        0.0, ge=0.0, le=1.0,
         description="model error allowed as a fraction of the predicted step (nonlinearity)",
     )
     noise_floor_um: float = Field(0.01, ge=1e-5, le=10.0, description="floor of the innovation σ, µm")

@@ -463,7 +463,8 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             for j in range(npar):
                 p_mat[i, j] = (p_mat[i, j] - w * pphi[i] * pphi[j] / denom) / lam
         a = cfg[C_STAT_ALPHA] * wscale
-        st[S_S2] = (1.0 - a) * st[S_S2] + a * s2 * min(eps * eps, gate * gate)
+        # the innovation's own variance (not the floored ε's), Huber-clipped
+        st[S_S2] = (1.0 - a) * st[S_S2] + a * min(e * e / (1.0 + q), gate * gate * s2)
         vn = min(vv * vv, gate * gate * st[S_SV2])
         gn = min(gg * gg, gate * gate * st[S_SG2])
         st[S_SV2] = (1.0 - a) * st[S_SV2] + a * vn

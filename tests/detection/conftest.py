@@ -7,20 +7,24 @@ import pytest
 
 from app.detection import DetectorConfig, DetectorContext, SeparationEvent, make_detector
 from app.detection.evaluate import Case, DaqView, waveform_v
-from tests.detection.toyplant import ToyParams, ToyPlant
+from detection.toyplant import ToyParams, ToyPlant
 
 FS_HZ = 100_000.0
 #: the toy plant is not the calibrated model: its tests run without the held-contact reference
 TOY_CONFIG = DetectorConfig(use_reference=False)
 
 
+#: a well-damped toy stage: its contact response is clean, its separations unmistakable
+TOY_ZETA = 0.1
+
+
 def run_toy(case: Case, block_samples: int = 100, config: DetectorConfig = TOY_CONFIG,
-            context: DetectorContext | None = None
+            context: DetectorContext | None = None, zeta: float = TOY_ZETA
             ) -> tuple[list[SeparationEvent], np.ndarray, np.ndarray]:
     """Drive the toy plant with a case's waveform; return (all reports, contact, saturated)."""
     daq = DaqView()
     plant = ToyPlant(ToyParams(preload_n=case.preload_n, noise_um_rms=case.noise_um_rms,
-                               slew_v_per_s=1e5), FS_HZ, seed=case.seed)
+                               slew_v_per_s=1e5, zeta_stage=zeta), FS_HZ, seed=case.seed)
     pzt_v = waveform_v(case, FS_HZ)
     ctx = context or DetectorContext(protocol_kind=case.waveform, drive_hz=case.drive_hz,
                                      amplitude_v=case.amplitude_v, bias_v=case.bias_v,

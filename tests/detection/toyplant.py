@@ -20,9 +20,9 @@ from numba import njit
 LEVER = 10.8
 
 
-@njit(cache=True)
+@njit  # no on-disk cache: a test module's import name depends on how pytest is run
 def _run(v_cmd, fs, sub, slew, amp_bw_hz, sens_bw_hz, d_um_per_v, m_p, k_p, c_p, m_s, k_s, c_s,
-         f_p, k_c, c_c, state, noise):  # pragma: no cover - numba
+         f_p, k_c, c_c, state, noise, y_rest):  # pragma: no cover - numba
     n = v_cmd.shape[0]
     dt = 1.0 / (fs * sub)
     amp = np.empty(n)
@@ -58,7 +58,7 @@ def _run(v_cmd, fs, sub, slew, amp_bw_hz, sens_bw_hz, d_um_per_v, m_p, k_p, c_p,
             s += sv * dt
         amp[i] = v_amp
         y_true[i] = LEVER * s
-        ysen += a_sen * (y_true[i] - ysen)
+        ysen += a_sen * (y_true[i] - y_rest - ysen)
         y_sens[i] = ysen + noise[i]
         contact[i] = in_contact
     state[0], state[1], state[2], state[3], state[4], state[5], state[6] = v_slew, v_amp, p, pv, s, sv, ysen
@@ -96,7 +96,9 @@ class ToyPlant:
         fc0 = params.preload_n / (1.0 + params.k_stage_n_per_um * comp)
         s0 = -fc0 * comp
         p0 = -fc0 / params.k_pzt_n_per_um
-        self.state = np.array([0.0, 0.0, p0, 0.0, s0, 0.0, LEVER * s0])
+        self.state = np.array([0.0, 0.0, p0, 0.0, s0, 0.0, 0.0])
+        #: output measured from the rest position at 0 V (as the model's is)
+        self.rest_um = LEVER * s0
 
     def advance(self, pzt_v: np.ndarray) -> dict[str, np.ndarray]:
         p = self.p
@@ -108,8 +110,9 @@ class ToyPlant:
                                    p.slew_v_per_s, p.amp_bw_hz, p.sensor_bw_hz, p.d_um_per_v,
                                    p.m_pzt_kg, p.k_pzt_n_per_um, c_p, p.m_stage_kg,
                                    p.k_stage_n_per_um, c_s, p.preload_n, p.k_contact_n_per_um,
-                                   c_c, self.state, noise)
-        return {"amplifier_v": amp, "displacement_um": y, "sensor_um": ys, "contact": contact}
+                                   c_c, self.state, noise, self.rest_um)
+        return {"amplifier_v": amp, "displacement_um": y - self.rest_um,
+                "sensor_um": ys, "contact": contact}
 
 
 def quantise(x: np.ndarray, lsb: float) -> np.ndarray:
