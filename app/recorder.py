@@ -287,6 +287,11 @@ class RunRecorder:
         return self._finished
 
     @property
+    def status(self) -> str:
+        """incomplete until finish(), then complete or aborted."""
+        return self._status
+
+    @property
     def samples_flushed(self) -> int:
         """Rows written and flushed to disk (what survives a crash)."""
         return self._rows_written
@@ -454,7 +459,6 @@ class RunRecorder:
             rate = s.sample_rate_hz
             self.add_event("gap", self._next_index / rate, first / rate, float(lost),
                            f"{lost} samples missing before index {first}")
-        self._next_index = first
         pos = 0
         while pos < n:  # a block larger than the buffer is written in pieces
             if self._buffered_rows == MAX_BUFFER_ROWS:

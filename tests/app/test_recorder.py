@@ -188,7 +188,9 @@ def test_bad_appends_and_misuse(tmp_path: Path) -> None:
         rec.add_event("separation", 1.0, 0.5, 1.0, "")
     with pytest.raises(ValueError, match="status"):
         rec.finish("incomplete")
+    assert rec.status == "incomplete"
     rec.finish("aborted", abort_reason="operator stop")
+    assert rec.status == "aborted" and rec.finished
     with pytest.raises(RecorderError, match="after finish"):
         rec.append(10, _block(10, 10), sim_contact=np.ones(10, bool))
     with pytest.raises(RecorderError, match="exists"):
