@@ -18,8 +18,14 @@ its hardening spring F_s (mechanics.py), by first-order harmonic balance (descri
 - the spring acts at the fundamental with its describing-function stiffness
   K_eq = (1/(π·A))·∫ F_s(x̄ + A·sin θ)·sin θ dθ in place of K (K_eq = K for a linear spring);
 - contact holds iff F̄ − A·sqrt((K_eq − M·ω²)² + (c_s·ω)²) − F_f >= 0 (the viscous term
-  matters only near the stage's own resonance).
-With a linear spring and F_f = 0 this is exactly the paper's form with the model's M and f_n.
+  matters only near the stage's own resonance);
+- the hardening spring's second harmonic drives the stage at 2ω; near a superharmonic
+  resonance (2·f_d close to the stage's frequency) that motion adds its own contact-force swing,
+  so the 2ω response is added (`contact_margin_n`);
+- the drive's amplitude grows from 0 to A, and near the stage's amplitude-dependent resonance the
+  margin is not monotone in A: contact must hold at every amplitude up to A (`ramp_margin_n`).
+With a linear spring, F_f = 0 and c_s = 0 this is exactly the paper's form with the model's M and
+f_n (the 2ω term vanishes with the nonlinearity).
 The smallest such preload is found by bisection.
 
 "A" is the amplitude of the interface motion the PZT imposes on the stage while in contact
@@ -34,7 +40,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_device.model import relations
-from sim_device.model.mechanics import stage_coefficients, stage_damping_n_s_per_m
+from sim_device.model.mechanics import (
+    StageCoefficients,
+    pzt_damping_n_s_per_m,
+    stage_coefficients,
+    stage_damping_n_s_per_m,
+)
 from sim_device.model.params import StageParams, check_range
 
 MIN_DRIVE_HZ = 1.0
@@ -75,8 +86,10 @@ def paper_min_preload(
                            amplitude_um, "paper")
 
 
-_THETA = (np.arange(64) + 0.5) * (2.0 * np.pi / 64)  # midpoint rule: exact for trig polynomials
+_THETA = (np.arange(128) + 0.5) * (2.0 * np.pi / 128)  # midpoint rule: exact for trig polynomials
 _SIN = np.sin(_THETA)
+_E1 = np.exp(1j * _THETA)
+_E2 = np.exp(2j * _THETA)
 
 
 def _series_n_per_um(stage: StageParams) -> float:
@@ -85,29 +98,27 @@ def _series_n_per_um(stage: StageParams) -> float:
 
 
 def mean_position_um(
-    stage: StageParams, offset_mm: float, preload_n: float, amplitude_um: float
+    stage: StageParams, offset_mm: float, preload_n: float, amplitude_um: float,
+    coeff: StageCoefficients | None = None,
 ) -> float:
     """Mean stage position x̄ of a harmonic motion of amplitude A (first-order harmonic balance).
 
-    Solves <F_s(x̄ + A·sin θ)> = F_p + k_ser·(x_p − x̄) by bisection (left minus right grows
-    with x̄).
+    Solves <F_s(x̄ + A·sin θ)> = F_p + k_ser·(x_p − x̄) by Newton's method from x_p (the left
+    side minus the right is increasing and convex in x̄, so the iteration converges from above).
     """
-    coeff = stage_coefficients(stage, offset_mm)
+    coeff = coeff or stage_coefficients(stage, offset_mm)
     x_p = coeff.deflection_um(preload_n)
     k_ser = _series_n_per_um(stage)
-
-    def excess(x: float) -> float:
-        mean_f = float(np.mean(coeff.force_n(x + amplitude_um * _SIN)))
-        return mean_f - preload_n - k_ser * (x_p - x)
-
-    lo, hi = x_p - amplitude_um - 1.0, x_p
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if excess(mid) > 0.0:
-            hi = mid
-        else:
-            lo = mid
-    return 0.5 * (lo + hi)
+    x = x_p
+    for _ in range(50):
+        u = x + amplitude_um * _SIN
+        excess = float(np.mean(coeff.force_n(u))) - preload_n - k_ser * (x_p - x)
+        slope = float(np.mean(coeff.tangent_array_n_per_um(u))) + k_ser
+        step = excess / slope
+        x -= step
+        if abs(step) <= 1e-12 * (1.0 + abs(x)):
+            break
+    return x
 
 
 def equivalent_stiffness_n_per_um(
@@ -120,22 +131,66 @@ def equivalent_stiffness_n_per_um(
 
 
 def contact_margin_n(
-    stage: StageParams, offset_mm: float, preload_n: float, drive_hz: float, amplitude_um: float
+    stage: StageParams,
+    offset_mm: float,
+    preload_n: float,
+    drive_hz: float,
+    amplitude_um: float,
+    second_harmonic: bool = True,
+    coeff: StageCoefficients | None = None,
 ) -> float:
     """The smallest contact force over a cycle of amplitude A, N (< 0: the contact opens).
 
-    F̄ − A·sqrt((K_eq − M·ω²)² + (c_s·ω)²) − F_f with the harmonic-balance mean force F̄ and the
-    describing-function stiffness K_eq (module docstring).
+    First harmonic: F̄ + (K_eq − M·ω² + i·ω·c_s)·A (describing function, module docstring).
+    With `second_harmonic`, the hardening spring's 2ω force F_s2 also drives the stage's 2ω
+    motion U2 against the stage's and the PZT side's dynamic stiffness,
+    (K̄_t − 4·M·ω² + 2iω·c_s + Z_p(2ω))·U2 = −F_s2, whose contact force F_c2 = −Z_p·U2 adds to
+    the waveform (Z_p: interface k_c in series with the PZT branch's mass-spring). The margin is
+    min over the cycle of F̄ + Re[F_c1·e^(iθ) + F_c2·e^(2iθ)] − F_f.
+    """
+    coeff = coeff or stage_coefficients(stage, offset_mm)
+    x_p = coeff.deflection_um(preload_n)
+    x_mean = mean_position_um(stage, offset_mm, preload_n, amplitude_um, coeff)
+    mean_force = preload_n + _series_n_per_um(stage) * (x_p - x_mean)
+    w = 2.0 * math.pi * drive_hz
+    m = stage.stage_mass_kg
+    c_s = stage_damping_n_s_per_m(stage)
+    a_m = amplitude_um * 1e-6
+    # Spring force along u = x̄ + A·sin θ, its harmonics (N) and its cycle-mean tangent (N/m).
+    f_s = coeff.force_n(x_mean + amplitude_um * _SIN)
+    harm = (2.0 * np.mean(f_s * _E1.conj()), 2.0 * np.mean(f_s * _E2.conj()))
+    u1 = -1j * a_m  # A·sin θ = Re[−i·A·e^(iθ)]
+    f_c1 = (-m * w * w + 1j * w * c_s) * u1 + harm[0]
+    f_c2 = 0.0j
+    if second_harmonic:
+        kt_mean = float(np.mean(coeff.tangent_array_n_per_um(x_mean + amplitude_um * _SIN)))
+        kt_mean *= 1e6
+        w2 = 2.0 * w
+        kp = stage.pzt_stiffness_n_per_um * 1e6
+        kc = stage.contact_stiffness_n_per_um * 1e6
+        d = kp + kc - w2 * w2 * stage.pzt_mass_kg + 1j * w2 * pzt_damping_n_s_per_m(stage)
+        z_p = kc * (d - kc) / d
+        u2 = -harm[1] / (kt_mean - m * w2 * w2 + 1j * w2 * c_s + z_p)
+        f_c2 = -z_p * u2
+    wave = mean_force + np.real(f_c1 * _E1 + f_c2 * _E2)
+    return float(np.min(wave)) - stage.stage_friction_n
+
+
+#: Amplitude fractions checked on the way up to A (a sine drive starts from rest).
+_RAMP_FRACTIONS = np.linspace(1.0 / 16.0, 1.0, 16)
+
+
+def ramp_margin_n(
+    stage: StageParams, offset_mm: float, preload_n: float, drive_hz: float, amplitude_um: float
+) -> float:
+    """The smallest contact margin at every amplitude on the way from 0 to A, N.
+
+    A drive builds its amplitude up from zero; near the stage's (amplitude-dependent) resonance
+    the margin is not monotone in A, and contact must hold at every amplitude passed through.
     """
     coeff = stage_coefficients(stage, offset_mm)
-    x_p = coeff.deflection_um(preload_n)
-    x_mean = mean_position_um(stage, offset_mm, preload_n, amplitude_um)
-    mean_force = preload_n + _series_n_per_um(stage) * (x_p - x_mean)
-    k_eq = equivalent_stiffness_n_per_um(stage, offset_mm, x_mean, amplitude_um) * 1e6
-    w = 2.0 * math.pi * drive_hz
-    c_s = stage_damping_n_s_per_m(stage)
-    swing = amplitude_um * 1e-6 * math.hypot(k_eq - stage.stage_mass_kg * w * w, c_s * w)
-    return mean_force - swing - stage.stage_friction_n
+    return min(contact_margin_n(stage, offset_mm, preload_n, drive_hz, amplitude_um * f,
+                                coeff=coeff) for f in _RAMP_FRACTIONS)
 
 
 def model_min_preload(
@@ -148,18 +203,18 @@ def model_min_preload(
     """
     _check_drive(drive_hz, amplitude_um)
     hi = stage.max_preload_n
-    if contact_margin_n(stage, offset_mm, hi, drive_hz, amplitude_um) < 0.0:
+    if ramp_margin_n(stage, offset_mm, hi, drive_hz, amplitude_um) < 0.0:
         raise ValueError(
             f"the criterion needs more than the largest admissible preload ({hi:g} N) for "
             f"{drive_hz:g} Hz, {amplitude_um:g} µm at Δy = {offset_mm:g} mm"
         )
     lo = 0.0
-    if contact_margin_n(stage, offset_mm, lo, drive_hz, amplitude_um) >= 0.0:
+    if ramp_margin_n(stage, offset_mm, lo, drive_hz, amplitude_um) >= 0.0:
         f = 0.0
     else:
-        for _ in range(100):
+        while hi - lo > 1e-7 * hi:
             mid = 0.5 * (lo + hi)
-            if contact_margin_n(stage, offset_mm, mid, drive_hz, amplitude_um) < 0.0:
+            if ramp_margin_n(stage, offset_mm, mid, drive_hz, amplitude_um) < 0.0:
                 lo = mid
             else:
                 hi = mid

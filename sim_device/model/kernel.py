@@ -57,7 +57,7 @@ _MIX1 = 0xBF58476D1CE4E5B9
 _MIX2 = 0x94D049BB133111EB
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _mix_scalar(x: np.uint64) -> np.uint64:
     x = x + np.uint64(_GOLDEN)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(_MIX1)
@@ -65,7 +65,7 @@ def _mix_scalar(x: np.uint64) -> np.uint64:
     return x ^ (x >> np.uint64(31))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step_block(
     drive: np.ndarray,
     p: np.ndarray,

@@ -89,13 +89,21 @@ class StageCoefficients:
         return float(self.k1_n_per_um + 2.0 * self.k2_n_per_um2 * abs(u_um)
                      + 1.5 * self.ks_n_per_um1p5 * math.sqrt(max(u_um, 0.0)))
 
+    def tangent_array_n_per_um(self, u_um: np.ndarray) -> np.ndarray:
+        """K_t for an array of positions, N/µm."""
+        u = np.asarray(u_um, dtype=float)
+        return self.k1_n_per_um + 2.0 * self.k2_n_per_um2 * np.abs(u) \
+            + 1.5 * self.ks_n_per_um1p5 * np.sqrt(np.maximum(u, 0.0))
+
     def deflection_um(self, force_n: float) -> float:
         """Invert F_s(u) = F for u >= 0 (Newton from above: F_s is convex and increasing), µm."""
         if force_n <= 0.0:
             return 0.0
-        u = force_n / self.k1_n_per_um  # F_s(u) >= k1·u, so this is at or above the root
+        k1, k2, ks = self.k1_n_per_um, self.k2_n_per_um2, self.ks_n_per_um1p5
+        u = force_n / k1  # F_s(u) >= k1·u, so this is at or above the root
         for _ in range(100):
-            step = (float(self.force_n(u)) - force_n) / self.tangent_n_per_um(u)
+            r = math.sqrt(u)
+            step = (k1 * u + k2 * u * u + ks * u * r - force_n) / (k1 + 2.0 * k2 * u + 1.5 * ks * r)
             u -= step
             if abs(step) <= 1e-14 * max(u, 1e-12):
                 break

@@ -22,17 +22,12 @@ def test_figure7_case_separates_below_and_holds_above(stage: StageParams,
     assert above.amplitude_at_separation_um > 10.0
 
 
-# Sine drives 300–800 Hz, 2–15 µm at every tested offset. At Δy = 7 mm the stage's whole static
-# stroke is ±3.2 µm (0–100 V); there, 10 and 15 µm near and below the stage's own resonance
-# (300 Hz; 500 Hz at 15 µm) drive the hardening spring far beyond its working range and the
-# first-harmonic criterion departs by 18–30 % (docs/model.md, "Limits"): those cases are listed
-# there, not here.
+# Sine drives 300–800 Hz, 2–15 µm at every tested offset (issue 2's acceptance grid).
 CASES = [
     (dy, f, a)
     for dy in (0.0, 3.5, 7.0)
     for f in (300.0, 500.0, 800.0)
     for a in (2.0, 10.0, 15.0)
-    if not (dy == 7.0 and ((f == 300.0 and a > 2.0) or (f == 500.0 and a == 15.0)))
 ]
 
 
@@ -43,6 +38,15 @@ def test_simulated_threshold_agrees_with_the_criterion(stage: StageParams, chain
     r = separation_threshold(stage, chain, offset_mm, drive_hz, amplitude_um)
     assert r.criterion_n > 0.0
     assert r.threshold_n == pytest.approx(r.criterion_n, rel=0.10)
+
+
+def test_second_harmonic_matters_only_near_superharmonic_resonance(stage: StageParams) -> None:
+    # Δy = 7 mm, 300 Hz: 2·f_d sits near the stage's own frequency (~500 Hz), the 2ω motion is
+    # large and changes the margin; at Δy = 0, 800 Hz it does not.
+    near = [contact_margin_n(stage, 7.0, 8.0, 300.0, 10.0, second_harmonic=h) for h in (1, 0)]
+    far = [contact_margin_n(stage, 0.0, 20.0, 800.0, 10.0, second_harmonic=h) for h in (1, 0)]
+    assert abs(near[0] - near[1]) > 0.5
+    assert abs(far[0] - far[1]) < 0.05
 
 
 def test_model_criterion_reduces_to_the_paper_form_for_a_linear_stage(stage: StageParams) -> None:
