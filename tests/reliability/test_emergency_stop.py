@@ -126,7 +126,7 @@ def test_engine_emergency_stop_ramps_to_zero_and_disables_the_amplifier(tmp_path
             t_stop = time.monotonic() - t0
             result = handle.wait(timeout_s=20.0)
             assert not isinstance(result, list)
-            assert result.status == "aborted" and "emergency stop" in result.abort_reason
+            assert result.status == "aborted" and "emergency stop" in result.abort_reason, result
             assert result.file is not None
             record = read_run(result.file)
             assert record.status == "aborted"
@@ -147,19 +147,29 @@ def test_engine_emergency_stop_ramps_to_zero_and_disables_the_amplifier(tmp_path
 
 
 class FakeClock:
-    """A monotonic clock the test moves by hand (the server reads it every loop turn)."""
+    """A monotonic clock the test sets by hand; it counts the server's reads of it."""
 
     def __init__(self) -> None:
         self.t = 1000.0
-        self._lock = threading.Lock()
+        self.reads = 0
+        self._cond = threading.Condition()
 
     def __call__(self) -> float:
-        with self._lock:
+        with self._cond:
+            self.reads += 1
+            self._cond.notify_all()
             return self.t
 
     def set(self, t: float) -> None:
-        with self._lock:
+        with self._cond:
             self.t = t
+
+    def wait_reads(self, n: int, timeout_s: float = 5.0) -> None:
+        """Block until the server has read the clock n more times (no requests in flight: each
+        read is one loop turn's `now`, and its lease check follows it)."""
+        with self._cond:
+            target = self.reads + n
+            assert self._cond.wait_for(lambda: self.reads >= target, timeout_s), "server stuck"
 
 
 def _watch(r: ThreadedRig) -> dict[str, Any]:
@@ -192,17 +202,28 @@ def test_watchdog_threshold_is_exact_with_an_injected_clock() -> None:
     clock = FakeClock()
     r = ThreadedRig(cfg, "fast", plant_factory=linear_factory, clock=clock)
     try:
-        daq = _playing_client(r, cfg)
+        # a controlling client without a heartbeat thread: every message it sent was answered,
+        # so nothing of it can reach the rig late; then it "crashes" (stops, no release)
+        assert r.endpoints is not None
+        link = TwinLink("crashy", f"tcp://127.0.0.1:{r.endpoints.daq_port}", timeout_s=5.0)
+        link.open(want_control=True)
+        assert link.controller
+        link.request(wire.DaqConfigure(id=0, sample_rate_hz=10_000.0, ao_channels=("ao0",),
+                                       ai_channels=("ai_sensor",), block_samples=500))
+        link.request(wire.DaqLoadWaveform(id=0), [np.full((100_000, 1), 2.5)])
+        link.request(wire.DaqStart(id=0))
+        link.close(release=False)
         assert _watch(r)["running"]
-        daq.abandon()  # the client crashes: no heartbeat, no release
-        _watch(r)  # a heartbeat sent just before the crash has been handled by now
         lease = r.server.leases["daq"]
-        assert lease.holder == daq.link.session
+        assert lease.holder == link.session
         timeout_s = cfg.watchdog.timeout_s
-        clock.set(lease.last_seen + timeout_s - 0.01)
-        st = _watch(r)
-        assert st["running"] and st["watchdog"]["trips"] == 0, st
-        clock.set(lease.last_seen + timeout_s + 0.01)
+        last_seen = lease.last_seen
+        clock.set(last_seen + timeout_s - 0.01)
+        clock.wait_reads(2)  # at least one whole loop turn (and its lease check) at this time
+        assert r.rig.watchdog.trips == 0 and r.rig.playing
+        assert lease.last_seen == last_seen  # nothing renewed it meanwhile
+        clock.set(last_seen + timeout_s + 0.01)
+        clock.wait_reads(2)
         st = _watch(r)
         assert not st["running"], st
         assert st["watchdog"]["trips"] == 1, st
