@@ -299,13 +299,14 @@ class RunEngine:
     def check(self, protocol: Any, preload_estimate: PreloadEstimate | float | None = None
               ) -> CheckReport:
         """Run the pre-run checks with the rig's limits and the session's preload estimate."""
-        if preload_estimate is None:
-            preload_estimate = self.session.last_preload
-        if preload_estimate is None:
+        if preload_estimate is None and not self.busy:
+            # a fresh estimate: the screw may have been turned since the last run
             try:
                 preload_estimate = self.session.read_preload()
             except DeviceError as exc:
-                log.warning("no preload estimate for the checks: %s", exc)
+                log.warning("no fresh preload estimate for the checks: %s", exc)
+        if preload_estimate is None:
+            preload_estimate = self.session.last_preload
         offset_mm: float | None = None
         try:
             offset_mm = self.session.offset_mm()
@@ -578,12 +579,13 @@ class RunHandle:
                   fraction=0.0)
         if offset_mm is None:
             offset_mm = session.offset_mm()
-        preload = session.last_preload
-        if preload is None:
-            try:
-                preload = session.read_preload()
-            except DeviceError as exc:  # the checks then warn "preload unknown"
-                log.warning("no preload estimate (torque tool): %s", exc)
+        # Read the torque tool at every run: the screw may have been turned since the last one
+        # (the record, the checks and the detector's prior all use this estimate).
+        try:
+            preload = session.read_preload()
+        except DeviceError as exc:
+            preload = session.last_preload  # None: the checks warn "preload unknown"
+            log.warning("no fresh preload estimate (torque tool): %s; using %s", exc, preload)
         report = check(protocol, session.limits(), preload, eng.criterion_model,
                        criterion_policy=eng.criterion_policy,  # type: ignore[arg-type]
                        offset_mm=offset_mm)
