@@ -20,6 +20,7 @@ from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.interfaces import MYRIO_BITS, ChannelRange
+from drivers.myrio.config import MyRioConfig
 from drivers.sensor import SensorConfig
 
 try:  # the serial-devices engineer's models; a minimal stand-in until they land
@@ -93,6 +94,15 @@ class EndpointsConfig(_Section):
         """The same endpoints on consecutive ports from port_base (in the field order)."""
         names = [k for k in type(self).model_fields if k.endswith("_port")]
         return self.model_copy(update={n: port_base + i for i, n in enumerate(names)})
+
+    def address(self, name: str) -> str:
+        """A ZeroMQ endpoint's address, e.g. address("daq") -> "tcp://127.0.0.1:5550"."""
+        return f"tcp://{self.host}:{self.ports()[name]}"
+
+    def serial_url(self, name: str) -> str:
+        """A serial endpoint as a pyserial URL, e.g. serial_url("amplifier") ->
+        "socket://127.0.0.1:5555" (open it with serial.serial_for_url)."""
+        return f"socket://{self.host}:{self.ports()[name]}"
 
     def is_loopback(self) -> bool:
         """True when host is a loopback address (or 'localhost')."""
@@ -270,20 +280,22 @@ class RigConfig(_Section):
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     security: SecurityConfig = Field(default_factory=SecurityConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
-    #: the real myRIO's settings (drivers/myrio/fpga.py: MyRioConfig), validated when the myrio
-    #: backend is selected (kept as a table here: that module imports this one)
-    myrio: dict[str, Any] = Field(default_factory=dict)
+    #: the real myRIO: resource, bitfile, register and FIFO names (drivers/myrio/config.py)
+    myrio: MyRioConfig = Field(default_factory=MyRioConfig)
 
-    def myrio_config(self) -> Any:
-        """The [myrio] table as drivers.myrio.fpga.MyRioConfig."""
-        from drivers.myrio.fpga import MyRioConfig
-
-        return MyRioConfig.model_validate(self.myrio)
+    def myrio_config(self) -> MyRioConfig:
+        """The [myrio] section (used when backends.daq = "myrio")."""
+        return self.myrio
 
     @model_validator(mode="after")
     def _cross(self) -> RigConfig:
         if self.backends.daq == "myrio":
-            self.myrio_config()  # a ValidationError here is reported like any other field
+            for kind, names, chans in (("ai", [*self.myrio.ai_order, *self.myrio.ai_registers], self.daq.ai),
+                                       ("ao", [*self.myrio.ao_order, *self.myrio.ao_registers], self.daq.ao)):
+                for ch in names:
+                    if ch not in chans:
+                        raise ValueError(f"myrio: {kind} channel {ch!r} is not one of the DAQ's "
+                                         f"{sorted(chans)}")
         if self.sensor.ai_channel not in self.daq.ai:
             raise ValueError(f"sensor.ai_channel {self.sensor.ai_channel!r} is not one of the AI "
                              f"channels {sorted(self.daq.ai)}")
@@ -291,7 +303,7 @@ class RigConfig(_Section):
 
 
 # ---------------------------------------------------------------- errors ------------------------
-def _bounds_of(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[float | None, float | None]:
+def _bounds_of(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[Any, Any]:
     """The numeric bounds (ge/gt, le/lt) declared on the field at loc, if any."""
     cls: Any = model
     info = None
@@ -307,20 +319,24 @@ def _bounds_of(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[floa
         cls = info.annotation
     if info is None:
         return None, None
-    low: float | None = None
-    high: float | None = None
+    low: Any = None
+    high: Any = None
     for meta in info.metadata:
         if isinstance(meta, Ge | Gt):
-            low = float(meta.ge if isinstance(meta, Ge) else meta.gt)  # type: ignore[arg-type]
+            low = meta.ge if isinstance(meta, Ge) else meta.gt
         elif isinstance(meta, Le | Lt):
-            high = float(meta.le if isinstance(meta, Le) else meta.lt)  # type: ignore[arg-type]
+            high = meta.le if isinstance(meta, Le) else meta.lt
     return low, high
 
 
-def _fmt_num(x: float | None) -> str:
+def _fmt_num(x: Any) -> str:
+    """A bound as the user would write it: integers in full below 1e15 (1073741824, not
+    1.07374e+09), anything else in %g form (0.5, 2e-07, 9.22337e+18)."""
     if x is None:
         return "inf"
-    return f"{x:g}"
+    if float(x).is_integer() and abs(x) < 1e15:
+        return str(int(x))
+    return f"{float(x):g}"
 
 
 def format_validation_error(err: ValidationError, model: type[BaseModel], source: str) -> str:

@@ -26,13 +26,13 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def endpoint_lines(ep: EndpointsConfig) -> dict[str, str]:
-    """Every endpoint's address, as clients open it."""
-    h = ep.host
-    return {"daq": f"tcp://{h}:{ep.daq_port}", "daq_stream": f"tcp://{h}:{ep.daq_stream_port}",
-            "sensor": f"tcp://{h}:{ep.sensor_port}", "sim_control": f"tcp://{h}:{ep.sim_control_port}",
-            "truth": f"tcp://{h}:{ep.truth_port}", "amplifier": f"socket://{h}:{ep.amplifier_port}",
-            "torque": f"socket://{h}:{ep.torque_port}"}
+def endpoint_lines(ep: EndpointsConfig, curve: bool = False) -> dict[str, str]:
+    """Every endpoint's address, as clients open it. With CurveZMQ the raw-TCP serial endpoints
+    stay on loopback (STREAM sockets cannot do CURVE)."""
+    lines = {n: ep.address(n) for n in ("daq", "daq_stream", "sensor", "sim_control", "truth")}
+    serial_ep = ep.model_copy(update={"host": "127.0.0.1"}) if curve else ep
+    lines.update({n: serial_ep.serial_url(n) for n in ("amplifier", "torque")})
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         pace = args.pace or cfg.sim.pace
 
         def ready(ep: EndpointsConfig) -> None:
-            lines = endpoint_lines(ep)
+            lines = endpoint_lines(ep, curve=bool(cfg.security.keys_dir))
             if args.json:
                 sys.stdout.write(json.dumps({"pace": pace, "endpoints": lines}) + "\n")
             else:
