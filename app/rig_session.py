@@ -25,7 +25,14 @@ from app.protocols.base import CompiledProtocol
 from app.protocols.checks import CriterionModel, RigLimits
 from drivers.config import RigConfig, load_rig_config
 from drivers.errors import DeviceError
-from drivers.interfaces import Amplifier, Daq, DisplacementSensor, PreloadEstimate, TorqueTool
+from drivers.interfaces import (
+    Amplifier,
+    Daq,
+    DisplacementSensor,
+    PreloadEstimate,
+    SensorState,
+    TorqueTool,
+)
 from drivers.preload import estimate_preload
 
 log = logging.getLogger(__name__)
@@ -45,6 +52,41 @@ class TruthSource(Protocol):
     def contact(self, first_sample_index: int, n: int) -> np.ndarray | None: ...
     def true_preload_n(self) -> float | None: ...
     def close(self) -> None: ...
+
+
+class LocalSensor:
+    """The capacitive sensor on hardware: an analog output into a DAQ AI channel.
+
+    Its controller has no status port here, so conversions and over-range come from the
+    configured sensitivity, zero and range (drivers.sensor.SensorConfig); state() reports the
+    configuration and the over-range flag of the last single-point reading.
+    """
+
+    def __init__(self, cfg: RigConfig) -> None:
+        self.name = "sensor"
+        self.config = cfg.sensor
+        self._tolerance_v = cfg.daq.ai_range(cfg.sensor.ai_channel).lsb_v / 2.0
+        self._last_over = False
+
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+
+    def state(self) -> SensorState:
+        c = self.config
+        return SensorState(c.sensitivity_um_per_v, (c.range_low_um, c.range_high_um),
+                           c.bandwidth_hz, True, self._last_over,
+                           "analog sensor: no status port (state from the configuration)")
+
+    def volts_to_um(self, voltage_v: np.ndarray | float) -> np.ndarray | float:
+        return self.config.volts_to_um(voltage_v)
+
+    def um_to_volts(self, displacement_um: np.ndarray | float) -> np.ndarray | float:
+        return self.config.um_to_volts(displacement_um)
+
+    def over_range(self, voltage_v: np.ndarray) -> np.ndarray:
+        flags = self.config.over_range(np.asarray(voltage_v), tolerance_v=self._tolerance_v)
+        self._last_over = bool(flags.any())
+        return flags
 
 
 class StageCriterion:
@@ -494,10 +536,10 @@ def connect_devices(cfg: RigConfig, *, sim_control: bool) -> RigSession:
         if cfg.backends.daq == "twin":
             daq: Any = up(TwinDaq(ep, cfg, curve=curve))
         else:
-            from drivers.myrio.fpga import FpgaDaq, MyRioConfig
+            from drivers.myrio.fpga import FpgaDaq
 
-            daq = up(FpgaDaq(MyRioConfig.model_validate(getattr(cfg, "myrio", {}) or {}),
-                             cfg.daq, hal=cfg.hal))
+            daq = up(FpgaDaq(cfg.myrio, cfg.daq, hal=cfg.hal,
+                             amplifier_gain_v_per_v=float(cfg.amplifier.gain_v_per_v)))
         amp_cfg = cfg.amplifier
         if cfg.backends.amplifier == "twin":
             amp_cfg = amp_cfg.model_copy(update={"url": f"socket://{ep.host}:{ep.amplifier_port}"})
@@ -506,7 +548,10 @@ def connect_devices(cfg: RigConfig, *, sim_control: bool) -> RigSession:
         if cfg.backends.torque == "twin":
             tq_cfg = tq_cfg.model_copy(update={"url": f"socket://{ep.host}:{ep.torque_port}"})
         torque = up(SerialTorqueTool(tq_cfg))
-        sensor = up(TwinSensor(ep, cfg, curve=curve))
+        if cfg.backends.daq == "twin":
+            sensor: Any = up(TwinSensor(ep, cfg, curve=curve))
+        else:
+            sensor = up(LocalSensor(cfg))
         ctl = None
         truth = None
         if sim_control:
