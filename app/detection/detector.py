@@ -43,81 +43,90 @@ class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     decimated_rate_hz: float = Field(
-        20_000.0, ge=2_000.0, le=100_000.0,
+        default=20_000.0, ge=2_000.0, le=100_000.0,
         description="rate the contact model runs at after boxcar decimation, Hz",
     )
-    ar_order: int = Field(3, ge=2, le=6, description="ARX output lags")
-    input_lags: int = Field(3, ge=1, le=6, description="ARX amplifier-voltage lags")
+    ar_order: int = Field(default=3, ge=2, le=6, description="ARX output lags")
+    input_lags: int = Field(default=3, ge=1, le=6, description="ARX amplifier-voltage lags")
     play_radii_fraction: tuple[float, ...] = Field(
-        (0.1, 0.3), description="play-operator radii as fractions of the drive's peak-to-peak V"
+        default=(0.1, 0.3), description="play-operator radii as fractions of the drive's peak-to-peak V"
     )
-    rls_memory_s: float = Field(0.2, ge=0.005, le=100.0, description="RLS forgetting time, s")
+    rls_memory_s: float = Field(default=0.2, ge=0.005, le=100.0, description="RLS forgetting time, s")
     evidence_tau_s: float = Field(
-        0.25e-3, ge=2e-5, le=0.05, description="leak time of the v/g evidence integrators, s"
+        default=0.25e-3, ge=2e-5, le=0.05, description="leak time of the v/g evidence integrators, s"
     )
-    stats_tau_s: float = Field(0.02, ge=1e-3, le=10.0, description="noise statistics memory, s")
-    onset_threshold: float = Field(5.0, ge=1.0, le=100.0, description="score that raises an alarm")
-    end_threshold: float = Field(3.0, ge=0.5, le=100.0, description="|ε| below this is quiet")
-    quiet_s: float = Field(0.3e-3, ge=2e-5, le=0.1, description="quiet time that ends an event, s")
-    learn_gate: float = Field(4.0, ge=1.0, le=100.0, description="|ε| above this is not learned")
-    one_step_scale: float = Field(1.5, ge=0.1, le=100.0, description="ε / this joins the score")
+    stats_tau_s: float = Field(default=0.02, ge=1e-3, le=10.0, description="noise statistics memory, s")
+    onset_threshold: float = Field(
+        default=5.0, ge=1.0, le=100.0, description="online-ARX score that raises an alarm"
+    )
+    reference_onset_threshold: float = Field(
+        default=3.0, ge=1.0, le=100.0,
+        description="held-contact reference score that raises a (to be confirmed) alarm",
+    )
+    end_threshold: float = Field(default=3.0, ge=0.5, le=100.0, description="|ε| below this is quiet")
+    quiet_s: float = Field(default=0.3e-3, ge=2e-5, le=0.1, description="quiet time that ends an event, s")
+    learn_gate: float = Field(default=4.0, ge=1.0, le=100.0, description="|ε| above this is not learned")
+    one_step_scale: float = Field(default=1.5, ge=0.1, le=100.0, description="ε / this joins the score")
     output_error_tau_s: float = Field(
-        1e-3, ge=5e-5, le=1.0, description="anchoring time of the output-error simulation, s"
+        default=1e-3, ge=5e-5, le=1.0, description="anchoring time of the output-error simulation, s"
     )
     output_error_scale: float = Field(
-        100.0, ge=0.1, le=100.0,
+        default=100.0, ge=0.1, le=100.0,
         description="r_oe/σ / this joins the score (100: off — the equation-error fit's static "
         "gain is too loose for a long simulation on slow drives)",
     )
-    impact_scale: float = Field(2.5, ge=0.1, le=100.0, description="|ε| / this joins the score")
+    impact_scale: float = Field(default=2.5, ge=0.1, le=100.0, description="|ε| / this joins the score")
     use_arx_evidence: bool | None = Field(
-        None, description="let the online ARX residuals raise alarms; None: only when the "
+        default=None, description="let the online ARX residuals raise alarms; None: only when the "
         "held-contact reference is unavailable (they raise false alarms on fast drives, where "
         "the reference is far better)",
     )
     use_reference: bool = Field(
-        True, description="use the calibrated model with the contact held closed as evidence"
+        default=True, description="use the calibrated model with the contact held closed as evidence"
     )
-    reference_scale: float = Field(1.0, ge=0.1, le=100.0, description="reference score divisor")
     reference_observer_tau_s: float = Field(
-        2e-3, ge=1e-4, le=10.0,
+        default=2e-3, ge=1e-4, le=10.0,
         description="time constant of the observer keeping the reference on the measured path, s",
     )
     reference_timing_floor: float = Field(
-        0.25, ge=0.0, le=10.0,
+        default=0.25, ge=0.0, le=10.0,
         description="reference error allowed as a fraction of its own step (decimation timing)",
     )
     rearm_max_s: float = Field(
-        3e-3, ge=0.0, le=1.0, description="longest re-acquisition of the reference after an event, s"
+        default=3e-3, ge=0.0, le=1.0, description="longest re-acquisition of the reference after an event, s"
     )
-    stage_path: str | None = Field(None, description="model config (default configs/stage.toml)")
-    warmup_s: float = Field(5e-3, ge=0.0, le=10.0, description="no alarm before this, s")
+    confirm_gap_um: float = Field(
+        default=0.5, ge=0.0, le=100.0,
+        description="gap (output µm) the gap observer must see before an alarm is reported",
+    )
+    stage_path: str | None = Field(default=None, description="model config (default configs/stage.toml)")
+    warmup_s: float = Field(default=5e-3, ge=0.0, le=10.0, description="no alarm before this, s")
     excitation_v_per_s: float = Field(
-        600.0, gt=0.0, le=1e7, description="mean |dV/dt| above which the input teaches the model"
+        default=600.0, gt=0.0, le=1e7, description="mean |dV/dt| above which the input teaches the model"
     )
     excitation_hold_s: float = Field(
-        10e-3, ge=0.0, le=1.0, description="learning continues this long after the input stops, s"
+        default=10e-3, ge=0.0, le=1.0, description="learning continues this long after the input stops, s"
     )
-    mature_s: float = Field(10e-3, ge=0.0, le=1.0, description="excited learning before alarms, s")
+    mature_s: float = Field(default=10e-3, ge=0.0, le=1.0, description="excited learning before alarms, s")
     event_learning_weight: float = Field(
-        0.1, ge=0.0, le=1.0, description="learning weight inside events (a false alarm must not "
+        default=0.1, ge=0.0, le=1.0, description="learning weight inside events (a false alarm must not "
         "freeze the model that caused it)"
     )
-    max_event_s: float = Field(0.05, ge=1e-3, le=10.0, description="longest event, s")
+    max_event_s: float = Field(default=0.05, ge=1e-3, le=10.0, description="longest event, s")
     cooldown_s: float = Field(
-        1e-3, ge=0.0, le=1.0,
+        default=1e-3, ge=0.0, le=1.0,
         description="after an event: no new alarm and reduced learning while the models resync, s",
     )
     relative_error_floor: float = Field(
-        0.0, ge=0.0, le=1.0,
+        default=0.0, ge=0.0, le=1.0,
         description="model error allowed as a fraction of the predicted step (nonlinearity)",
     )
-    noise_floor_um: float = Field(0.01, ge=1e-5, le=10.0, description="floor of the innovation σ, µm")
+    noise_floor_um: float = Field(default=0.01, ge=1e-5, le=10.0, description="floor of the innovation σ, µm")
     prior_weight: float = Field(
-        0.15, ge=0.0, le=0.5,
+        default=0.15, ge=0.0, le=0.5,
         description="how much the criterion's prior moves the onset threshold (fraction)",
     )
-    default_span_v: float = Field(100.0, gt=0.0, le=200.0, description="span used without context, V")
+    default_span_v: float = Field(default=100.0, gt=0.0, le=200.0, description="span used without context, V")
 
 
 def _span_v(context: DetectorContext, cfg: DetectorConfig) -> float:
@@ -173,12 +182,14 @@ class StreamingDetector:
         c[K.C_OE_GAIN] = min(1.0, 1.0 / (cfg.output_error_tau_s * fs_d))
         c[K.C_OE_SCALE] = cfg.output_error_scale
         c[K.C_IMPACT_SCALE] = cfg.impact_scale
-        c[K.C_REF_SCALE] = cfg.reference_scale
+        # the reference's score is compared with the same C_H_ON: scale it to its own threshold
+        c[K.C_REF_SCALE] = cfg.reference_onset_threshold / cfg.onset_threshold
         c[K.C_REF_GAIN] = min(1.0, 1.0 / (cfg.reference_observer_tau_s * fs_d))
         c[K.C_FS_D] = fs_d
         c[K.C_REL_FLOOR] = cfg.relative_error_floor
         c[K.C_REF_REL] = cfg.reference_timing_floor
         c[K.C_REARM_MAX] = round(cfg.rearm_max_s * fs_d)
+        c[K.C_CONFIRM_GAP] = cfg.confirm_gap_um
         self.notes: list[str] = []
         self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
         arx = cfg.use_arx_evidence
@@ -297,7 +308,7 @@ class StreamingDetector:
         if not self._primed:
             self._prime(float(y[0]), float(v[0]))
         n_steps = n // self.decimation + 2
-        out = np.zeros((n_steps, K.N_OUT))
+        out = np.zeros((2 * n_steps, K.N_OUT))  # at most two reports per decimated step
         trace = np.zeros((n_steps if self.keep_trace else 0, 11))
         n_out = K.run_block(y, v, self._st, self._cfg, self._yh, self._vh, self._sh, self.radii_v,
                             self._play, self._theta, self._p, out, trace, *self._ref_arrays)
@@ -306,6 +317,11 @@ class StreamingDetector:
             self._trace_k += done
             self.trace.append(trace[:done].copy())
         return self._to_events(out[:n_out], first_sample_index + n)
+
+    @property
+    def discarded_alarms(self) -> int:
+        """Alarms the gap observer did not confirm (never reported), for diagnostics."""
+        return int(self._st[K.S_DISCARDED])
 
     def finish(self) -> list[SeparationEvent]:
         """Close an event still open at the end of the stream and return it (completed)."""

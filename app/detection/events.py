@@ -38,27 +38,27 @@ class DetectorContext(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    offset_mm: float | None = Field(None, description="NSM bolt offset Δy, mm, [0, 7]")
+    offset_mm: float | None = Field(default=None, description="NSM bolt offset Δy, mm, [0, 7]")
     preload_estimate_n: float | None = Field(
-        None, description="preload estimate from the torque tool, N, [0, 200]"
+        default=None, description="preload estimate from the torque tool, N, [0, 200]"
     )
     preload_uncertainty_n: float | None = Field(
-        None, description="standard uncertainty of the preload estimate (k=1), N, [0, 200]"
+        default=None, description="standard uncertainty of the preload estimate (k=1), N, [0, 200]"
     )
-    protocol_kind: ProtocolKind = Field("unknown", description="the experiment protocol's kind")
-    drive_hz: float | None = Field(None, description="drive (fundamental) frequency, Hz, [0, 20000]")
+    protocol_kind: ProtocolKind = Field(default="unknown", description="the experiment protocol's kind")
+    drive_hz: float | None = Field(default=None, description="drive (fundamental) frequency, Hz, [0, 20000]")
     amplitude_v: float | None = Field(
-        None,
+        default=None,
         description="half the peak-to-peak PZT voltage of the drive (at the amplifier output), V, "
         "[0, 180]",
     )
-    bias_v: float | None = Field(None, description="mean PZT voltage of the drive, V, [-30, 150]")
+    bias_v: float | None = Field(default=None, description="mean PZT voltage of the drive, V, [-30, 150]")
     amplifier_gain_v_per_v: float | None = Field(
-        None, description="amplifier gain: PZT volts per AO volt, [0.1, 1000]"
+        default=None, description="amplifier gain: PZT volts per AO volt, [0.1, 1000]"
     )
 
     sensor_range_um: tuple[float, float] | None = Field(
-        None, description="the sensor's range ends (its rails), µm: samples at a rail carry no "
+        default=None, description="the sensor's range ends (its rails), µm: samples at a rail carry no "
         "information and are neither learned nor scored",
     )
 

@@ -68,6 +68,8 @@ S_ACC_REF = 33  # sum of the reference's raw outputs in the current decimation g
 S_REF_PREV = 34  # the reference's previous decimated output
 S_REARM = 35  # steps of re-acquisition so far
 S_REF_LAST_OK = 36  # last step where the reference agreed with the measurement
+S_EV_CONFIRMED = 37  # 1 once the event is confirmed (reported)
+S_DISCARDED = 38  # alarms the gap observer did not confirm
 N_STATE = 40
 
 # Indices into the float config vector `cfg`.
@@ -106,6 +108,7 @@ C_REL_FLOOR = 31  # relative model-error floor (fraction of the predicted step)
 C_REF_REL = 32  # the reference's timing floor (fraction of its own step)
 C_ARX_ON = 33  # 1: the online ARX evidence joins the score
 C_REARM_MAX = 34  # longest re-acquisition after an event, steps
+C_CONFIRM_GAP = 35  # gap (µm) the gap observer must see before an alarm is reported
 N_CFG = 36
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
@@ -394,17 +397,35 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             st[S_EV_QUIET] = 0.0
         else:
             st[S_EV_QUIET] += 1.0
-        if st[S_EV_QUIET] >= cfg[C_QUIET] or st[S_EV_STEPS] >= cfg[C_MAX_EVENT]:
+        # With the reference, an alarm is reported only once the gap observer confirms that
+        # the stage really is beyond the PZT end (a reference mismatch alone is not enough).
+        if st[S_EV_CONFIRMED] < 0.5 and st[S_EV_MAX_GAP] > cfg[C_CONFIRM_GAP]:
+            st[S_EV_CONFIRMED] = 1.0
+            st[S_EV_ALARM_K] = k
             row = n_out
-            out[row, O_KIND] = 2.0
+            out[row, O_KIND] = 1.0
             out[row, O_START_K] = st[S_EV_START]
-            out[row, O_END_K] = st[S_EV_LAST_ACTIVE]
-            out[row, O_ALARM_K] = st[S_EV_ALARM_K]
-            out[row, O_GAP_UM] = max(st[S_EV_MAX_GAP], 0.0)
+            out[row, O_END_K] = -1.0
+            out[row, O_ALARM_K] = k
+            out[row, O_GAP_UM] = st[S_EV_MAX_GAP]
             out[row, O_PEAK_SCORE] = st[S_EV_PEAK_SCORE]
             out[row, O_MAX_EPS] = st[S_EV_MAX_EPS]
             out[row, O_MIN_EPS] = st[S_EV_MIN_EPS]
             n_out += 1
+        if st[S_EV_QUIET] >= cfg[C_QUIET] or st[S_EV_STEPS] >= cfg[C_MAX_EVENT]:
+            if st[S_EV_CONFIRMED] > 0.5:
+                row = n_out
+                out[row, O_KIND] = 2.0
+                out[row, O_START_K] = st[S_EV_START]
+                out[row, O_END_K] = st[S_EV_LAST_ACTIVE]
+                out[row, O_ALARM_K] = st[S_EV_ALARM_K]
+                out[row, O_GAP_UM] = max(st[S_EV_MAX_GAP], 0.0)
+                out[row, O_PEAK_SCORE] = st[S_EV_PEAK_SCORE]
+                out[row, O_MAX_EPS] = st[S_EV_MAX_EPS]
+                out[row, O_MIN_EPS] = st[S_EV_MIN_EPS]
+                n_out += 1
+            else:
+                st[S_DISCARDED] += 1.0
             st[S_IN_EVENT] = 0.0
             st[S_V] = 0.0
             st[S_G] = 0.0
@@ -426,16 +447,21 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         st[S_EV_MIN_EPS] = eps
         st[S_EV_QUIET] = 0.0
         st[S_EV_STEPS] = 0.0
-        row = n_out
-        out[row, O_KIND] = 1.0
-        out[row, O_START_K] = st[S_EV_START]
-        out[row, O_END_K] = -1.0
-        out[row, O_ALARM_K] = k
-        out[row, O_GAP_UM] = max(e, 0.0)
-        out[row, O_PEAK_SCORE] = score
-        out[row, O_MAX_EPS] = eps
-        out[row, O_MIN_EPS] = eps
-        n_out += 1
+        if ref_on:
+            st[S_EV_MAX_GAP] = 0.0
+            st[S_EV_CONFIRMED] = 0.0  # reported once the gap observer confirms it
+        else:
+            st[S_EV_CONFIRMED] = 1.0
+            row = n_out
+            out[row, O_KIND] = 1.0
+            out[row, O_START_K] = st[S_EV_START]
+            out[row, O_END_K] = -1.0
+            out[row, O_ALARM_K] = k
+            out[row, O_GAP_UM] = max(e, 0.0)
+            out[row, O_PEAK_SCORE] = score
+            out[row, O_MAX_EPS] = eps
+            out[row, O_MIN_EPS] = eps
+            n_out += 1
     # 3. learning: RLS and noise statistics, outside events only, Huber-weighted so that an
     # outlier is learned a little (the model can always recover) but cannot drag the fit.
     # Inside an event (and for a cooldown after it) the weight is scaled down, not to zero: a
@@ -522,7 +548,7 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
             st[S_ACC_Y] = 0.0
             st[S_ACC_V] = 0.0
             st[S_ACC_N] = 0.0
-            # `out` has one row per decimated step of the block: it cannot overflow.
+            # `out` has two rows per decimated step of the block: it cannot overflow.
             n_out = _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, out, n_out,
                           trace, t_i, rp, rq, rz, rr, rw, y_ref)
             t_i += 1
