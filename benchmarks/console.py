@@ -11,10 +11,14 @@ What it does, in one process and one run (headless `App.run_test`, the real Cons
    block/rate seconds at `--rate-hz`, paced to the wall clock — pushing into the console's
    LiveBuffer while the live view is NOT drawing (console idle). Per block it records the lag:
    how late the push finished against the block's scheduled time.
-3. Drawing: the same stream for `--seconds` with the live view on screen at its 15 Hz refresh.
-   Reported: `fps` (frames actually drawn per second), `acquisition_lag_ms` (p50/p99/max) beside
-   `baseline_lag_ms`, lost blocks (a block the producer could not push before the next one was
-   due), and memory: RSS after a warm-up and at the end (`memory_growth_mb`).
+3. Drawing: the same stream for `--seconds` with the live view on screen at its 12 Hz refresh,
+   with the console's GIL switch interval (1 ms). Reported: `fps` (frames actually drawn per
+   second), `acquisition_lag_ms` (p50/p99/max) beside `baseline_lag_ms`, late blocks (pushed
+   more than one block period after they were due), the lag of the first and last tenth of the
+   run (`lag_trend_ms`: it must not grow), and memory: RSS after a warm-up and at the end
+   (`memory_growth_mb`).
+4. The same drawing phase (at most 10 s) with CPython's default 5 ms switch interval, for the
+   comparison that chose 1 ms (`acquisition_lag_ms_switch_5ms`).
 """
 
 from __future__ import annotations
@@ -200,7 +204,17 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
         app.action_tab("tab-live")
         await pilot.pause()
 
-        async def run_phase(drawing: bool, duration_s: float) -> dict[str, Any]:
+        async def run_phase(drawing: bool, duration_s: float,
+                            switch_s: float | None = None) -> dict[str, Any]:
+            saved = sys.getswitchinterval()
+            if switch_s is not None:
+                sys.setswitchinterval(switch_s)
+            try:
+                return await _phase(drawing, duration_s)
+            finally:
+                sys.setswitchinterval(saved)
+
+        async def _phase(drawing: bool, duration_s: float) -> dict[str, Any]:
             view.drawing = drawing
             live.clear()
             frames0, ms0 = view.frames, view.frame_ms_total
@@ -215,12 +229,16 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
                     rss_start = rss_mb()  # after warm-up: rings allocated, caches filled
             elapsed = time.perf_counter() - t0
             frames = view.frames - frames0
+            tenth = max(1, prod.lags_ms.size // 10)
             return {"seconds": round(elapsed, 2), "frames": frames,
                     "fps": round(frames / elapsed, 2),
                     "frame_ms_mean": round((view.frame_ms_total - ms0) / frames, 3)
                     if frames else None,
                     "frame_ms_max": round(view.frame_ms_max, 3),
                     "lag": lag_stats(prod.lags_ms), "late_blocks": prod.late_blocks,
+                    "lag_trend_ms": [round(float(prod.lags_ms[:tenth].mean()), 3),
+                                     round(float(prod.lags_ms[-tenth:].mean()), 3)],
+                    "switch_interval_s": sys.getswitchinterval(),
                     "blocks": int(prod.lags_ms.size),
                     "samples": int(prod.lags_ms.size * block),
                     "rss_start_mb": round(rss_start or rss_mb(), 1),
@@ -228,14 +246,18 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
 
         base = await run_phase(False, baseline_s)
         draw = await run_phase(True, seconds)
+        draw5 = await run_phase(True, min(seconds, 10.0), switch_s=0.005)
         result = {
             "fps": draw["fps"],
             "acquisition_lag_ms": draw["lag"],
             "baseline_lag_ms": base["lag"],
+            "acquisition_lag_ms_switch_5ms": draw5["lag"],
+            "lag_trend_ms": draw["lag_trend_ms"],
             "memory_growth_mb": round(draw["rss_end_mb"] - draw["rss_start_mb"], 2),
             "live_buffer_mb": round(live.nbytes / 2**20, 2),
             "drawing": draw,
             "baseline": base,
+            "drawing_switch_5ms": draw5,
         }
     return result
 

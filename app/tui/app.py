@@ -3,7 +3,7 @@
 Threads: the UI thread never touches a device. Device polling (4 Hz), pre-run checks, starting a
 run, sim-control calls and the emergency stop run in thread workers; their results come back as
 worker-state messages. The engine's worker thread pushes live blocks straight into a LiveBuffer
-(a copy under a short lock); the live view redraws from it at 15 Hz.
+(a copy under a short lock); the live view redraws from it at 12 Hz.
 
 EMERGENCY STOP is an App-level *priority* binding (F12 and Ctrl+E), so it fires on every screen,
 inside modal dialogs and text inputs, whatever has focus.
@@ -12,6 +12,7 @@ inside modal dialogs and text inputs, whatever has focus.
 from __future__ import annotations
 
 import concurrent.futures
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,8 +109,8 @@ class ConsoleApp(App[int]):
     def __init__(self, backend: ConsoleBackend, *, protocols: dict[str, type[BaseModel]],
                  campaign_model: type[BaseModel] | None = None,
                  campaign_loader: Any = None, poll_hz: float = 4.0,
-                 refresh_hz: float = 15.0, live_window_s: float = 2.0,
-                 operator: str = "console") -> None:
+                 refresh_hz: float = 12.0, live_window_s: float = 2.0,
+                 operator: str = "console", gil_switch_interval_s: float | None = 0.001) -> None:
         super().__init__()
         self.backend = backend
         self.protocols = protocols
@@ -119,6 +120,8 @@ class ConsoleApp(App[int]):
         self.refresh_hz = refresh_hz
         self.live_window_s = live_window_s
         self.operator = operator
+        self.gil_switch_interval_s = gil_switch_interval_s
+        self._saved_switch_interval: float | None = None
         self.live = LiveBuffer()
         self.handle: Any = None
         self.history: list[HistoryEntry] = []
@@ -194,6 +197,12 @@ class ConsoleApp(App[int]):
         yield Footer()
 
     async def on_mount(self) -> None:
+        if self.gil_switch_interval_s is not None:
+            # The engine's worker, the DAQ client's heartbeat and this UI share one GIL. A
+            # shorter switch interval (CPython's default is 5 ms) hands the GIL to a waking
+            # acquisition thread sooner while the UI draws; benchmarks/console.py measures it.
+            self._saved_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(self.gil_switch_interval_s)
         self.title = f"stagelab · {self.backend.label}"
         table = self._q("#devices-table", DataTable)
         self._device_columns = table.add_columns("device", "backend", "address", "link",
@@ -707,3 +716,5 @@ class ConsoleApp(App[int]):
         # Leaving the console with a run still going must not leave the stage driven.
         if self.run_active:
             self.backend.emergency_stop(run_active=True)
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)

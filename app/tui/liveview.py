@@ -1,7 +1,7 @@
 """The live view: displacement against time (command overlaid) and the displacement–voltage loop.
 
-A timer on the UI thread redraws at `refresh_hz` (default 15 Hz) from a `LiveBuffer` snapshot,
-only when new data arrived. Each frame: copy the newest window, min/max-decimate it per pixel
+A timer on the UI thread redraws at `refresh_hz` (default 12 Hz) from a `LiveBuffer` snapshot,
+only when new data arrived (the loop plot every `loop_every`-th frame). Each frame: copy the newest window, min/max-decimate it per pixel
 column, rasterise to braille (app.tui.plot). Separation events inside the window are red columns.
 """
 
@@ -32,7 +32,7 @@ class LiveView(Widget):
     LiveView #plot-loop { width: 2fr; }
     """
 
-    def __init__(self, buffer: LiveBuffer, *, window_s: float = 2.0, refresh_hz: float = 15.0,
+    def __init__(self, buffer: LiveBuffer, *, window_s: float = 2.0, refresh_hz: float = 12.0,
                  id: str | None = None) -> None:
         super().__init__(id=id)
         self.buffer = buffer
@@ -41,6 +41,7 @@ class LiveView(Widget):
         self.drawing = True
         self._drawn_version = -1
         self.frames = 0
+        self.loop_every = 3
         self.frame_ms_total = 0.0
         self.frame_ms_max = 0.0
 
@@ -79,7 +80,10 @@ class LiveView(Widget):
 
     def draw(self, snap: LiveSnapshot) -> None:
         self._draw_time(self.query_one("#plot-time", BraillePlot), snap)
-        self._draw_loop(self.query_one("#plot-loop", BraillePlot), snap)
+        # The loop accumulates slowly: a third of the frame rate is plenty and saves the
+        # compositor a third of its work (it dominates the cost of a frame).
+        if self.frames % self.loop_every == 0:
+            self._draw_loop(self.query_one("#plot-loop", BraillePlot), snap)
 
     def _draw_time(self, plot: BraillePlot, snap: LiveSnapshot) -> None:
         w, h = plot.plot_cells()
