@@ -17,6 +17,8 @@ the command round trip — all measured in one run.
 - ``zmq_baseline_rate_hz``: raw ZeroMQ PUSH/PULL between two processes, messages of the same
   size as one AI block (uint16 codes, same block size and channel count), as fast as they go.
 - ``rtt_us_p50/p99``: ``daq.status`` request → reply on loopback against the same twin.
+- ``--consumer-delay-ms D``: a deliberately slow consumer; samples are lost by design and
+  ``losses_all_reported`` says whether every sample the rig dropped came back as a reported gap.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ def _channels(n: int) -> tuple[str, ...]:
 
 
 def stream_run(rate_hz: float, seconds: float, channels: int, block: int, plant: str,
-               unlimited: bool, rtt_requests: int = 0) -> dict[str, Any]:
+               unlimited: bool, rtt_requests: int = 0, consumer_delay_s: float = 0.0,
+               queue_blocks: int = 1000) -> dict[str, Any]:
     """One realtime streaming run against a fresh twin process."""
     clock_hz = rate_hz / channels
     cfg = _config(plant, block, unlimited, channels)
@@ -67,7 +70,8 @@ def stream_run(rate_hz: float, seconds: float, channels: int, block: int, plant:
     t = np.arange(n, dtype=np.float64) / clock_hz
     wave = 2.5 + 2.0 * np.sin(2.0 * np.pi * 50.0 * t)  # 50 Hz, 10–90 V at the PZT
     out: dict[str, Any] = {}
-    with start_embedded(cfg, "realtime") as rig, TwinDaq(rig.endpoints, cfg, timeout_s=30.0) as daq:
+    with start_embedded(cfg, "realtime") as rig, \
+            TwinDaq(rig.endpoints, cfg, timeout_s=30.0, stream_queue_blocks=queue_blocks) as daq:
         daq.configure(AcquisitionConfig(clock_hz, ("ao0",), _channels(channels), block))
         if rtt_requests:
             rtts = []
@@ -91,6 +95,8 @@ def stream_run(rate_hz: float, seconds: float, channels: int, block: int, plant:
             if blk is None:
                 break
             scans += blk.n_samples
+            if consumer_delay_s:
+                time.sleep(consumer_delay_s)  # a deliberately slow consumer (--consumer-delay-ms)
         elapsed = time.perf_counter() - t0
         status = daq.raw_status()
     out.update({
@@ -99,7 +105,10 @@ def stream_run(rate_hz: float, seconds: float, channels: int, block: int, plant:
         "expected_samples": n * channels, "lost_samples": daq.lost_samples * channels,
         "duplicated_samples": daq.duplicated_samples * channels, "elapsed_s": elapsed,
         "server_blocks_dropped": status["stream"]["blocks_dropped"],
+        "server_samples_dropped": status["stream"]["samples_dropped"] * channels,
     })
+    # every sample the rig dropped must show up as a reported gap at the client
+    out["losses_all_reported"] = out["server_samples_dropped"] == out["lost_samples"]
     out["lossless"] = (out["lost_samples"] == 0 and out["duplicated_samples"] == 0
                        and out["received_samples"] == out["expected_samples"]
                        and elapsed <= seconds * 1.05 + 0.5 and "error" not in out)
@@ -161,11 +170,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--search-seconds", type=float, default=3.0)
     ap.add_argument("--search-max-hz", type=float, default=8e6)
     ap.add_argument("--no-search", action="store_true")
+    ap.add_argument("--consumer-delay-ms", type=float, default=0.0,
+                    help="slow consumer: sleep this long after each block (losses expected, "
+                         "and every one must be reported)")
+    ap.add_argument("--queue-blocks", type=int, default=1000,
+                    help="client-side stream queue, blocks (small = the rig drops sooner)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
     main_run = stream_run(args.rate_hz, args.seconds, args.channels, args.block, args.plant,
-                          unlimited=args.rate_hz / args.channels > 250_000.0, rtt_requests=2000)
+                          unlimited=args.rate_hz / args.channels > 250_000.0, rtt_requests=2000,
+                          consumer_delay_s=args.consumer_delay_ms / 1000.0,
+                          queue_blocks=args.queue_blocks)
     search = []
     max_ok = args.rate_hz if main_run["lossless"] else 0.0
     stopped = "not run"
@@ -194,7 +210,10 @@ def main(argv: list[str] | None = None) -> int:
         "rate_hz": args.rate_hz, "seconds": args.seconds, "channels": args.channels,
         "sample_clock_hz": main_run["sample_clock_hz"], "block_samples": args.block,
         "plant": args.plant, "pace": "realtime", "elapsed_s": main_run["elapsed_s"],
-        "lossless": main_run["lossless"], "search": search,
+        "lossless": main_run["lossless"],
+        "server_samples_dropped": main_run["server_samples_dropped"],
+        "losses_all_reported": main_run["losses_all_reported"],
+        "consumer_delay_ms": args.consumer_delay_ms, "search": search,
         "search_stopped_by": stopped,
         "search_note": ("a lower bound: the search reached its ceiling (--search-max-hz; the "
                         "model's sample clock tops out at 2 MHz, i.e. 8 MS/s over 4 AI channels)"
@@ -209,6 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for k, v in result.items():
             print(f"{k:24s} {v}")
+    if args.consumer_delay_ms:
+        return 0 if main_run["losses_all_reported"] else 1
     return 0 if main_run["lossless"] else 1
 
 
