@@ -78,6 +78,15 @@ class RecorderError(RuntimeError):
     """The recorder was used out of order or the file could not be written."""
 
 
+class RecordUnreadable(RecorderError, OSError):
+    """read_run could not open the file as a run record (also an OSError, like h5py's)."""
+
+
+#: read_run retries this long while the writer holds the file's lock (it does so only while it
+#: lays the file down, before SWMR starts, and while it sets the final attributes), s.
+LOCK_WAIT_S = 2.0
+
+
 def jsonable(value: Any) -> Any:
     """Return value with numpy scalars/arrays as plain Python and non-finite floats as None."""
     if isinstance(value, dict):
@@ -673,21 +682,33 @@ def _read_str(ds: h5py.Dataset) -> str:
     return v.decode("utf-8") if isinstance(v, bytes) else str(v)
 
 
-def read_run(path: Path | str) -> RunData:
+def read_run(path: Path | str, lock_wait_s: float = LOCK_WAIT_S) -> RunData:
     """Read a run record, also one still being written or left by a killed writer (SWMR read).
+
+    While the writer holds the file's lock (laying it down, or setting the final attributes),
+    the open is retried for up to lock_wait_s; RecordUnreadable (an OSError) if it still fails.
 
     Rows are read up to the shortest channel (a live writer may be between two resizes).
     The status is the /entry attribute once the writer finished; while /entry/live says a final
     status the attributes do not (the writer died between its two phases), the live one is used.
     """
     path = Path(path)
-    try:
-        f = h5py.File(path, "r", libver="latest", swmr=True)
-    except OSError as exc:
-        raise RecorderError(f"{path}: cannot open as a run record: {exc}") from exc
+    deadline = time.monotonic() + lock_wait_s
+    while True:
+        try:
+            f = h5py.File(path, "r", libver="latest", swmr=True)
+            break
+        except OSError as exc:
+            # errno 11: the writer holds the lock for a moment (layout or final attributes).
+            if "unable to lock file" in str(exc) and time.monotonic() < deadline:
+                time.sleep(0.02)
+                continue
+            raise RecordUnreadable(f"{path}: cannot open as a run record: {exc}") from exc
     with f:
-        if "entry" not in f:
-            raise RecorderError(f"{path}: no /entry group; not a stagelab run record")
+        missing = [g for g in ("entry", "entry/live", "entry/data", "entry/events",
+                               "entry/analysis", "entry/metadata_json") if g not in f]
+        if missing:
+            raise RecordUnreadable(f"{path}: not a stagelab run record (no {', '.join(missing)})")
         entry = f["entry"]
         attrs = {k: _attr_value(v) for k, v in entry.attrs.items()}
         live_g = entry["live"]

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from app.recorder import RecorderError, RunRecorder, read_run
+from app.recorder import RecorderError, RecordUnreadable, RunRecorder, read_run
 
 CHANNELS = {"command_v": "V", "amplifier_v": "V", "displacement_um": "um"}
 META = {
@@ -276,3 +276,47 @@ def test_swmr_rule_attribute_changes_are_invisible_to_a_live_reader(tmp_path: Pa
         f.close()
     assert (n_seen, ds_seen) == ("10", "complete")  # datasets: seen after refresh
     assert attr_seen in {"incomplete", "unreadable"}  # ... never the new attribute value
+
+
+HOLDER = r"""
+import sys, h5py
+f = h5py.File(sys.argv[1], "r+")  # a plain writer: holds the file's lock
+print("locked", flush=True)
+sys.stdin.readline()
+f.close()
+print("released", flush=True)
+"""
+
+
+def test_read_run_waits_for_a_writer_lock_then_reads(tmp_path: Path) -> None:
+    import threading
+
+    p = tmp_path / "locked.h5"
+    with _recorder(p, sim=False) as rec:
+        rec.append(0, _block(0, 10))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(p)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdin is not None
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(RecordUnreadable, match="unable to lock") as err:
+            read_run(p, lock_wait_s=0.0)
+        assert isinstance(err.value, OSError)
+        got: list[object] = []
+        reader = threading.Thread(target=lambda: got.append(read_run(p, lock_wait_s=60.0)))
+        reader.start()
+        holder.stdin.write("\n")
+        holder.stdin.flush()
+        assert holder.stdout.readline().strip() == "released"
+        reader.join(timeout=60)
+    finally:
+        holder.wait(timeout=30)
+    assert len(got) == 1 and got[0].data["sample_index"].size == 10  # type: ignore[attr-defined]
+
+
+def test_a_foreign_hdf5_file_is_refused(tmp_path: Path) -> None:
+    p = tmp_path / "foreign.h5"
+    with h5py.File(p, "w", libver="latest") as f:
+        f.create_dataset("x", data=[1, 2, 3])
+    with pytest.raises(RecordUnreadable, match="not a stagelab run record"):
+        read_run(p)
