@@ -13,7 +13,7 @@ Amplifier (per sub-step): target V* = clamp(g·v_in, V_lo, V_hi) (0 V when disab
 Hysteresis (Prandtl–Ishlinskii, rate independent): z_i <- clamp(z_i, V − r_i, V + r_i),
     H = w_0·V + Σ w_i·z_i − H_ref; free stroke x0 = d_eff·H.
 PZT branch (mass m_p): m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p − F_c.
-Contact (unilateral, stiffness k_c set by the preload, Hunt–Crossley-type damping), δ = u_p − u_s:
+Interface (unilateral, stiffness k_c, Hunt–Crossley-type damping), δ = u_p − u_s:
     F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (the contact cannot pull).
 Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·u̇_s/(|u̇_s| + v_f),
     F_s(u) = k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5 (NSM plus the preload path, mechanics.py).

@@ -2,7 +2,7 @@
 
 Source: Wang, Zheng, Sun, Chen, Micromachines 2025, 16, 1024 (spec/stage-model.md). These are the
 paper's idealised forms, kept beside the lumped model (which generalises them: nonlinear stage,
-Hertz contact, PZT branch with mass); docs/model.md lists where the model departs from them.
+unilateral interface, PZT branch with mass); docs/model.md lists where the model departs from them.
 """
 
 from __future__ import annotations

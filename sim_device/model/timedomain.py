@@ -1,9 +1,9 @@
 """Time-domain simulation of the rig's physical chain, advanced block by block at the DAQ rate.
 
 amplifier input (DAQ AO, V) -> amplifier (gain, rails, bandwidth, slew I_max/C) -> PZT voltage
--> Prandtl–Ishlinskii hysteresis -> free stroke x0 -> PZT branch (k_p, m_p) -> unilateral contact
-(stiffness set by the preload) -> stage (hardening NSM spring, damping, friction) -> output ×lever -> sensor (bandwidth,
-noise).
+-> Prandtl–Ishlinskii hysteresis -> free stroke x0 -> PZT branch (k_p, m_p) -> unilateral
+interface (k_c) -> stage (hardening NSM + preload path, damping, friction) -> output ×lever
+-> sensor (bandwidth, noise).
 
 The equations are in sim_device/model/kernel.py (numba). The state is carried exactly across
 blocks and the sensor noise is a function of (seed, absolute sample index), so any split of the
@@ -12,7 +12,10 @@ same input into blocks gives bit-identical samples.
 Coordinates: `displacement_um` is the true output at the sensor (×lever), measured from the 0 V
 operating point of the current preload and offset (the sensor is zeroed after the operator sets
 them); `pzt_um` is the PZT end in the interface coordinate measured from its own 0 V operating
-position, so in contact pzt_um ≈ displacement_um / lever (up to the contact's compression).
+position (at zero preload: its rest, a clearance short of the stage). In contact
+pzt_um − displacement_um/lever = (F_c − F_p)/k_c, the change of the interface's compression —
+not small in this effective model (k_c ≈ 0.2 N/µm): the PZT end moves about twice as far as the
+stage's input.
 """
 
 from __future__ import annotations
