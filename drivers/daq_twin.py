@@ -276,6 +276,9 @@ class TwinDaq:
             raise NotController(self.name, "connect")
         self.acq = AcquisitionConfig(float(hello["sample_rate_hz"]), tuple(hello["ao_channels"]),
                                      tuple(hello["ai_channels"]), int(hello["block_samples"]))
+        if self._stream is not None:  # a reconnect: the old stream socket goes first
+            self._stream.close(linger=0)
+            self._stream = None
         s = self._ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
         s.setsockopt(zmq.RCVHWM, self.stream_queue_blocks)

@@ -103,3 +103,28 @@ def test_counter_noise_is_keyed_by_index_only() -> None:
     np.testing.assert_array_equal(a[5000:], counter_gauss(3, idx[5000:]))
     assert abs(a.mean()) < 0.05 and abs(a.std() - 1.0) < 0.05
     assert not np.array_equal(a, counter_gauss(4, idx))
+
+
+@pytest.mark.parametrize("real_model", [False, True])
+def test_block_size_invariance_property(real_model: bool) -> None:
+    """Any two block sizes give the same AI codes for the same waveform (hypothesis)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from sim_device.rig import model_plant_factory
+
+    made = model_plant_factory(RigConfig()) if real_model else linear_factory
+
+    @settings(max_examples=5 if real_model else 25, deadline=None)
+    @given(st.integers(16, 4000), st.integers(16, 4000),
+           st.lists(st.floats(0.0, 5.0), min_size=2, max_size=6), st.integers(0, 3))
+    def prop(b1: int, b2: int, levels: list[float], seed: int) -> None:
+        wave = np.repeat(np.array(levels), 1500)
+        runs = []
+        for b in (b1, b2):
+            cfg = RigConfig.model_validate({"sim": {"block_samples": b, "seed": seed}})
+            rig = SimRig(cfg, made)
+            runs.append(_play(rig, wave)[0])
+        np.testing.assert_array_equal(runs[0], runs[1])
+
+    prop()
