@@ -14,8 +14,8 @@ operating point of the current preload and offset (the sensor is zeroed after th
 them); `pzt_um` is the PZT end in the interface coordinate measured from its own 0 V operating
 position (at zero preload: its rest, a clearance short of the stage). In contact
 pzt_um − displacement_um/lever = (F_c − F_p)/k_c, the change of the interface's compression —
-not small in this effective model (k_c ≈ 0.2 N/µm): the PZT end moves about twice as far as the
-stage's input.
+not small in this effective model (k_c ≈ 0.2 N/µm): the PZT end moves (1 + K_t/k_c) times as
+far as the stage's input (about 2× at Δy = 0, 5× at Δy = 7 mm).
 """
 
 from __future__ import annotations
