@@ -131,6 +131,8 @@ class ConsoleApp(App[int]):
         self.estop_active = False
         self._polling = False
         self._poll_ticks = 0
+        self._status_text = ""
+        self._state_text = ""
         self._starting = False
         self._run_events = 0
         self._run_started_s = 0.0
@@ -379,7 +381,10 @@ class ConsoleApp(App[int]):
             f"torque         {_fmt(snap.torque_nm, '.4f', ' N·m')}   preload estimate {preload}",
             f"offset Δy      {_fmt(snap.offset_mm, '.2f', ' mm')}",
         ]
-        self._q("#live-state", Static).update("\n".join(lines))
+        state_text = "\n".join(lines)
+        if state_text != self._state_text:
+            self._state_text = state_text
+            self._q("#live-state", Static).update(state_text)
         if self.backend.sim and snap.sim_state:
             state = ", ".join(f"{k}: {v}" for k, v in snap.sim_state.items())
             self._q("#sim-state", Static).update(f"sim state — {state}")
@@ -399,7 +404,9 @@ class ConsoleApp(App[int]):
         text = (f"{rig} │ {state} │ cmd {_fmt(snap.command_v, '.2f')} V │ amp "
                 f"{_fmt(snap.amplifier_v, '.1f')} V {amp} │ {_fmt(snap.displacement_um, '.1f')}"
                 f" µm │ F12/^E E-STOP")
-        self._q("#status", Static).update(text)
+        if text != self._status_text:  # repaint only on change (this runs at 4–10 Hz)
+            self._status_text = text
+            self._q("#status", Static).update(text)
 
     # -- checks and run control ------------------------------------------------------------
     def action_check(self) -> None:
