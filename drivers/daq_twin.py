@@ -40,6 +40,8 @@ from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, DaqStat
 UPLOAD_CHUNK_SAMPLES = 262_144
 #: Blocks of credit granted at start in fast pace (the window the rig may run ahead).
 CREDIT_WINDOW_BLOCKS = 16
+#: Request timeout once the heartbeat has declared the link lost (fail fast, still recover).
+LOST_LINK_TIMEOUT_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -161,18 +163,22 @@ class TwinLink:
         if self._sock is None:
             raise NotConnected(self.device, name)
         arrs = arrays or []
+        wait_s = self.timeout_s if timeout_s is None else timeout_s
+        if self.link_lost:  # the heartbeat says the rig is gone: fail fast
+            wait_s = min(wait_s, LOST_LINK_TIMEOUT_S)
         with self._lock:
             rid = next(self._ids)
             upd: dict[str, Any] = {"id": rid, "session": self.session,
                                    "arrays": tuple(wire.array_meta(a) for a in arrs)}
             frames = wire.encode(msg.model_copy(update=upd), arrs)
             self._sock.send_multipart(frames, copy=len(frames) <= 2)
-            deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+            deadline = time.monotonic() + wait_s
             while True:
                 left_ms = int((deadline - time.monotonic()) * 1000)
                 if left_ms <= 0 or not self._sock.poll(left_ms, zmq.POLLIN):
+                    lost = " (heartbeat lost)" if self.link_lost else ""
                     raise DeviceTimeout(self.device, name, f"no reply from {self.address} within "
-                                        f"{self.timeout_s if timeout_s is None else timeout_s:g} s")
+                                        f"{wait_s:g} s{lost}")
                 reply = self._sock.recv_multipart()
                 try:
                     rtype, header, rarrays = wire.decode(reply)
@@ -224,6 +230,7 @@ class TwinLink:
                 if got:
                     self.heartbeat_misses = 0
                     self.last_heartbeat_ok = time.monotonic()
+                    self.link_lost = False  # the rig answers (again)
                 else:
                     self.heartbeat_misses += 1
                     if self.heartbeat_misses >= miss_limit:
@@ -294,7 +301,7 @@ class TwinDaq:
         """Stop a running waveform safely, release control and close the sockets."""
         if self.link.connected and not self.link.link_lost:
             try:
-                if self.status().running:
+                if self.link.request(wire.DaqStatus(id=0), timeout_s=1.0)["running"]:
                     self.safe_stop()
             except DeviceError:
                 pass  # the rig is gone or refuses: its watchdog ramps the output anyway

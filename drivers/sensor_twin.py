@@ -34,8 +34,11 @@ class TwinSensor:
         self._tolerance_v = max(self.config.rail_tolerance_v,
                                 self.rig_config.daq.ai_range(self.config.ai_channel).lsb_v / 2.0)
 
-    def connect(self) -> None:
+    def connect(self, heartbeat_period_s: float | None = 0.1) -> None:
+        """Say hello (as a watcher); heartbeat unless heartbeat_period_s is None."""
         self.link.open(want_control=False)
+        if heartbeat_period_s is not None:
+            self.link.start_heartbeat(heartbeat_period_s)
 
     def close(self) -> None:
         self.link.close()

@@ -59,8 +59,17 @@ class SimControl:
                              session=session, timeout_s=timeout_s, curve=curve, context=self._ctx)
         self._sub: zmq.Socket[Any] | None = None
 
-    def connect(self) -> None:
+    def connect(self, heartbeat_period_s: float | None = 0.1) -> None:
+        """Say hello (as a watcher) and, unless heartbeat_period_s is None, heartbeat so a dead
+        rig is noticed within a few periods (requests then fail fast)."""
         self.link.open(want_control=False)
+        if heartbeat_period_s is not None:
+            self.link.start_heartbeat(heartbeat_period_s)
+
+    @property
+    def link_lost(self) -> bool:
+        """True once the heartbeat has gone unanswered (the rig is gone or hung)."""
+        return self.link.link_lost
 
     def close(self) -> None:
         self.unsubscribe()
