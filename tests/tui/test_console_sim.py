@@ -16,6 +16,7 @@ from textual.widgets import Input, Static
 
 from app.tui.app import ConsoleApp
 from app.tui.form import ProtocolForm
+from app.tui.screens import OperatorStepScreen
 
 from .conftest import run_async, wait_for
 
@@ -142,3 +143,34 @@ async def test_emergency_stop_on_the_sim_drives_the_amplifier_to_zero(
         # engine's owner; the console's part, 0 V and the amplifier off, is asserted above.)
         assert app.history[-1].status in ("aborted", "failed"), app.history[-1]
         assert app.query_one("#sep-banner").has_class("-estop")
+
+
+@run_async
+async def test_campaign_operator_steps_are_confirm_dialogs(
+        make_sim_app: Callable[[], ConsoleApp], tmp_path: Path) -> None:
+    campaign = tmp_path / "mini-campaign.toml"
+    campaign.write_text(
+        '[protocol]\nkind = "campaign"\nname = "mini"\n\n'
+        '[[protocol.items]]\nkind = "message"\ntext = "Check the sensor cable"\n\n'
+        '[[protocol.items]]\nkind = "set_preload"\npreload_n = 8.0\n\n'
+        '[[protocol.items]]\nkind = "staircase"\nname = "mini-stair"\n'
+        'dwell_s = 0.02\nstep_v = 50.0\nv_max_v = 100.0\n')
+    app = make_sim_app()
+    async with app.run_test(size=(100, 30)) as pilot:
+        app.query_one("#protocol-select").value = "campaign"  # type: ignore[attr-defined]
+        await wait_for(pilot, lambda: app.query_one("#campaign-path").display, what="path")
+        app.query_one("#campaign-path", Input).value = str(campaign)
+        await pilot.press("f5")
+        for expected in ("Check the sensor cable", "Set the preload to 8 N"):
+            await wait_for(pilot, lambda: isinstance(app.screen, OperatorStepScreen),
+                           timeout_s=30, what=f"the dialog {expected!r}")
+            body = Content.from_markup(
+                str(app.screen.query_one("#step-body", Static).content)).plain
+            assert expected in body
+            dialog = app.screen
+            await pilot.press("y")
+            await wait_for(pilot, lambda: app.screen is not dialog, what="the dialog to close")
+        await wait_for(pilot, lambda: bool(app.history), timeout_s=60, what="the campaign run")
+        assert [e.protocol for e in app.history] == ["mini-stair"]
+        assert app.history[-1].status == "complete", app.history[-1].abort_reason
+        assert app.backend.session.sim_control.state()["preload_n"] == 8.0
