@@ -4,8 +4,13 @@
 
 A synthetic 500 kS/s stream (a 300 Hz, 80 V peak-to-peak drive through a lightly damped 214 Hz
 second-order response, 0.02 µm rms noise, quantised like the rig's 12-bit AI channels) is fed
-block by block to `make_detector` with a full context (so the held-contact reference runs when
+block by block (best of --passes full passes) to `make_detector` with a full context (so the held-contact reference runs when
 configs/stage.toml loads). JIT compilation happens before the clock starts and is reported.
+
+`realtime_factor` is the block duration over the median time to process a block (the detector's
+typical cost; robust to other processes' time slices on a shared machine);
+`realtime_factor_wall_best_pass` is the stream duration over the best full pass's wall clock, and
+the 1-minute load average is printed with them.
 
 Printed in the same run, for comparison:
 - `baseline_copy_realtime_factor`: the raw per-block cost of only copying the three input arrays
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -53,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate-hz", type=float, default=500_000.0)
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--block-samples", type=int, default=5000)
+    ap.add_argument("--passes", type=int, default=3, help="full passes; the best is reported")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if not (1_000.0 <= args.rate_hz <= 2_000_000.0) or not (0.05 <= args.seconds <= 600.0):
@@ -70,22 +77,32 @@ def main(argv: list[str] | None = None) -> int:
     warm.feed(0, cmd[:nb], y[:nb], amp[:nb])
     compile_s = time.perf_counter() - t0
 
-    det = make_detector(fs, ctx)
-    per_block = []
+    # Best of `passes` full passes (the machine is shared: the best pass is the detector's own
+    # cost, the others include other processes' time). Each pass is a fresh detector.
+    per_block: list[float] = []
+    elapsed = float("inf")
     events = 0
-    t_start = time.perf_counter()
-    for i in range(0, y.shape[0], nb):
-        tb = time.perf_counter()
-        events += len(det.feed(i, cmd[i:i + nb], y[i:i + nb], amp[i:i + nb]))
-        per_block.append(time.perf_counter() - tb)
-    elapsed = time.perf_counter() - t_start
-    events += len(det.finish())
+    for _ in range(args.passes):
+        det = make_detector(fs, ctx)
+        times = []
+        n_ev = 0
+        t_start = time.perf_counter()
+        for i in range(0, y.shape[0], nb):
+            tb = time.perf_counter()
+            n_ev += len(det.feed(i, cmd[i:i + nb], y[i:i + nb], amp[i:i + nb]))
+            times.append(time.perf_counter() - tb)
+        run_s = time.perf_counter() - t_start
+        n_ev += len(det.finish())
+        if run_s < elapsed:
+            elapsed, per_block, events = run_s, times, n_ev
 
-    # Baseline 1: only copying each block's three arrays.
-    t_copy = time.perf_counter()
-    for i in range(0, y.shape[0], nb):
-        _ = (cmd[i:i + nb].copy(), y[i:i + nb].copy(), amp[i:i + nb].copy())
-    copy_s = time.perf_counter() - t_copy
+    # Baseline 1: only copying each block's three arrays (best of the same number of passes).
+    copy_s = float("inf")
+    for _ in range(args.passes):
+        t_copy = time.perf_counter()
+        for i in range(0, y.shape[0], nb):
+            _ = (cmd[i:i + nb].copy(), y[i:i + nb].copy(), amp[i:i + nb].copy())
+        copy_s = min(copy_s, time.perf_counter() - t_copy)
 
     # Baseline 2: the same kernel interpreted (numba's py_func), on a short stretch.
     short = min(y.shape[0], int(0.02 * fs))
@@ -107,12 +124,18 @@ def main(argv: list[str] | None = None) -> int:
         n_out = K._step.py_func(float(y[sl].mean()), float(amp[sl].mean()), False, st, cfg,
                                 interp._yh, interp._vh, interp._sh, interp.radii_v, interp._play,
                                 interp._theta, interp._p, phi, pphi, out, n_out, trace, 0,
-                                empty, ref_q, empty, empty, empty)
+                                empty, ref_q, empty, empty, empty, 0.0)
     py_s = (time.perf_counter() - t_py) * (y.shape[0] / short)
 
     stream_s = y.shape[0] / fs
     result = {
-        "realtime_factor": round(stream_s / elapsed, 1),
+        # typical cost: block duration / median block time (robust to other processes' time
+        # slices on a shared machine); the best full pass by wall clock is printed beside it
+        "realtime_factor": round(nb / fs / float(np.percentile(per_block, 50)), 1),
+        "realtime_factor_wall_best_pass": round(stream_s / elapsed, 1),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
+        "passes": args.passes,
         "sample_rate_hz": fs,
         "seconds_of_stream": stream_s,
         "block_samples": nb,

@@ -95,6 +95,10 @@ class DetectorConfig(BaseModel):
     rearm_max_s: float = Field(
         default=3e-3, ge=0.0, le=1.0, description="longest re-acquisition of the reference after an event, s"
     )
+    reference_rate_hz: float = Field(
+        default=100_000.0, ge=10_000.0, le=2_000_000.0,
+        description="the reference steps at the sample rate divided down to at least this, Hz",
+    )
     confirm_gap_um: float = Field(
         default=0.5, ge=0.0, le=100.0,
         description="gap (output µm) the gap observer must see before an alarm is reported",
@@ -220,6 +224,7 @@ class StreamingDetector:
         st[K.S_SG2] = (1.0 + lam2) / (1.0 - lam2) ** 3
         self._st = st
         st[K.S_REF_PREV] = self._ref_arrays[1][K.Q_Y]
+        st[K.S_REF_OUT] = self._ref_arrays[1][K.Q_Y]
         self._yh = np.zeros(na)
         self._vh = np.zeros(max(1, nb - 1))
         self._sh = np.zeros(na)
@@ -248,7 +253,9 @@ class StreamingDetector:
         from app.detection.reference import load_reference
 
         try:
-            ref = load_reference(self.sample_rate_hz, context.offset_mm or 0.0, context.preload_estimate_n,
+            group = max(1, int(self.sample_rate_hz // cfg.reference_rate_hz))
+            c[K.C_REF_GROUP] = group
+            ref = load_reference(self.sample_rate_hz / group, context.offset_mm or 0.0, context.preload_estimate_n,
                                  cfg.stage_path)
         except (OSError, ValueError, AttributeError) as exc:  # no/bad stage.toml: run without
             text = str(exc)

@@ -70,7 +70,10 @@ S_REARM = 35  # steps of re-acquisition so far
 S_REF_LAST_OK = 36  # last step where the reference agreed with the measurement
 S_EV_CONFIRMED = 37  # 1 once the event is confirmed (reported)
 S_DISCARDED = 38  # alarms the gap observer did not confirm
-N_STATE = 40
+S_REF_ACC_V = 39  # reference input accumulator (V) and count
+S_REF_ACC_N = 40
+S_REF_OUT = 41  # the reference's latest output, µm
+N_STATE = 44
 
 # Indices into the float config vector `cfg`.
 C_D = 0  # decimation factor
@@ -109,7 +112,8 @@ C_REF_REL = 32  # the reference's timing floor (fraction of its own step)
 C_ARX_ON = 33  # 1: the online ARX evidence joins the score
 C_REARM_MAX = 34  # longest re-acquisition after an event, steps
 C_CONFIRM_GAP = 35  # gap (µm) the gap observer must see before an alarm is reported
-N_CFG = 36
+C_REF_GROUP = 36  # raw samples per reference step
+N_CFG = 40
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
 # indices 0..4).
@@ -534,8 +538,16 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
         st[S_ACC_V] += v_raw[i]
         st[S_ACC_N] += 1.0
         if cfg[C_REF_ON] > 0.5:
-            st[S_ACC_REF] += reference_step(v_raw[i], rp, rq, rz, rr, rw,
-                                            st[S_IN_EVENT] > 0.5)
+            # The reference runs at raw rate / C_REF_GROUP (>= 100 kHz, the model's own step):
+            # the voltage is averaged over a group, the output held over the next one.
+            st[S_REF_ACC_V] += v_raw[i]
+            st[S_REF_ACC_N] += 1.0
+            if st[S_REF_ACC_N] >= cfg[C_REF_GROUP]:
+                st[S_REF_OUT] = reference_step(st[S_REF_ACC_V] / st[S_REF_ACC_N], rp, rq, rz, rr,
+                                               rw, st[S_IN_EVENT] > 0.5)
+                st[S_REF_ACC_V] = 0.0
+                st[S_REF_ACC_N] = 0.0
+            st[S_ACC_REF] += st[S_REF_OUT]
         if y_raw[i] <= cfg[C_Y_LOW] or y_raw[i] >= cfg[C_Y_HIGH]:
             st[S_ACC_SAT] += 1.0
         if st[S_ACC_N] >= d:
