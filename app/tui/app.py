@@ -681,6 +681,13 @@ class ConsoleApp(App[int]):
         self.notify(text)
         self.log_line(text)
 
+    def action_reconnect(self) -> None:
+        if self.run_active:
+            self.notify("a run is active: abort it before reconnecting", severity="warning")
+            return
+        self.run_worker(self.backend.reconnect, name="amplifier", group="reconnect",
+                        thread=True, exit_on_error=False)
+
     # -- navigation, help, palette, quit ---------------------------------------------------
     def action_tab(self, tab: str) -> None:
         self._q("#tabs", TabbedContent).active = tab
@@ -705,6 +712,8 @@ class ConsoleApp(App[int]):
         yield SystemCommand("Pause / resume run", "Between segments (F6)",
                             self.action_pause_resume)
         yield SystemCommand("Abort run", "Ramp to 0 V and stop (F8)", self.action_abort)
+        yield SystemCommand("Reconnect rig", "Re-open every device link (after a lost link)",
+                            self.action_reconnect)
         yield SystemCommand("Amplifier: enable", "Enable the amplifier",
                             lambda: self.action_amplifier("enable"))
         yield SystemCommand("Amplifier: reset trip", "Reset a tripped amplifier",

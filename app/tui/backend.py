@@ -310,6 +310,17 @@ class ConsoleBackend:
                               code="not_available")
         getattr(amp, method)()
 
+    def reconnect(self) -> str:
+        """Re-open the devices after a lost link (RigSession.reconnect), e.g. a restarted rig."""
+        reconnect = getattr(self.session, "reconnect", None)
+        if not callable(reconnect):
+            raise DeviceError("session", "reconnect", "this session cannot reconnect",
+                              code="not_available")
+        reconnect()
+        self._preload = None
+        self._torque_readings_nm = []
+        return "rig reconnected"
+
     def close(self) -> None:
         """Close the session and whatever started it (idempotent)."""
         closer, self._close = self._close, None

@@ -163,3 +163,22 @@ async def test_low_preload_shows_the_separation_indicator(
         assert app.history[-1].separations == 0
         assert not banner.has_class("-separated")
         assert "no separation" in _text(app, "#sep-banner")
+
+
+@run_async
+async def test_a_device_error_is_a_notification_not_a_traceback(
+        make_app: Callable[[], ConsoleApp]) -> None:
+    app = make_app()
+    async with app.run_test(size=(80, 24)) as pilot:
+        app.action_tab("tab-sim")
+        await pilot.pause()
+        app.query_one("#sim-offset", Input).value = "9"
+        await pilot.click("#btn-sim-offset")
+        # The fake sim control refuses 9 mm with a LimitError, as the twin does.
+        await wait_for(pilot, lambda: any("offset of 9" in n.message for n in app._notifications),
+                       what="the notification")
+        note = next(n for n in app._notifications if "offset of 9" in n.message)
+        assert note.severity == "error"
+        assert "sim_control: set_offset_mm:" in note.message
+        assert app.is_running  # the console is still up
+        assert app.backend.session.sim_control.offset_mm == 0.0  # refused, not clipped

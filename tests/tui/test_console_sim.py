@@ -169,7 +169,8 @@ async def test_campaign_operator_steps_are_confirm_dialogs(
             assert expected in body
             dialog = app.screen
             await pilot.press("y")
-            await wait_for(pilot, lambda: app.screen is not dialog, what="the dialog to close")
+            await wait_for(pilot, lambda d=dialog: app.screen is not d,  # type: ignore[misc]
+                           what="the dialog to close")
         await wait_for(pilot, lambda: bool(app.history), timeout_s=60, what="the campaign run")
         assert [e.protocol for e in app.history] == ["mini-stair"]
         assert app.history[-1].status == "complete", app.history[-1].abort_reason
