@@ -52,7 +52,8 @@ LEAD_S = 2.0
 CHUNK_S = 0.5
 
 
-def _config(seconds: float, rate_hz: float, block_samples: int, fifo_blocks: int) -> RigConfig:
+def _config(seconds: float, rate_hz: float, block_samples: int, fifo_blocks: int,
+            watchdog_timeout_s: float | None = None) -> RigConfig:
     from faultlib import free_ports
 
     names = ["daq_port", "daq_stream_port", "sensor_port", "sim_control_port", "truth_port",
@@ -63,6 +64,8 @@ def _config(seconds: float, rate_hz: float, block_samples: int, fifo_blocks: int
         "sim": {"pace": "realtime", "plant": "linear", "sample_rate_hz": rate_hz,
                 "block_samples": block_samples, "fifo_blocks": fifo_blocks},
         "daq": {"max_waveform_samples": max(1000, total)},
+        "watchdog": ({} if watchdog_timeout_s is None else
+                     {"timeout_s": watchdog_timeout_s, "safe_state_max_s": watchdog_timeout_s + 0.2}),
     })
 
 
@@ -177,6 +180,9 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
         "wall_s": wall_s,
         "stream_error": stalled,
         "underflow": bool(st.get("underflow")),
+        "ended_early": played < n_total,
+        "watchdog": st.get("watchdog", {}),
+        "heartbeat_misses_at_end": daq.link.heartbeat_misses,
     }
 
 
@@ -201,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="slow consumer: time spent per block as a multiple of its duration")
     ap.add_argument("--client-fifo-blocks", type=int, default=16,
                     help="the bounded client's receive queue, blocks (third run)")
+    ap.add_argument("--watchdog-timeout-s", type=float, default=None,
+                    help="the rig's lease/watchdog timeout for the stream runs (default: the "
+                         "shipped configs/rig.toml value, 0.3 s)")
     ap.add_argument("--no-faults", action="store_true", help="skip the fault figures")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
@@ -208,11 +217,14 @@ def main(argv: list[str] | None = None) -> int:
                                 ("--slow-factor", args.slow_factor, 1.0, 100.0)):
         if not lo <= value <= hi:
             ap.error(f"{name}: Value of {value:g} is not in range [{lo:g}, {hi:g}]")
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks)
+    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
+                  args.watchdog_timeout_s)
     baseline = stream_run(cfg, args.seconds, 0.0)
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks)
+    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
+                  args.watchdog_timeout_s)
     slow = stream_run(cfg, args.seconds, args.slow_factor)
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks)
+    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
+                  args.watchdog_timeout_s)
     bounded = stream_run(cfg, args.seconds, args.slow_factor, args.client_fifo_blocks)
     out: dict[str, Any] = {"benchmark": "load", "baseline_fast_consumer": baseline,
                            "slow_consumer": slow, "slow_consumer_bounded_client": bounded}
