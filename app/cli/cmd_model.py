@@ -73,7 +73,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     out_path = Path(args.out) if args.out else _default_config()
     chain = load_chain_params(out_path) if out_path.exists() else ChainParams()
-    result = calibrate(chain)
+    # Modelling choices: kept from the file being rewritten, then any --choice NAME=VALUE.
+    choices: dict[str, Any] = {}
+    if out_path.exists():
+        import tomllib
+
+        with out_path.open("rb") as fh:
+            old = tomllib.load(fh).get("stage", {})
+        choices = {k: v for k, v in old.items() if k not in FITTED_FIELDS}
+    for item in args.choice or []:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--choice {item!r}: expected NAME=VALUE")
+        if name in FITTED_FIELDS:
+            raise ValueError(f"--choice {name}: a fitted parameter cannot be set by hand")
+        try:
+            choices[name] = float(value)
+        except ValueError as exc:
+            raise ValueError(f"--choice {name}: value {value!r} is not a number") from exc
+    result = calibrate(chain, choices)
     stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     text = render_stage_toml(result, chain, f"generated {stamp}")
     if not args.dry_run:
@@ -119,8 +137,14 @@ def _run_guarded(func):  # type: ignore[no-untyped-def]
     def wrapper(args: argparse.Namespace) -> int:
         from sim_device.model.params import ModelConfigError
 
+        from pydantic import ValidationError
+
         try:
             return int(func(args))
+        except ValidationError as exc:
+            return fail("; ".join(
+                f"{'.'.join(str(x) for x in e['loc'])}: value {e.get('input')!r}: {e['msg']}"
+                for e in exc.errors()))
         except (ModelConfigError, ValueError) as exc:
             return fail(str(exc))
 
@@ -148,6 +172,9 @@ def register(subparsers: Any) -> None:
     p = sub.add_parser("calibrate", help="fit the model to the measured tables, write stage.toml")
     p.add_argument("--out", default=None, help="where to write (default configs/stage.toml)")
     p.add_argument("--dry-run", action="store_true", help="fit and print, write nothing")
+    p.add_argument("--choice", action="append", metavar="NAME=VALUE",
+                   help="set a non-fitted [stage] parameter (repeatable); others are kept "
+                        "from the file being rewritten")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_run_guarded(_cmd_calibrate))
 

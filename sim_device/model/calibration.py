@@ -223,7 +223,7 @@ def render_stage_toml(result: CalibrationResult, chain: ChainParams, generated_b
     """Return configs/stage.toml's text: [stage], [chain] and the [calibration] report."""
     lines = [
         "# The lumped model's parameters. WRITTEN BY `stagelab model calibrate` — do not edit by",
-        "# hand: change a modelling choice with the command's options and re-run it.",
+        "# hand: change a modelling choice with `--choice NAME=VALUE` and re-run it.",
         f"# {generated_by}",
         "# Units are in the names; the interface coordinate u is µm at the PZT/stage contact,",
         "# the output is lever_ratio·u. See docs/model.md.",

@@ -181,11 +181,14 @@ def step_block(
             if u_s > 0.0:
                 spring += ks * u_s * math.sqrt(u_s)
             f_s = fc - spring
-            # Smoothed Coulomb friction F_f·v/(|v| + v_f) and its slope F_f·v_f/(|v| + v_f)².
-            den = 1.0 / (abs(v_s) + vf)
-            fr = ff * v_s * den
-            dfr = ff * vf * den * den
-            v_s = (ms_dt * v_s + f_s - fr + dfr * v_s) / (ms_dt + cs + dfr)
+            # Smoothed Coulomb friction f(v) = F_f·v/q, q = |v| + v_f, slope f'(v) = F_f·v_f/q²,
+            # linearised about v and taken implicitly:
+            #   v' = (m/dt·v + f_s − f(v) + f'(v)·v) / (m/dt + c_s + f'(v)),
+            # both sides multiplied by q² to need a single division.
+            q = abs(v_s) + vf
+            q2 = q * q
+            v_s = ((ms_dt * v_s + f_s) * q2 - ff * v_s * q + ff * vf * v_s) / (
+                (ms_dt + cs) * q2 + ff * vf)
             u_p += v_p * dt
             u_s += v_s * dt
         x_out = lever * (u_s - x_ref) * 1e6

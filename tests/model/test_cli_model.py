@@ -89,3 +89,23 @@ def test_calibrate_dry_run_reproduces_the_file(capsys: pytest.CaptureFixture[str
     stage = load_stage_params()
     for name, value in out["fitted"].items():
         assert np.allclose(value, getattr(stage, name), rtol=1e-6), name
+
+
+def test_calibrate_refuses_hand_set_fitted_values(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["model", "calibrate", "--dry-run", "--choice", "pzt_mass_kg=0.1"]) == 2
+    assert "cannot be set by hand" in capsys.readouterr().err
+    assert main(["model", "calibrate", "--dry-run", "--choice", "stage_damping_ratio=2"]) == 2
+    err = capsys.readouterr().err
+    assert "stage_damping_ratio: value 2.0" in err and err.count("\n") == 1
+
+
+def test_calibrate_writes_a_loadable_file(capsys: pytest.CaptureFixture[str],
+                                          tmp_path: Path) -> None:
+    out = tmp_path / "stage.toml"
+    assert main(["model", "calibrate", "--out", str(out), "--choice",
+                 "stage_friction_n=0.05", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["written"] == str(out) and payload["all_within_tolerance"]
+    stage = load_stage_params(out)
+    assert stage.stage_friction_n == 0.05
+    assert "[calibration]" in out.read_text()
