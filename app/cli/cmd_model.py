@@ -135,9 +135,9 @@ def _run_guarded(func):  # type: ignore[no-untyped-def]
     """Turn the model's validation errors into one-line user errors (no traceback)."""
 
     def wrapper(args: argparse.Namespace) -> int:
-        from sim_device.model.params import ModelConfigError
-
         from pydantic import ValidationError
+
+        from sim_device.model.params import ModelConfigError
 
         try:
             return int(func(args))
