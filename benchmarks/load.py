@@ -11,7 +11,7 @@ playback (load_waveform(append=True)) like the engine does.
 Three runs of S seconds each, in the same invocation:
 - baseline: a fast consumer (reads every block as it comes);
 - slow: a consumer that spends F × the block's duration on each block (F > 1: it cannot keep up),
-  with the shipped TwinDaq;
+  with the shipped TwinDaq (its stream queue: 1000 blocks);
 - slow, bounded client queue: the same consumer with a client receive queue of
   --client-fifo-blocks blocks (BoundedTwinDaq below), so the rig's FIFO overflows.
 
@@ -76,12 +76,13 @@ def _ao_chunk(first: int, n: int, rate_hz: float) -> np.ndarray:
 
 
 class BoundedTwinDaq(TwinDaq):
-    """TwinDaq whose stream socket holds at most `rcv_hwm` blocks on the client side.
+    """TwinDaq whose stream socket holds at most `rcv_hwm` blocks on the client side (and a
+    256 KiB kernel receive buffer).
 
-    The shipped TwinDaq sets RCVHWM = 0 (unbounded): a slow consumer then buffers without limit
-    in its own process and the rig never overflows. A bounded receive queue lets TCP push back,
-    so the rig's send queue (sim.fifo_blocks) fills and the rig drops blocks — reported by the
-    next block's overflow flag and the sample-index gap — as a real DAQ FIFO would.
+    The shipped TwinDaq's queue holds `stream_queue_blocks` (1000) blocks: a slow consumer
+    falls up to that far behind the rig (20 s at 5000-sample blocks and 250 kHz) before the
+    rig's send queue (sim.fifo_blocks) fills and the rig drops blocks — reported by the next
+    block's overflow flag and the sample-index gap. A small client queue bounds that lag.
     """
 
     def __init__(self, *args: Any, rcv_hwm: int, **kw: Any) -> None:
@@ -107,7 +108,7 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
                client_fifo_blocks: int = 0) -> dict[str, Any]:
     """Play `seconds` of waveform at cfg.sim.sample_rate_hz; consume each block, slowly if asked.
 
-    client_fifo_blocks: 0 = the shipped TwinDaq (unbounded client queue), else BoundedTwinDaq.
+    client_fifo_blocks: 0 = the shipped TwinDaq (its default queue), else BoundedTwinDaq.
     """
     from sim_device.server import start_embedded
 
@@ -166,7 +167,7 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
         "aggregate_sps": rate * len(AI_CHANNELS),
         "block_samples": bs,
         "slow_factor": slow_factor,
-        "client_fifo_blocks": client_fifo_blocks or "unbounded (shipped TwinDaq)",
+        "client_fifo_blocks": client_fifo_blocks or "shipped TwinDaq default",
         "samples_loaded": n_total,
         "samples_played": played,
         "samples_received": received,
