@@ -172,13 +172,22 @@ class TwinLink:
                                    "arrays": tuple(wire.array_meta(a) for a in arrs)}
             frames = wire.encode(msg.model_copy(update=upd), arrs)
             self._sock.send_multipart(frames, copy=len(frames) <= 2)
-            deadline = time.monotonic() + wait_s
+            t_sent = time.monotonic()
+            deadline = t_sent + wait_s
+            capped = self.link_lost
             while True:
-                left_ms = int((deadline - time.monotonic()) * 1000)
-                if left_ms <= 0 or not self._sock.poll(left_ms, zmq.POLLIN):
-                    lost = " (heartbeat lost)" if self.link_lost else ""
-                    raise DeviceTimeout(self.device, name, f"no reply from {self.address} within "
-                                        f"{wait_s:g} s{lost}")
+                now = time.monotonic()
+                if self.link_lost and not capped:  # lost while waiting: do not wait it all out
+                    capped = True
+                    deadline = min(deadline, now + LOST_LINK_TIMEOUT_S)
+                left_ms = int((deadline - now) * 1000)
+                if left_ms <= 0:
+                    waited = f"no reply from {self.address} within {now - t_sent:.2f} s"
+                    if self.link_lost:  # the heartbeat agrees: the rig is gone, not just slow
+                        raise NotConnected(self.device, name, f"{waited}; heartbeat lost")
+                    raise DeviceTimeout(self.device, name, waited)
+                if not self._sock.poll(min(left_ms, 50), zmq.POLLIN):
+                    continue
                 reply = self._sock.recv_multipart()
                 try:
                     rtype, header, rarrays = wire.decode(reply)
@@ -429,11 +438,14 @@ class TwinDaq:
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or not self._stream.poll(int(left * 1000) + 1):
+            # wait in slices, so a rig that died is reported within a heartbeat or two
+            if left <= 0 or not self._stream.poll(int(min(left, 0.05) * 1000) + 1):
                 if self.link.link_lost:
                     raise NotConnected(self.name, "read_block", "heartbeat lost: the rig does not answer")
-                raise StreamError(self.name, "read_block", f"no AI block within {timeout_s:g} s "
-                                  "(stream stalled)")
+                if left <= 0:
+                    raise StreamError(self.name, "read_block", f"no AI block within {timeout_s:g} s "
+                                      "(stream stalled)")
+                continue
             frames = self._stream.recv_multipart(copy=False)
             try:
                 mtype, header, arrays = wire.decode([f.buffer for f in frames])

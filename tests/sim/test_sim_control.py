@@ -62,7 +62,7 @@ def test_amplifier_trip_disables_the_output() -> None:
 def test_a_dead_rig_is_noticed_and_requests_fail_fast() -> None:
     from tests_support import wait_until
 
-    from drivers.errors import DeviceTimeout
+    from drivers.errors import NotConnected
 
     cfg = RigConfig()
     tr = ThreadedRig(cfg, "fast", plant_factory=linear_factory)
@@ -71,6 +71,6 @@ def test_a_dead_rig_is_noticed_and_requests_fail_fast() -> None:
     assert sim.state()["preload_n"] == cfg.sim.preload_n
     tr.stop()  # the rig goes away
     wait_until(lambda: sim.link_lost, timeout_s=5.0)
-    with pytest.raises(DeviceTimeout, match="heartbeat lost"):
+    with pytest.raises(NotConnected, match="heartbeat lost"):
         sim.state()  # within LOST_LINK_TIMEOUT_S, not the 5 s request timeout
     sim.link.close(release=False)
