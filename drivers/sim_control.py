@@ -58,6 +58,9 @@ class SimControl:
         self.link = TwinLink(name, f"tcp://{endpoints.host}:{endpoints.sim_control_port}",
                              session=session, timeout_s=timeout_s, curve=curve, context=self._ctx)
         self._sub: zmq.Socket[Any] | None = None
+        self._truth_next_seq: int | None = None
+        #: ground-truth messages missed (seq gaps: dropped by the rig's PUB at its high-water mark)
+        self.truth_lost_messages = 0
 
     def connect(self, heartbeat_period_s: float | None = 0.1) -> None:
         """Say hello (as a watcher) and, unless heartbeat_period_s is None, heartbeat so a dead
@@ -144,6 +147,9 @@ class SimControl:
             raise ProtocolError(self.name, "read_truth", str(err)) from None
         if not isinstance(h, wire.TruthHeader) or len(arrays) != 4:
             raise ProtocolError(self.name, "read_truth", "not a ground-truth message")
+        if self._truth_next_seq is not None and h.seq > self._truth_next_seq:
+            self.truth_lost_messages += h.seq - self._truth_next_seq
+        self._truth_next_seq = h.seq + 1
         contact, force, disp, amp = (np.array(a) for a in arrays)
         return GroundTruthBlock(h.seq, h.rig_sample_index, h.first_sample_index, h.sample_rate_hz,
                                 h.true_preload_n, h.offset_mm, h.playing, contact.astype(bool),

@@ -232,6 +232,7 @@ class TruthHeader(Message):
     """Ground truth for one block, on the PUB socket under topic ``truth`` (tests/evaluation only).
 
     Frames: contact (|b1), contact_force_n (<f8), displacement_um (<f8), amplifier_v (<f8).
+    ``seq`` counts truth messages (a gap = messages dropped at the PUB's high-water mark);
     ``first_sample_index`` is the waveform index when playing, else -1; ``rig_sample_index`` is
     the rig's own monotonic sample counter.
     """

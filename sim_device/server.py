@@ -190,6 +190,7 @@ class RigServer:
         self.replies_dropped = 0
         self.truth_subscribers = 0
         self._pending_end: RigBlock | None = None
+        self._truth_seq = 0
         self._ctx = context or zmq.Context()
         self._own_ctx = context is None
         self._auth: ThreadAuthenticator | None = None
@@ -489,12 +490,13 @@ class RigServer:
                 self._send_block(blk)
 
     def _publish_truth(self, blk: RigBlock) -> None:
-        hdr = wire.TruthHeader(seq=max(blk.seq, 0), rig_sample_index=blk.rig_sample_index,
+        hdr = wire.TruthHeader(seq=self._truth_seq, rig_sample_index=blk.rig_sample_index,
                                first_sample_index=blk.first_sample_index,
                                sample_rate_hz=self.rig.acq.sample_rate_hz,
                                true_preload_n=self.rig.preload_n, offset_mm=self.rig.offset_mm,
                                playing=blk.streamed)
         arrays = [blk.contact, blk.contact_force_n, blk.displacement_um, blk.amplifier_v]
+        self._truth_seq += 1
         try:
             self._socks["truth"].send_multipart(wire.encode(wire.with_arrays(hdr, arrays), arrays),
                                                 zmq.NOBLOCK, copy=False)

@@ -30,6 +30,8 @@ def test_ground_truth_matches_the_streamed_blocks_and_faults_show() -> None:
         truth = [t for t in sim.truth(timeout_s=0.5) if t.playing]
         assert [t.first_sample_index for t in truth] == [b.first_sample_index for b in ai]
         assert all(t.true_preload_n == 8.0 and t.contact.all() for t in truth)
+        assert sim.truth_lost_messages == 0
+        assert [t.seq for t in truth] == list(range(truth[0].seq, truth[0].seq + len(truth)))
         disp = np.concatenate([t.displacement_um for t in truth])
         sensed_um = sensor.volts_to_um(np.concatenate([b.channel("ai_sensor") for b in ai]))
         assert np.max(np.abs(sensed_um - disp)) < 0.13  # one AI LSB in µm
