@@ -214,6 +214,7 @@ class _Playback:
     position: int = 0  # next waveform sample index to play
     chunk: int = 0
     chunk_offset: int = 0
+    streamed: bool = False  # appended while playing: running out is then an underflow
 
 
 class SimRig:
@@ -396,6 +397,8 @@ class SimRig:
             codes[:, col] = volts_to_codes(v, r)
         if not append:
             self._play = _Playback()
+        elif self._play.playing:
+            self._play.streamed = True  # the client streams the waveform while it plays
         self._play.waveform_codes.append(codes)
         self._play.total_samples = total
         return total
@@ -500,7 +503,13 @@ class SimRig:
         if self._play.position >= self._play.total_samples:
             self._play.playing = False
             blk.end = True
-            blk.reason = "complete"
+            if self._play.streamed:
+                # a streamed waveform that ran dry: the AO FIFO underflowed (the client's
+                # appends came too late); the output holds its last value, reported, not hidden
+                self.underflow = True
+                blk.reason = "underflow"
+            else:
+                blk.reason = "complete"
         return blk
 
     def _run_held(self, n: int) -> list[RigBlock]:

@@ -128,3 +128,18 @@ def test_block_size_invariance_property(real_model: bool) -> None:
         np.testing.assert_array_equal(runs[0], runs[1])
 
     prop()
+
+
+def test_a_streamed_waveform_that_runs_dry_reports_underflow() -> None:
+    rig = _rig(1000)
+    rig.load_waveform(np.full(2000, 1.0))
+    rig.start()
+    rig.load_waveform(np.full(1000, 1.0), append=True)  # streaming: appended while playing
+    blocks = [rig.advance_block() for _ in range(3)]
+    assert blocks[-1].end and blocks[-1].reason == "underflow" and rig.underflow
+    rig.load_waveform(np.full(1000, 1.0))
+    rig.start()
+    assert not rig.underflow
+    while rig.playing:
+        last = rig.advance_block()
+    assert last.reason == "complete"
