@@ -45,7 +45,7 @@ from app.protocols import Campaign, CheckReport, CompiledProtocol, Message, SetO
 from app.protocols.campaign import OperatorStep
 from app.protocols.checks import CriterionModel, check
 from app.rig_session import RigSession
-from drivers.errors import DeviceError, StreamError
+from drivers.errors import DeviceError, DeviceTimeout, NotConnected, StreamError
 from drivers.interfaces import AcquisitionConfig, AiBlock, PreloadEstimate
 
 log = logging.getLogger(__name__)
@@ -645,7 +645,14 @@ class RunHandle:
             status, reason = run.stream()
             results = run.analyse(protocol, offset_mm, preload, status)
             results["criterion"] = _criterion_vs_detection(report, preload, run.separations)
-            truth = session.sim_truth() if session.sim else None
+            truth: dict[str, Any] | None = None
+            if session.sim:
+                try:
+                    truth = None if run.link_lost else session.sim_truth()
+                except DeviceError as exc:
+                    truth = {"error": f"ground truth unavailable: {exc.message}"}
+                if truth is None:
+                    truth = {"error": "ground truth unavailable: the rig link was lost"}
             if truth is not None and run.contact_samples:
                 truth["contact_fraction"] = run.contact_true / run.contact_samples
             recorder.finish("complete" if status == "complete" else "aborted", abort_reason=reason,
@@ -720,6 +727,7 @@ class _Streamer:
         self.separations = 0
         self.stage_config: dict[str, Any] = {}
         self.detector_error = ""
+        self.link_lost = False
 
     # -- AO loading -------------------------------------------------------------------------
 
@@ -783,6 +791,9 @@ class _Streamer:
                 if block is None:
                     if self.acquired >= self.n:
                         break
+                    if self.h._aborting() is not None:
+                        # ended by an emergency stop from another thread (its safe stop)
+                        raise _Stop("aborted", self.h._aborting() or "aborted")
                     if self.loaded >= self.limit and self.limit < self.n:
                         self._hold_paused()
                         continue
@@ -810,6 +821,9 @@ class _Streamer:
             self._finish_detector()
             return stop.status if stop.status == "failed" else "aborted", reason
         except DeviceError as exc:
+            # A lost link (rig gone) cannot take a safe-stop request: the rig's own watchdog
+            # ramps its output to 0 V when the heartbeat stops (issue 7); try the amplifier only.
+            self.link_lost = isinstance(exc, NotConnected | DeviceTimeout)
             self._safe_stop()
             self._finish_detector()
             return "aborted", f"{exc.device}: {exc.request}: {exc.message}"
@@ -865,10 +879,14 @@ class _Streamer:
         if self.last_seq is not None and b.seq != self.last_seq + 1:
             self._gap(f"block sequence jumped from {self.last_seq} to {b.seq}", first)
         self.last_seq = b.seq
-        if first != self.acquired or b.lost_samples or b.overflow or b.underflow:
+        # Playback running dry exactly where the engine stopped loading on purpose (the end of
+        # the waveform, or a pause boundary) is the intended end, not an underflow: a DAQ that
+        # streams an appended waveform cannot tell the two apart, the engine can.
+        underflow = b.underflow and not (first + n == self.loaded == self.limit)
+        if first != self.acquired or b.lost_samples or b.overflow or underflow:
             lost = max(b.lost_samples, first - self.acquired)
             flags = ", ".join(f for f, on in (("overflow", b.overflow),
-                                              ("underflow", b.underflow)) if on)
+                                              ("underflow", underflow)) if on)
             self._gap(f"{lost} samples lost before index {first}"
                       + (f" ({flags})" if flags else ""), first)
         if n == 0:
@@ -893,11 +911,11 @@ class _Streamer:
             self.contact_samples += n
             self.contact_true += int(np.count_nonzero(contact))
         self.rec.append(first, {k: v for k, v in columns.items() if k != "time_s"}, contact)
+        self.acquired = first + n  # recorded: a stop from here on continues after this block
         # Without a monitor channel the detector gets the commanded PZT voltage in its place.
         det_amp_v = amplifier_v if s.monitor_channel is not None else command_v
         new_events = self._feed_detector(first, command_v, displacement_um, det_amp_v)
         self._keep(columns, idx)
-        self.acquired = first + n
         self.last_command_v = float(command_v[-1])
         self._progress()
         live = LiveBlock(first, time_s, command_v, amplifier_v, displacement_um, new_events)
@@ -1001,6 +1019,8 @@ class _Streamer:
         self.h._set(state="aborting")
         ramp_s = self.eng._ramp_s(self.last_command_v)
         try:
+            if self.link_lost:
+                raise NotConnected(self.s.daq.name, "safe_stop", "the DAQ link is lost")
             self.s.daq.safe_stop(ramp_s=ramp_s)
         except DeviceError as exc:
             log.error("safe stop failed: %s; disabling the amplifier", exc)
@@ -1023,6 +1043,39 @@ class _Streamer:
                     self._record_tail(b)
                 except DeviceError:
                     break
+        self._record_final_state(ramp_s)
+
+    def _record_final_state(self, ramp_s: float) -> None:
+        """Record one row of the state after the safe stop, read single-point.
+
+        The ramp itself is played by the DAQ after the stream ends (the twin does not stream
+        it), so the record would end at the last streamed sample. This row (the next sample
+        index; an "other" event says it was read after the ramp) holds what the DAQ reads back
+        once the ramp is over: the AO value (× gain), the amplifier monitor and the sensor — so
+        the record shows the output at 0 V.
+        """
+        s = self.s
+        try:
+            ao_v = s.daq.status().ao_v.get(s.ao_channel, float("nan"))
+            disp_um = float(s.sensor.volts_to_um(s.daq.read_ai_v(s.sensor_channel)))
+            amp_v = (s.daq.read_ai_v(s.monitor_channel) / s.monitor_ratio()
+                     if s.monitor_channel is not None else float("nan"))
+            contact = None
+            if s.sim:
+                state = s.sim_control.state() if s.sim_control is not None else {}
+                contact = np.array([bool(state.get("contact", False))])
+        except DeviceError as exc:
+            log.warning("final state after the safe stop not read: %s", exc)
+            return
+        # next index, so the recorder sees no gap; the event below says when it was read
+        index = self.acquired
+        self.rec.append(index, {"command_v": np.array([ao_v * s.gain_v_per_v()]),
+                                "amplifier_v": np.array([amp_v]),
+                                "displacement_um": np.array([disp_um])}, contact)
+        t = index / self.rate
+        self.rec.add_event("other", self.acquired / self.rate, t, 0.0,
+                           f"safe stop: output ramped to 0 V over {ramp_s:.3f} s; the last row is "
+                           "the state read back after the ramp")
 
     def _record_tail(self, b: AiBlock) -> None:
         """Record a block played during the safe-stop ramp (no detector, no abort checks)."""

@@ -71,7 +71,8 @@ class FakeDaq:
         self.stall_at: int | None = None  # raise StreamError once position reaches this index
         self.drop_at: int | None = None  # skip this many samples once, at this index
         self.drop_samples = 0
-        self.max_blocks_ahead = 0
+        self.underflow_at_end = False  # flag the last block of an appended waveform (the twin)
+        self.appended = False
         self.safe_stops: list[float] = []
 
     # -- Daq protocol -----------------------------------------------------------------------
@@ -105,6 +106,7 @@ class FakeDaq:
         if not append and self.playing:
             raise DeviceFault(self.name, "load_waveform", "replacing while playing", code="state")
         self.waveform = np.concatenate([self.waveform, arr]) if append else arr
+        self.appended = append or (self.appended and self.playing)
         self.calls.append("append" if append else "load")
 
     def start(self, start_sample_index: int = 0) -> None:
@@ -153,6 +155,7 @@ class FakeDaq:
         self.held_ao_v = float(ao[-1])
         if self.position >= len(self.waveform):
             self.playing = False
+            blk.underflow = self.underflow_at_end and self.appended
         return blk
 
     def stop(self) -> None:

@@ -285,3 +285,15 @@ def test_a_failing_detector_never_blocks_acquisition_unless_the_run_relies_on_it
         assert res.status == "complete" and "no detector today" in res.results["detector_error"]
     else:
         assert res.status == "failed" and res.file is None
+
+
+def test_running_dry_at_the_intended_end_is_not_an_underflow(tmp_path: Path) -> None:
+    # A DAQ that streams appended waveforms flags the end of one as an underflow (the twin does);
+    # the engine knows it stopped loading there on purpose.
+    rig = make_fake_rig()
+    rig.daq.underflow_at_end = True
+    eng = _engine(rig, tmp_path, lead_s=0.01, block_samples=200)  # forces appends
+    res = eng.run(Sine(frequency_hz=100, cycles=200, sample_rate_hz=20_000))  # 40 000 samples
+    assert "append" in rig.daq.calls
+    assert res.status == "complete", res.abort_reason
+    assert not [e for e in read_run(res.file).events if e["kind"] == "gap"]

@@ -25,7 +25,7 @@ from app.cli.main import main
 from app.config import load_experiment
 from app.engine import RunEngine
 from app.protocols import Sine, Square, Staircase, Sweep, Triangle
-from app.recorder import read_run
+from app.recorder import RecorderError, read_run
 from app.rig_session import RigSession, open_rig
 from sim_device.model.modal import modal
 from sim_device.model.params import load_model_params
@@ -182,7 +182,7 @@ def _flushed_rows(out: Path) -> int:
     for f in out.glob("*.h5"):
         try:
             return int(read_run(f).data["sample_index"].size)
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, RecorderError):  # not readable yet: retry
             return 0
     return 0
 
