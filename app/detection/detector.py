@@ -99,6 +99,11 @@ class DetectorConfig(BaseModel):
         default=100_000.0, ge=10_000.0, le=2_000_000.0,
         description="the reference steps at the sample rate divided down to at least this, Hz",
     )
+    free_pzt_trust_s: float = Field(
+        default=0.5e-3, ge=0.0, le=1.0,
+        description="events shorter than this resync the reference on the free PZT's predicted "
+        "state; longer ones on the quasi-static contact (the free prediction drifts), s",
+    )
     confirm_gap_um: float = Field(
         default=0.5, ge=0.0, le=100.0,
         description="gap (output µm) the gap observer must see before an alarm is reported",
@@ -194,6 +199,7 @@ class StreamingDetector:
         c[K.C_REF_REL] = cfg.reference_timing_floor
         c[K.C_REARM_MAX] = round(cfg.rearm_max_s * fs_d)
         c[K.C_CONFIRM_GAP] = cfg.confirm_gap_um
+        c[K.C_FREE_TRUST] = round(cfg.free_pzt_trust_s * fs_d)
         self.notes: list[str] = []
         self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
         arx = cfg.use_arx_evidence

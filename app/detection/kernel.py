@@ -113,6 +113,7 @@ C_ARX_ON = 33  # 1: the online ARX evidence joins the score
 C_REARM_MAX = 34  # longest re-acquisition after an event, steps
 C_CONFIRM_GAP = 35  # gap (µm) the gap observer must see before an alarm is reported
 C_REF_GROUP = 36  # raw samples per reference step
+C_FREE_TRUST = 37  # events shorter than this (steps) resync on the free PZT's state
 N_CFG = 40
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
@@ -207,22 +208,30 @@ def reference_nudge(p: np.ndarray, q: np.ndarray, error_um: float, gain: float) 
 
 @njit(cache=True)
 def reference_resync(p: np.ndarray, q: np.ndarray, z: np.ndarray, w: np.ndarray, v_amp: float,
-                     y_um: float, dy_um_per_s: float) -> None:  # pragma: no cover
-    """Restart the held contact at re-contact: the stage at the measured position and velocity,
-    the PZT end moving with it (v_p = v_s) at its quasi-static place between its own spring and
-    the contact, k_p·(b + x0 − u_p) = k_c·(u_p − u_s)."""
+                     y_um: float, dy_um_per_s: float, trust_free_pzt: bool) -> None:  # pragma: no cover
+    """Restart the held contact at re-contact, the stage at the measured position and velocity.
+
+    trust_free_pzt (short events): the PZT end where its free motion during the event
+    (reference_step, free_pzt) took it — the gap observer ended the event when it caught up.
+    Otherwise (long flights, where that free prediction has drifted): the PZT end moving with
+    the stage at its quasi-static place, k_p·(b + x0 − u_p) = k_c·(u_p − u_s).
+    """
     u_s = p[R_XREF] + y_um * 1e-6 / p[R_LEVER]
     v_s = dy_um_per_s * 1e-6 / p[R_LEVER]
+    q[Q_US] = u_s
+    q[Q_VS] = v_s
+    q[Q_Y] = y_um
+    if trust_free_pzt:
+        if q[Q_UP] < u_s:
+            q[Q_UP] = u_s  # the contact is closed again: no gap left
+        return
     h = p[R_LIN] * v_amp - p[R_HREF]
     for i in range(z.shape[0]):
         h += w[i] * z[i]
     x0 = p[R_D] * h
     kp, kc = p[R_KP], p[R_KC]
-    q[Q_US] = u_s
-    q[Q_VS] = v_s
     q[Q_UP] = (kp * (p[R_BASE] + x0) + kc * u_s) / (kp + kc)
     q[Q_VP] = v_s
-    q[Q_Y] = y_um
 
 
 @njit(cache=True)
@@ -434,7 +443,8 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             st[S_V] = 0.0
             st[S_G] = 0.0
             if ref_on:
-                reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D])
+                reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D],
+                                 st[S_EV_STEPS] < cfg[C_FREE_TRUST])
             st[S_LAST_NONPOS] = k
             st[S_COOLDOWN] = cfg[C_COOLDOWN]
             st[S_REARM] = 0.0
