@@ -879,10 +879,12 @@ class _Streamer:
         if self.last_seq is not None and b.seq != self.last_seq + 1:
             self._gap(f"block sequence jumped from {self.last_seq} to {b.seq}", first)
         self.last_seq = b.seq
-        # Playback running dry exactly where the engine stopped loading on purpose (the end of
-        # the waveform, or a pause boundary) is the intended end, not an underflow: a DAQ that
-        # streams an appended waveform cannot tell the two apart, the engine can.
-        underflow = b.underflow and not (first + n == self.loaded == self.limit)
+        # Playback running dry where the engine stopped loading on purpose (the end of the
+        # waveform, or a pause boundary) is the intended end, not an underflow: a DAQ that
+        # streams an appended waveform cannot tell the two apart, the engine can. Once all it
+        # meant to load is loaded, an underflow flag (the twin's is sticky: it can arrive on the
+        # last few blocks before the end) says nothing was lost.
+        underflow = b.underflow and self.loaded < self.limit
         if first != self.acquired or b.lost_samples or b.overflow or underflow:
             lost = max(b.lost_samples, first - self.acquired)
             flags = ", ".join(f for f, on in (("overflow", b.overflow),
