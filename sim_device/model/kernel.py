@@ -33,28 +33,68 @@ import math
 import numpy as np
 from numba import njit
 
-# Indices into the parameter vector `p` (float64).
-P_DT, P_NSUB, P_GAIN, P_VLO, P_VHI, P_ABW, P_SLEW, P_ENABLED = 0, 1, 2, 3, 4, 5, 6, 7
-P_D, P_LIN, P_KP, P_MP, P_CP, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
-P_M, P_CS, P_K1, P_K2, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
-P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25, 26, 27, 28, 29
-P_KS, P_BSENS, P_SIGMA = 30, 31, 32
-N_PARAMS = 33
-# Rows of the output array `out` (float64, shape (6, n)); `contact` is a separate bool array.
-O_AMP, O_PZT, O_DISP, O_SENS, O_FORCE, O_CURRENT = 0, 1, 2, 3, 4, 5
-N_OUT = 6
-# Indices into the state vector `s` (float64).
-S_VAMP, S_UP, S_VP, S_US, S_VS, S_YSENS, S_XPREV = 0, 1, 2, 3, 4, 5, 6
-N_STATE = 7
-#: P_MODE values: the input is the amplifier's input voltage (the rig), or the PZT free stroke in
-#: µm directly (ideal drive: no amplifier, no hysteresis; used by the separation threshold).
-MODE_VOLTAGE = 0.0
-MODE_FREE_STROKE = 1.0
-
-
-_GOLDEN = 0x9E3779B97F4A7C15
-_MIX1 = 0xBF58476D1CE4E5B9
-_MIX2 = 0x94D049BB133111EB
+from sim_device.model.layout import (  # noqa: F401  (re-exported: the kernel's array layout)
+    MODE_FREE_STROKE,
+    MODE_VOLTAGE,
+    N_OUT,
+    N_PARAMS,
+    N_STATE,
+    O_AMP,
+    O_CURRENT,
+    O_DISP,
+    O_FORCE,
+    O_PZT,
+    O_SENS,
+    P_ABW,
+    P_ALPHA,
+    P_ASENS,
+    P_BASE,
+    P_BSENS,
+    P_CAP,
+    P_CP,
+    P_CS,
+    P_D,
+    P_DT,
+    P_ENABLED,
+    P_FF,
+    P_GAIN,
+    P_HREF,
+    P_K1,
+    P_K2,
+    P_KC,
+    P_KP,
+    P_KS,
+    P_LEVER,
+    P_LIN,
+    P_M,
+    P_MODE,
+    P_MP,
+    P_NSUB,
+    P_SIGMA,
+    P_SLEW,
+    P_TS,
+    P_UPREF,
+    P_VF,
+    P_VHI,
+    P_VLO,
+    P_XREF,
+    S_UP,
+    S_US,
+    S_VAMP,
+    S_VP,
+    S_VS,
+    S_XPREV,
+    S_YSENS,
+)
+from sim_device.model.noise import (  # noqa: F401  (re-exported)
+    _GOLDEN,
+    _MIX1,
+    _MIX2,
+    NOISE_TABLE_SIZE,
+    counter_normals_numpy,
+    noise_key,
+    noise_table,
+)
 
 
 @njit(cache=True, inline="always")
@@ -212,37 +252,3 @@ def step_block(
     s[S_VS] = v_s
     s[S_YSENS] = y_sens
     s[S_XPREV] = x_prev
-
-
-#: Size of the per-seed table of normal deviates the sensor noise is drawn from (a power of 2;
-#: 2¹⁶ doubles = 512 KiB stays in cache).
-NOISE_TABLE_SIZE = 1 << 16
-
-
-def noise_table(seed: int) -> np.ndarray:
-    """The seed's table of standard normal deviates (numpy PCG64, deterministic)."""
-    return np.random.Generator(np.random.PCG64(seed)).standard_normal(NOISE_TABLE_SIZE)
-
-
-def noise_key(seed: int) -> int:
-    """A 64-bit key mixing the seed into the sample-index hash."""
-    return int(_splitmix64(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))[0])
-
-
-def _splitmix64(x: np.ndarray) -> np.ndarray:
-    """SplitMix64 finaliser on uint64 arrays (numpy array arithmetic wraps modulo 2^64)."""
-    x = x + np.uint64(_GOLDEN)
-    x = (x ^ (x >> np.uint64(30))) * np.uint64(_MIX1)
-    x = (x ^ (x >> np.uint64(27))) * np.uint64(_MIX2)
-    return x ^ (x >> np.uint64(31))
-
-
-def counter_normals_numpy(table: np.ndarray, key: int, first_index: int, n: int) -> np.ndarray:
-    """Sensor-noise deviates for samples first_index … first_index+n−1 (plain numpy).
-
-    Sample i takes table[splitmix64(i ^ key) mod size], as the kernel does: a function of
-    (seed, absolute index) only, so any split of a run into blocks gives the same values.
-    """
-    idx = np.arange(first_index, first_index + n, dtype=np.uint64)
-    h = _splitmix64(idx ^ np.uint64(key))
-    return table[(h & np.uint64(len(table) - 1)).astype(np.intp)]

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from sim_device.model import kernel as K
+from sim_device.model import layout as K
+from sim_device.model import noise
 from sim_device.model.mechanics import (
     build_hysteresis,
     contact_stiffness_n_per_um,
@@ -110,8 +111,8 @@ class TimeDomainModel:
         self._z = np.ascontiguousarray(hyst.initial_state(), dtype=np.float64)
         self._p = np.zeros(K.N_PARAMS)
         self._s = np.zeros(K.N_STATE)
-        self._noise_table = K.noise_table(self.seed)
-        self._noise_key = K.noise_key(self.seed)
+        self._noise_table = noise.noise_table(self.seed)
+        self._noise_key = noise.noise_key(self.seed)
         self._fill_constant_params()
         self._op = self._apply_operating_point()
         # Start at rest at the 0 V operating point.
@@ -214,9 +215,13 @@ class TimeDomainModel:
         if n > 0:
             self._p[K.P_MODE] = mode
             ctr = np.array([self._noise_key, self.samples_done], dtype=np.uint64)
+            # Imported here: numba loads (and the kernel compiles or loads from its cache) on
+            # the first advance, not when the model is built.
+            from sim_device.model import kernel
+
             try:
-                K.step_block(drive, self._p, self._s, self._z, self._r, self._w,
-                             self._noise_table, ctr, rows, contact)
+                kernel.step_block(drive, self._p, self._s, self._z, self._r, self._w,
+                                  self._noise_table, ctr, rows, contact)
             finally:
                 self._p[K.P_MODE] = K.MODE_VOLTAGE
         self.samples_done += n
@@ -285,8 +290,8 @@ class TimeDomainModel:
             raise ValueError("snapshot does not match this model's state layout")
         if int(d["seed"]) != self.seed:
             self.seed = int(d["seed"])
-            self._noise_table = K.noise_table(self.seed)
-            self._noise_key = K.noise_key(self.seed)
+            self._noise_table = noise.noise_table(self.seed)
+            self._noise_key = noise.noise_key(self.seed)
         self._offset_mm = float(d["offset_mm"])
         self._preload_n = float(d["preload_n"])
         self._op = self._apply_operating_point()
