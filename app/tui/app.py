@@ -12,6 +12,7 @@ inside modal dialogs and text inputs, whatever has focus.
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import sys
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from textual import on
 from textual.app import App, ComposeResult, SystemCommand
 from textual.binding import Binding
 from textual.containers import Grid, Horizontal, Vertical, VerticalScroll
+from textual.css.query import NoMatches
 from textual.screen import Screen
 from textual.widget import Widget
 from textual.widgets import (
@@ -77,6 +79,24 @@ class HistoryEntry:
     abort_reason: str
     results: dict[str, Any] = field(default_factory=dict)
     separations: int = 0
+
+
+def _while_mounted(method: Any) -> Any:
+    """For timer and worker callbacks: once the console's screen is being torn down (the app is
+    exiting), its widgets are gone; the callback then has nothing left to update."""
+
+    @functools.wraps(method)
+    def wrapper(self: ConsoleApp, *args: Any) -> Any:
+        if self._exit or not self.screen_stack:
+            return None
+        try:
+            return method(self, *args)
+        except NoMatches:
+            if self._exit or self._closing or not self._main.is_attached:
+                return None
+            raise
+
+    return wrapper
 
 
 def _fmt(value: float | None, spec: str = ".2f", unit: str = "") -> str:
@@ -152,7 +172,9 @@ class ConsoleApp(App[int]):
                                  compact=True, id="protocol-select")
                     yield Input(str(DEFAULT_CAMPAIGN), id="campaign-path", compact=True,
                                 placeholder="experiment or campaign file (.toml)")
-                    yield Vertical(id="form-holder")
+                    with Vertical(id="form-holder"):
+                        for kind, model in self.protocols.items():
+                            yield ProtocolForm(kind, model, id=f"form-{kind}")
                 with Vertical(id="control-pane"):
                     yield Static("Press F2 to check the protocol.", id="checks")
                     with Grid(id="run-buttons"):
@@ -212,7 +234,7 @@ class ConsoleApp(App[int]):
         hist = self._q("#history-table", DataTable)
         hist.add_columns("time", "protocol", "status", "max µm", "hyst %", "FNF Hz", "sep",
                          "file")
-        await self._show_form(self._kind)
+        self._show_form(self._kind)
         self.set_interval(1.0 / self.poll_hz, self._poll_tick)
         self.set_interval(0.1, self._run_tick)
         self._poll_tick()
@@ -243,17 +265,18 @@ class ConsoleApp(App[int]):
         return self.handle is not None or self._starting
 
     def form(self) -> ProtocolForm | None:
-        forms = self._main.query(ProtocolForm)
-        return forms.first() if forms else None
+        """The form of the protocol picked (None for an experiment file)."""
+        if self._kind == CAMPAIGN:
+            return None
+        return self._q(f"#form-{self._kind}", ProtocolForm)
 
-    async def _show_form(self, kind: str) -> None:
+    def _show_form(self, kind: str) -> None:
+        """Show the picked protocol's form (every form is built once, at start: switching
+        is a display toggle, never a remove/mount while events are in flight)."""
         self._kind = kind
-        holder = self._q("#form-holder", Vertical)
-        await holder.remove_children()
-        campaign = kind == CAMPAIGN
-        self._q("#campaign-path", Input).display = campaign
-        if not campaign:
-            await holder.mount(ProtocolForm(kind, self.protocols[kind], id="protocol-form"))
+        for form in self._main.query(ProtocolForm):
+            form.display = form.kind == kind
+        self._q("#campaign-path", Input).display = kind == CAMPAIGN
         self.last_check = None
         self._q("#checks", Static).update("Press F2 to check the protocol.")
 
@@ -280,11 +303,11 @@ class ConsoleApp(App[int]):
 
     # -- events ----------------------------------------------------------------------------
     @on(Select.Changed, "#protocol-select")
-    async def _protocol_changed(self, event: Select.Changed) -> None:
+    def _protocol_changed(self, event: Select.Changed) -> None:
         if isinstance(event.value, str) and event.value != self._kind:
-            await self._show_form(event.value)
+            self._show_form(event.value)
 
-    @on(Input.Changed, "#protocol-form Input")
+    @on(Input.Changed, "ProtocolForm Input")
     def _field_changed(self) -> None:
         # Any edit makes the last check stale; validate as the operator types.
         self.last_check = None
@@ -328,6 +351,7 @@ class ConsoleApp(App[int]):
             handler(worker.result)
 
     # -- device polling --------------------------------------------------------------------
+    @_while_mounted
     def _poll_tick(self) -> None:
         if self._polling:
             return
@@ -346,6 +370,7 @@ class ConsoleApp(App[int]):
         self.run_worker(lambda: self.backend.poll(running=running, **kwargs), name="poll",
                         group="poll", thread=True, exit_on_error=False)
 
+    @_while_mounted
     def _poll_done(self, snap: RigSnapshot) -> None:
         self._polling = False
         previous = {e for e in self.last_snapshot.errors}
@@ -484,6 +509,7 @@ class ConsoleApp(App[int]):
             self.log_line(f"progress unavailable: {exc}", "yellow")
             return None
 
+    @_while_mounted
     def _run_tick(self) -> None:
         """10 Hz: progress, new separation events, end of run."""
         for ev in self.live.take_new_events():
@@ -499,8 +525,10 @@ class ConsoleApp(App[int]):
         p = self._progress()
         if p is not None:
             self._q("#progress", ProgressBar).update(total=1.0, progress=p.fraction)
+            count = int(getattr(p, "run_count", 1) or 1)
+            which = f"run {int(getattr(p, 'run_index', 0)) + 1}/{count} · " if count > 1 else ""
             self._q("#progress-text", Static).update(
-                f"{p.state} · {p.segment}\nelapsed {p.elapsed_s:.1f} s · remaining "
+                f"{which}{p.state} · {p.segment}\nelapsed {p.elapsed_s:.1f} s · remaining "
                 f"{p.remaining_s:.1f} s")
             self._q("#btn-pause", Button).label = (
                 "Resume F6" if p.state == "paused" else "Pause F6")

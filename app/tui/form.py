@@ -161,7 +161,7 @@ class ProtocolForm(Widget):
     ProtocolForm { height: auto; }
     ProtocolForm .field { height: auto; }
     ProtocolForm .field-row { height: 1; }
-    ProtocolForm .field-label { width: 18; color: $text-muted; }
+    ProtocolForm .field-label { width: 17; color: $text-muted; }
     ProtocolForm .field-range { width: auto; min-width: 10; color: $text-muted; padding-left: 1; }
     ProtocolForm Input, ProtocolForm Select { width: 1fr; min-width: 8; }
     ProtocolForm .field-error { color: $error; text-style: bold; height: auto; }
@@ -181,7 +181,8 @@ class ProtocolForm(Widget):
     def compose(self) -> ComposeResult:
         for spec in self.specs:
             value = self._initial.get(spec.name, spec.default)
-            label = spec.name + (f" ({spec.unit})" if spec.unit else "")
+            suffix_unit = unit_of(spec.name)  # physical units only ("cycles" stays in range)
+            label = spec.name + (f" ({suffix_unit})" if suffix_unit else "")
             rng = spec.range_text()
             with Vertical(classes="field", id=f"field-{spec.name}"):
                 with Horizontal(classes="field-row"):

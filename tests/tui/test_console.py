@@ -80,12 +80,14 @@ async def test_emergency_stop_mid_run_zeroes_the_amplifier(
     app = make_app()
     amp = app.backend.session.amplifier
     async with app.run_test(size=(100, 30)) as pilot:
-        await _choose(app, pilot, "square", frequency_hz="20", cycles="200")
+        form = await _choose(app, pilot, "square", frequency_hz="20", cycles="200")
         await pilot.press("f5")
         await wait_for(pilot, lambda: app.live.version > 3 and amp.state().output_v > 1.0,
                        what="the amplifier to be driven")
         # Focus a text field: the priority binding must still fire.
-        app.query_one("#in-cycles").focus()
+        app.action_tab("tab-run")
+        await pilot.pause()
+        form.query_one("#in-cycles").focus()
         await pilot.press("ctrl+e")
         await wait_for(pilot, lambda: not app.run_active, what="the run to stop")
         state = amp.state()
@@ -117,14 +119,14 @@ async def test_bad_parameter_is_shown_at_the_field_and_nothing_starts(
     app = make_app()
     async with app.run_test(size=(100, 30)) as pilot:
         form = await _choose(app, pilot, "staircase")
-        field = app.query_one("#in-v_max_v", Input)
+        field = form.query_one("#in-v_max_v", Input)
         field.focus()
         field.value = ""
         await pilot.press(*"200")
         await wait_for(pilot, lambda: "v_max_v" in form.errors(), what="the field error")
         err = form.errors()["v_max_v"]
         assert "Value of 200" in err and "not in range [0, 150]" in err
-        assert app.query_one("#in-v_max_v").has_class("-invalid")
+        assert form.query_one("#in-v_max_v").has_class("-invalid")
         await pilot.press("f5")
         await pilot.pause(0.2)
         assert app.backend.engine.runs == 0

@@ -87,7 +87,7 @@ async def test_bad_value_on_the_sim_form_is_refused_at_the_field(
     app = make_sim_app()
     async with app.run_test(size=(80, 24)) as pilot:
         form = await _choose(app, pilot, "square")
-        field = app.query_one("#in-frequency_hz", Input)
+        field = form.query_one("#in-frequency_hz", Input)
         field.focus()
         field.value = ""
         await pilot.press(*"5000")
@@ -162,7 +162,8 @@ async def test_campaign_operator_steps_are_confirm_dialogs(
         app.query_one("#campaign-path", Input).value = str(campaign)
         await pilot.press("f5")
         for expected in ("Check the sensor cable", "Set the preload to 8 N"):
-            await wait_for(pilot, lambda: isinstance(app.screen, OperatorStepScreen),
+            await wait_for(pilot, lambda: isinstance(app.screen, OperatorStepScreen)
+                           and bool(app.screen.query("#step-body")),
                            timeout_s=30, what=f"the dialog {expected!r}")
             body = Content.from_markup(
                 str(app.screen.query_one("#step-body", Static).content)).plain
