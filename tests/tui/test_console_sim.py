@@ -56,6 +56,11 @@ async def test_staircase_on_the_sim_runs_to_completion(
         with h5py.File(entry.file, "r") as f:  # the record the console names exists, complete
             assert f["entry"].attrs["status"] == "complete"
         # 0→100 V at 10 N, Δy 0: the stage's output is around 190 µm (the paper's 189.33 µm).
+        # The live view drew the whole run; acquisition lost nothing (no sample-index gaps).
+        assert entry.results["gap_samples"] == 0
+        # (subscribe() comes after start(): the first blocks could in principle precede it)
+        assert 0.9 * entry.results["samples"] <= app.live.snapshot(0.0).samples_total
+        assert app.live.snapshot(0.0).samples_total <= entry.results["samples"]
         max_um = entry.results["max_displacement_um"]
         assert 150.0 < max_um < 230.0
         summary = _text(app, "#result-summary")
