@@ -178,3 +178,16 @@ def test_separation_is_reported_as_ground_truth(stage: StageParams, chain: Chain
     assert np.all(out.contact_force_n >= 0.0)
     assert np.all(out.contact_force_n[~out.contact] == 0.0)
     assert np.all(out.contact_force_n[out.contact] > 0.0)
+
+
+def test_results_converge_with_the_sample_rate(stage: StageParams, chain: ChainParams) -> None:
+    """The same square drive at 100 kHz and 400 kHz (internal steps 10 µs and 2.5 µs) agrees."""
+    traces = {}
+    for fs in (100_000.0, 400_000.0):
+        half = int(round(0.025 * fs))  # edges on sample boundaries at both rates
+        ao = np.tile(np.concatenate([np.full(half, 5.0), np.zeros(half)]), 2)
+        out = TimeDomainModel(stage, _quiet(chain), fs, 0.0, 10.0).advance(ao)
+        k = int(round(fs / 1000.0))
+        traces[fs] = out.displacement_um[k - 1::k]  # the state at every whole millisecond
+    a, b = traces[100_000.0], traces[400_000.0]
+    assert np.max(np.abs(a - b)) < 0.01 * np.ptp(b)
