@@ -563,9 +563,9 @@ class ConsoleApp(App[int]):
             f"finished: {self.history[-1].status}" if self.history else "finished")
         if self.history:
             last = self.history[-1]
-            sev = "information" if last.status == "complete" else "warning"
             self.notify(f"{last.protocol}: {last.status} {last.abort_reason}".strip(),
-                        title="run finished", severity=sev)
+                        title="run finished",
+                        severity="information" if last.status == "complete" else "warning")
             if not self._run_events and not self.estop_active:
                 if last.separations:
                     self._run_events = last.separations

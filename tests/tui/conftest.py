@@ -7,8 +7,10 @@ import functools
 import time
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+from pydantic import BaseModel
 from textual.pilot import Pilot
 
 from app.protocols import Square, Staircase, Triangle
@@ -17,7 +19,8 @@ from app.tui.backend import ConsoleBackend
 
 from .fakes import FakeEngine, FakeSession
 
-PROTOCOLS = {"staircase": Staircase, "square": Square, "triangle": Triangle}
+PROTOCOLS: dict[str, type[BaseModel]] = {"staircase": Staircase, "square": Square,
+                                         "triangle": Triangle}
 
 
 @pytest.fixture
@@ -38,7 +41,7 @@ def make_app(backend: ConsoleBackend) -> Callable[[], ConsoleApp]:
     return make
 
 
-async def wait_for(pilot: Pilot[object], cond: Callable[[], bool], timeout_s: float = 20.0,
+async def wait_for(pilot: Pilot[Any], cond: Callable[[], bool], timeout_s: float = 20.0,
                    what: str = "condition") -> None:
     """Let the app run until cond() holds; fail after timeout_s (a bound, not a delay)."""
     deadline = time.monotonic() + timeout_s
