@@ -6,13 +6,14 @@
     stagelab model simulate --waveform sine|square|triangle --drive-hz F
                             (--amplitude-um A | --low-v L --high-v H) --preload-n FP
                             --offset-mm DY --duration-s T [--out FILE.h5]
-    stagelab model calibrate [--out configs/stage.toml]
+    stagelab model calibrate [--out configs/stage.toml] [--dry-run] [--choice NAME=VALUE ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -118,7 +119,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
-def _finite(name: str):  # type: ignore[no-untyped-def]
+def _finite(name: str) -> Callable[[str], float]:
+    """An argparse type: a finite float, with the option's name in the error."""
+
     def parse(text: str) -> float:
         try:
             v = float(text)
@@ -131,7 +134,9 @@ def _finite(name: str):  # type: ignore[no-untyped-def]
     return parse
 
 
-def _run_guarded(func):  # type: ignore[no-untyped-def]
+def _run_guarded(
+    func: Callable[[argparse.Namespace], int],
+) -> Callable[[argparse.Namespace], int]:
     """Turn the model's validation errors into one-line user errors (no traceback)."""
 
     def wrapper(args: argparse.Namespace) -> int:
@@ -145,7 +150,7 @@ def _run_guarded(func):  # type: ignore[no-untyped-def]
             return fail("; ".join(
                 f"{'.'.join(str(x) for x in e['loc'])}: value {e.get('input')!r}: {e['msg']}"
                 for e in exc.errors()))
-        except (ModelConfigError, ValueError) as exc:
+        except (ModelConfigError, ValueError, ArithmeticError) as exc:
             return fail(str(exc))
 
     return wrapper
