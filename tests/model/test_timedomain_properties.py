@@ -38,10 +38,12 @@ def _bound_um(stage: StageParams, chain: ChainParams) -> float:
     freq_hz=st.floats(1.0, 5000.0),
     offset_mm=st.floats(0.0, 7.0),
     preload_n=st.floats(0.0, 50.0),
+    rate_hz=st.sampled_from([20_000.0, 100_000.0, 345_000.0, 500_000.0]),
 )
 def test_no_nan_no_runaway_limits_hold(kind: int, level_v: float, freq_hz: float,
-                                       offset_mm: float, preload_n: float) -> None:
-    m = TimeDomainModel(STAGE, CHAIN, FS, offset_mm, preload_n, seed=1)
+                                       offset_mm: float, preload_n: float,
+                                       rate_hz: float) -> None:
+    m = TimeDomainModel(STAGE, CHAIN, rate_hz, offset_mm, preload_n, seed=1)
     out = m.advance(_drive(kind, level_v, freq_hz, 4000))
     for name in BlockOutput.__dataclass_fields__:
         assert np.all(np.isfinite(getattr(out, name))), name
