@@ -104,6 +104,10 @@ class DetectorConfig(BaseModel):
         description="events shorter than this resync the reference on the free PZT's predicted "
         "state; longer ones on the quasi-static contact (the free prediction drifts), s",
     )
+    reference_stat_gate: float = Field(
+        default=2.0, ge=1.0, le=100.0,
+        description="the reference residual is clipped at this many σ in its variance estimate",
+    )
     confirm_gap_um: float = Field(
         default=0.5, ge=0.0, le=100.0,
         description="gap (output µm) the gap observer must see before an alarm is reported",
@@ -200,6 +204,7 @@ class StreamingDetector:
         c[K.C_REARM_MAX] = round(cfg.rearm_max_s * fs_d)
         c[K.C_CONFIRM_GAP] = cfg.confirm_gap_um
         c[K.C_FREE_TRUST] = round(cfg.free_pzt_trust_s * fs_d)
+        c[K.C_REF_STAT_GATE] = cfg.reference_stat_gate
         self.notes: list[str] = []
         self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
         arx = cfg.use_arx_evidence

@@ -114,6 +114,7 @@ C_REARM_MAX = 34  # longest re-acquisition after an event, steps
 C_CONFIRM_GAP = 35  # gap (µm) the gap observer must see before an alarm is reported
 C_REF_GROUP = 36  # raw samples per reference step
 C_FREE_TRUST = 37  # events shorter than this (steps) resync on the free PZT's state
+C_REF_STAT_GATE = 38  # clip of the reference residual in its variance estimate (σ units)
 N_CFG = 40
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
@@ -512,8 +513,13 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         rn = min(r_oe * r_oe, gate * gate * max(st[S_OE_R2], cfg[C_S2_FLOOR]))
         st[S_OE_R2] = (1.0 - a) * st[S_OE_R2] + a * rn
         if ref_on:
-            en = min(e_ref * e_ref, gate * gate * max(rq[F_S2], cfg[C_S2_FLOOR]))
-            rq[F_S2] = (1.0 - a) * rq[F_S2] + a * en
+            # Not while re-acquiring after an event (that residual is the resync's, not the
+            # contact model's), and clipped tighter than the learning gate, so repeated
+            # separations cannot ratchet the reference's noise level up and blind it.
+            if st[S_COOLDOWN] <= 0.0:
+                rg = cfg[C_REF_STAT_GATE]
+                en = min(e_ref * e_ref, rg * rg * max(rq[F_S2], cfg[C_S2_FLOOR]))
+                rq[F_S2] = (1.0 - a) * rq[F_S2] + a * en
     # shift histories
     for i in range(na - 1, 0, -1):
         yh[i] = yh[i - 1]
