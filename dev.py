@@ -31,7 +31,7 @@ def _run(cmd: list[str | os.PathLike[str]], **kw: object) -> int:
 
 def setup() -> None:
     """Create .venv and install the project (editable, with dev extras) if needed."""
-    if sys.version_info < (3, 11):
+    if sys.version_info < (3, 11):  # noqa: UP036 - dev.py must say so on an older Python
         sys.exit(f"stagelab needs Python >= 3.11, this is {sys.version.split()[0]}")
     want = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
     if STAMP.exists() and STAMP.read_text().strip() == want and PY.exists():
