@@ -263,6 +263,9 @@ class StreamingDetector:
             return empty
         from app.detection.reference import load_reference
 
+        if context.offset_mm is None:
+            self.notes.append("offset unknown: the held-contact reference assumes Δy = 0 mm")
+
         try:
             group = max(1, int(self.sample_rate_hz // cfg.reference_rate_hz))
             c[K.C_REF_GROUP] = group
