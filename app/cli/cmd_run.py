@@ -97,11 +97,11 @@ class _ProgressBar:
         self.enabled = sys.stderr.isatty()
         self._last = 0.0
 
-    def show(self, p: Any) -> None:
+    def show(self, p: Any, *, force: bool = False) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
-        if now - self._last < 0.1:
+        if now - self._last < 0.1 and not force:
             return
         self._last = now
         width = 30
@@ -175,6 +175,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         finally:
             signal.signal(signal.SIGINT, previous)
         result = handle.wait()
+        bar.show(handle.progress(), force=True)
     finally:
         bar.done()
         session.close()
