@@ -19,12 +19,15 @@ What it does, in one process and one run (headless `App.run_test`, the real Cons
    (`memory_growth_mb`).
 4. The same drawing phase (at most 10 s) with CPython's default 5 ms switch interval, for the
    comparison that chose 1 ms (`acquisition_lag_ms_switch_5ms`).
+Every phase also reports the cyclic GC's collections (`gc`: count, longest pause): a full
+collection holds the GIL, which is why the console freezes its startup objects (gc.freeze).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import sys
 import threading
@@ -117,6 +120,30 @@ class Producer(threading.Thread):
                 self.late_blocks += 1
 
 
+class GcPauses:
+    """Durations of the cyclic GC's collections (each holds the GIL for its whole pass)."""
+
+    def __init__(self) -> None:
+        self.pauses_ms: list[tuple[int, float]] = []
+        self._t0 = 0.0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses_ms.append((info["generation"], (time.perf_counter() - self._t0) * 1e3))
+
+    def take(self) -> dict[str, Any]:
+        out = self.pauses_ms
+        self.pauses_ms = []
+        gen2 = [ms for g, ms in out if g == 2]
+        return {"collections": len(out), "gen2_collections": len(gen2),
+                "max_ms": round(max((ms for _, ms in out), default=0.0), 2),
+                "gen2_max_ms": round(max(gen2, default=0.0), 2),
+                "total_ms": round(sum(ms for _, ms in out), 1)}
+
+
 def lag_stats(lags_ms: np.ndarray) -> dict[str, float]:
     if lags_ms.size == 0:
         return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
@@ -197,6 +224,7 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
     engine = SimpleNamespace(emergency_stop=lambda: None)
     backend = ConsoleBackend(session, engine, sim=False, label="benchmark", out_dir=Path("."))
     app = ConsoleApp(backend, protocols=protocol_models())
+    gc_pauses = GcPauses()
     result: dict[str, Any] = {}
     async with app.run_test(size=size) as pilot:
         live: LiveBuffer = app.live
@@ -220,6 +248,7 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
             frames0, ms0 = view.frames, view.frame_ms_total
             view.frame_ms_max = 0.0
             prod = Producer(live.push, rate_hz, block, duration_s)
+            gc_pauses.take()
             rss_start = None
             t0 = time.perf_counter()
             prod.start()
@@ -239,6 +268,7 @@ async def stream_phases(seconds: float, baseline_s: float, rate_hz: float, block
                     "lag_trend_ms": [round(float(prod.lags_ms[:tenth].mean()), 3),
                                      round(float(prod.lags_ms[-tenth:].mean()), 3)],
                     "switch_interval_s": sys.getswitchinterval(),
+                    "gc": gc_pauses.take(),
                     "blocks": int(prod.lags_ms.size),
                     "samples": int(prod.lags_ms.size * block),
                     "rss_start_mb": round(rss_start or rss_mb(), 1),

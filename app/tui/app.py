@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
+import gc
 import sys
 import time
 from dataclasses import dataclass, field
@@ -130,7 +131,8 @@ class ConsoleApp(App[int]):
                  campaign_model: type[BaseModel] | None = None,
                  campaign_loader: Any = None, poll_hz: float = 4.0,
                  refresh_hz: float = 12.0, live_window_s: float = 2.0,
-                 operator: str = "console", gil_switch_interval_s: float | None = 0.001) -> None:
+                 operator: str = "console", gil_switch_interval_s: float | None = 0.001,
+                 freeze_gc: bool = True) -> None:
         super().__init__()
         self.backend = backend
         self.protocols = protocols
@@ -141,6 +143,8 @@ class ConsoleApp(App[int]):
         self.live_window_s = live_window_s
         self.operator = operator
         self.gil_switch_interval_s = gil_switch_interval_s
+        self.freeze_gc = freeze_gc
+        self._gc_frozen = False
         self._saved_switch_interval: float | None = None
         self.live = LiveBuffer()
         self.handle: Any = None
@@ -239,6 +243,8 @@ class ConsoleApp(App[int]):
         self.set_interval(0.1, self._run_tick)
         self._poll_tick()
         self._update_status()
+        if self.freeze_gc:
+            self.call_after_refresh(self._freeze_gc)
         self.log_line(f"console on {self.backend.label}; records in {self.backend.out_dir}")
 
     # -- helpers ---------------------------------------------------------------------------
@@ -756,9 +762,21 @@ class ConsoleApp(App[int]):
                                     lambda k=kind: self.action_sim_fault(k))
         yield SystemCommand("Help", "Keys and tabs (F1)", self.action_help)
 
+    def _freeze_gc(self) -> None:
+        """Move the console's long-lived objects (widgets, styles, forms) out of the cyclic
+        GC's reach. A full (gen-2) collection holds the GIL for its whole pass; over the
+        console's object graph that was 130–160 ms here, stalling the acquisition thread that
+        long. Frozen, the passes only scan what is new (benchmarks/console.py reports them)."""
+        gc.collect()
+        gc.freeze()
+        self._gc_frozen = True
+
     def on_unmount(self) -> None:
         # Leaving the console with a run still going must not leave the stage driven.
         if self.run_active:
             self.backend.emergency_stop(run_active=True)
         if self._saved_switch_interval is not None:
             sys.setswitchinterval(self._saved_switch_interval)
+        if self._gc_frozen:
+            gc.unfreeze()
+            self._gc_frozen = False
