@@ -497,10 +497,20 @@ class SimTruth:
     def true_preload_n(self) -> float | None:
         return self._last_preload_n
 
-    def reset(self) -> None:
-        """Forget buffered truth (a new waveform restarts the sample indices)."""
+    def reset(self, quiet_s: float = 0.05) -> None:
+        """Forget buffered truth before a new waveform (it restarts the sample indices).
+
+        Also drains what is still queued on the subscription from earlier playback (a previous
+        run, or the settle after a sim step), which would otherwise carry the same waveform
+        indices as the new run's first blocks: read until nothing arrives for quiet_s.
+        """
         self._blocks = []
         self.missing_samples = 0
+        for _ in range(100_000):
+            blk = self.ctl.read_truth(timeout_s=quiet_s)
+            if blk is None:
+                break
+            self._last_preload_n = float(blk.true_preload_n)
 
     def close(self) -> None:
         self.ctl.unsubscribe()
