@@ -109,7 +109,7 @@ class DetectorConfig(BaseModel):
         description="the reference residual is clipped at this many σ in its variance estimate",
     )
     confirm_gap_um: float = Field(
-        default=0.5, ge=0.0, le=100.0,
+        default=3.0, ge=0.0, le=100.0,
         description="gap (output µm) the gap observer must see before an alarm is reported",
     )
     stage_path: str | None = Field(default=None, description="model config (default configs/stage.toml)")
