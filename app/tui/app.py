@@ -21,11 +21,13 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
+from rich.markup import escape as rich_escape
 from textual import on
 from textual.app import App, ComposeResult, SystemCommand
 from textual.binding import Binding
 from textual.containers import Grid, Horizontal, Vertical, VerticalScroll
 from textual.css.query import NoMatches
+from textual.markup import escape
 from textual.screen import Screen
 from textual.widget import Widget
 from textual.widgets import (
@@ -258,12 +260,13 @@ class ConsoleApp(App[int]):
 
     def log_line(self, text: str, style: str = "") -> None:
         stamp = time.strftime("%H:%M:%S")
-        markup = f"[{style}]{text}[/]" if style else text
+        safe = rich_escape(text)  # device messages may hold brackets: never parse them
+        markup = f"[{style}]{safe}[/]" if style else safe
         self._q("#log", RichLog).write(f"[dim]{stamp}[/] {markup}")
 
     def error(self, text: str, title: str = "error") -> None:
         """Show an error as a notification (and in the log), never as a traceback."""
-        self.notify(text, title=title, severity="error", timeout=8)
+        self.notify(text, title=title, severity="error", timeout=8, markup=False)
         self.log_line(text, "red")
 
     @property
@@ -454,7 +457,7 @@ class ConsoleApp(App[int]):
         self.last_check = (ok, lines)
         marks = {"ok": "[green]✔[/]", "warning": "[yellow]▲[/]", "error": "[red]✘[/]"}
         head = "[b green]checks passed[/]" if ok else "[b red]checks FAILED — start refused[/]"
-        body = "\n".join(f"{marks.get(lv, '•')} {text}" for lv, text in lines)
+        body = "\n".join(f"{marks.get(lv, '•')} {escape(text)}" for lv, text in lines)
         self._q("#checks", Static).update(f"{head}\n{body}")
         return ok
 
@@ -523,7 +526,7 @@ class ConsoleApp(App[int]):
             end = f"{ev.end_s:.4f}" if ev.end_s is not None else "…"
             text = (f"SEPARATION #{self._run_events} t={ev.start_s:.4f}–{end} s "
                     f"severity {ev.severity:.2f} {ev.detail}")
-            self._q("#event-log", RichLog).write(f"[b red]{text}[/]")
+            self._q("#event-log", RichLog).write(f"[b red]{rich_escape(text)}[/]")
             self.log_line(text, "red")
         handle = self.handle
         if handle is None:
@@ -534,7 +537,7 @@ class ConsoleApp(App[int]):
             count = int(getattr(p, "run_count", 1) or 1)
             which = f"run {int(getattr(p, 'run_index', 0)) + 1}/{count} · " if count > 1 else ""
             self._q("#progress-text", Static).update(
-                f"{which}{p.state} · {p.segment}\nelapsed {p.elapsed_s:.1f} s · remaining "
+                f"{which}{p.state} · {escape(str(p.segment))}\nelapsed {p.elapsed_s:.1f} s · remaining "
                 f"{p.remaining_s:.1f} s")
             self._q("#btn-pause", Button).label = (
                 "Resume F6" if p.state == "paused" else "Pause F6")
@@ -592,10 +595,10 @@ class ConsoleApp(App[int]):
         self._q("#history-table", DataTable).add_row(
             entry.when, entry.protocol, entry.status, num("max_displacement_um"),
             num("hysteresis_pct"), num("fnf_hz"), str(entry.separations), entry.file)
-        lines = [f"[b]{entry.protocol}[/] — status [b]{entry.status}[/]"
-                 + (f" ({entry.abort_reason})" if entry.abort_reason else ""),
-                 f"file: {entry.file}", f"separation events: {entry.separations}", ""]
-        lines += [f"{label:32} {value}" for label, value in result_lines(r)]
+        lines = [f"[b]{escape(entry.protocol)}[/] — status [b]{escape(entry.status)}[/]"
+                 + (f" ({escape(entry.abort_reason)})" if entry.abort_reason else ""),
+                 f"file: {escape(entry.file)}", f"separation events: {entry.separations}", ""]
+        lines += [f"{escape(label):32} {escape(value)}" for label, value in result_lines(r)]
         self._q("#result-summary", Static).update("\n".join(lines))
         self.log_line(f"run {entry.status}: {entry.protocol} → {entry.file}", "bold")
 
