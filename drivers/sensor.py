@@ -3,8 +3,8 @@
 The sensor is linear over its measuring range: V = zero_v + (x − 0) / sensitivity, i.e.
 x_um = (V − zero_v) · sensitivity_um_per_v. Beyond the range its output sits at the rail
 (the voltage of the nearer range end): that is saturation, flagged as over-range.
-Default (configs/rig.toml): 25 µm/V, 0 µm ↔ 0 V, range −50…250 µm ↔ −2…10 V, read on the
-MSP connector's ±10 V 12-bit AI (LSB 4.883 mV ↔ 0.122 µm).
+Default (configs/rig.toml): 40 µm/V, 0 µm ↔ −2.5 V, range −300…500 µm ↔ −10…+10 V, read on the
+MSP connector's ±10 V 12-bit AI (LSB 4.883 mV ↔ 0.195 µm).
 """
 
 from __future__ import annotations
