@@ -173,10 +173,16 @@ def _default_analyzer(kind: str, data: dict[str, np.ndarray], meta: dict[str, An
 
 
 def _detector_context(protocol: Any, offset_mm: float | None, preload: PreloadEstimate | None,
-                      gain: float) -> dict[str, Any]:
-    """What the detector may know before the run (never the sim's ground truth)."""
+                      gain: float, sensor_range_um: tuple[float, float] | None = None
+                      ) -> dict[str, Any]:
+    """What the detector may know before the run (never the sim's ground truth).
+
+    sensor_range_um: the displacement sensor's range ends (low, high), µm, from the rig config:
+    samples at a rail are clipped, carry no information, and the detector neither learns from
+    nor scores them (app.detection.events.DetectorContext.sensor_range_um).
+    """
     ctx: dict[str, Any] = {"protocol_kind": protocol.kind, "amplifier_gain_v_per_v": gain,
-                           "offset_mm": offset_mm}
+                           "offset_mm": offset_mm, "sensor_range_um": sensor_range_um}
     if preload is not None:
         ctx["preload_estimate_n"] = preload.preload_n
         ctx["preload_uncertainty_n"] = preload.uncertainty_n
@@ -621,9 +627,12 @@ class RunHandle:
             sample_rate_hz=compiled.sample_rate_hz, metadata=meta, sim=session.sim,
             flush_interval_s=0.5)
         detector_error = ""
+        sensor_cfg = session.rig_config.sensor
+        det_context = _detector_context(protocol, offset_mm, preload, gain,
+                                        (float(sensor_cfg.range_low_um),
+                                         float(sensor_cfg.range_high_um)))
         try:
-            detector = eng.detector_factory(
-                compiled.sample_rate_hz, _detector_context(protocol, offset_mm, preload, gain))
+            detector = eng.detector_factory(compiled.sample_rate_hz, dict(det_context))
         except Exception as exc:  # another module: reported, and the run decides (see below)
             log.exception("separation detector could not be made")
             detector, detector_error = None, f"{type(exc).__name__}: {exc}"
@@ -633,11 +642,17 @@ class RunHandle:
                                  f"separation detector failed: {detector_error}", check=report,
                                  kind=protocol.kind)
         if detector is not None:
-            self._warm_detector(compiled.sample_rate_hz,
-                                _detector_context(protocol, offset_mm, preload, gain))
+            self._warm_detector(compiled.sample_rate_hz, dict(det_context))
         reset_truth = getattr(session.truth, "reset", None)
         if callable(reset_truth):
             reset_truth()  # a new waveform restarts the sample indices
+        scenario: dict[str, Any] | None = None
+        if session.sim:
+            try:
+                # the scenario in force while this run plays (the record's ground truth)
+                scenario = session.sim_scenario()
+            except DeviceError as exc:
+                log.warning("sim scenario before the run unknown: %s", exc)
         run = _Streamer(self, compiled, ao_v, recorder, detector)
         run.stage_config = run_stage_config
         run.detector_error = detector_error
@@ -648,11 +663,15 @@ class RunHandle:
             truth: dict[str, Any] | None = None
             if session.sim:
                 try:
-                    truth = None if run.link_lost else session.sim_truth()
+                    truth = None if run.link_lost else session.sim_truth(at_start=scenario)
                 except DeviceError as exc:
-                    truth = {"error": f"ground truth unavailable: {exc.message}"}
+                    truth = {**(scenario or {}),
+                             "error": f"ground truth at the end unavailable: {exc.message}"}
                 if truth is None:
-                    truth = {"error": "ground truth unavailable: the rig link was lost"}
+                    truth = {**(scenario or {}),
+                             "error": "ground truth at the end unavailable: the rig link was lost"}
+                if "true_preload_n" not in truth and "preload_n" in truth:
+                    truth["true_preload_n"] = truth["preload_n"]
             if truth is not None and run.contact_samples:
                 truth["contact_fraction"] = run.contact_true / run.contact_samples
             recorder.finish("complete" if status == "complete" else "aborted", abort_reason=reason,
@@ -817,16 +836,22 @@ class _Streamer:
             return "complete", ""
         except _Stop as stop:
             reason = self._root_cause(stop.reason)
-            self._safe_stop()
+            safety = self._safe_stop()
             self._finish_detector()
-            return stop.status if stop.status == "failed" else "aborted", reason
+            return (stop.status if stop.status == "failed" else "aborted",
+                    reason + (f"; {safety}" if safety else ""))
         except DeviceError as exc:
-            # A lost link (rig gone) cannot take a safe-stop request: the rig's own watchdog
-            # ramps its output to 0 V when the heartbeat stops (issue 7); try the amplifier only.
-            self.link_lost = isinstance(exc, NotConnected | DeviceTimeout)
-            self._safe_stop()
+            # A device failed mid-run (a lost link, a timeout, a refused request): the run ends
+            # "aborted" with the device's error as the reason, never "failed" (that is for runs
+            # refused before anything moved). A lost DAQ link cannot take a safe-stop request:
+            # the rig's own watchdog ramps its output to 0 V when the heartbeat stops (issue 7),
+            # so the engine only tries to disable the amplifier, and the reason says so.
+            self.link_lost = (isinstance(exc, NotConnected | DeviceTimeout)
+                              and exc.device == s.daq.name)
+            safety = self._safe_stop()
             self._finish_detector()
-            return "aborted", f"{exc.device}: {exc.request}: {exc.message}"
+            reason = f"{exc.device}: {exc.request}: {exc.message}"
+            return "aborted", reason + (f"; {safety}" if safety else "")
 
     def _root_cause(self, reason: str) -> str:
         """Name an amplifier trip as the cause when it shows up first as another symptom.
@@ -863,10 +888,15 @@ class _Streamer:
                         f" s: {exc.message}") from None
 
     def _hold_paused(self) -> None:
-        """Played up to a segment boundary: hold there until resume or abort."""
+        """Played up to a segment boundary: hold there until resume or abort.
+
+        The recorder is polled while holding, so the rows buffered before the pause reach the
+        file within its flush_interval_s (a live viewer sees them; a crash keeps them).
+        """
         self.h._set(state="paused", segment=f"paused before sample {self.limit}")
         t_pause = self.eng.clock()
         while self.h._pause.is_set():
+            self.rec.poll()
             if self.h._abort_event.wait(0.05):
                 raise _Stop("aborted", self.h._aborting() or "aborted")
         self._paused_s += self.eng.clock() - t_pause
@@ -1016,8 +1046,13 @@ class _Streamer:
         self.h._set(fraction=fraction, remaining_s=max(0.0, remaining),
                     segment=self.c.segment_at(min(self.acquired, self.n - 1)).label)
 
-    def _safe_stop(self) -> None:
-        """Ramp the output to 0 V within the slew limit, then drain what the DAQ still sends."""
+    def _safe_stop(self) -> str:
+        """Ramp the output to 0 V within the slew limit, then drain what the DAQ still sends.
+
+        Returns "" when the DAQ ramped the output, else what was done instead (for the abort
+        reason): the amplifier disabled, or — both links gone — the rig's watchdog left to ramp
+        the output to 0 V when it misses the heartbeat (issue 7). Never raises a DeviceError.
+        """
         self.h._set(state="aborting")
         ramp_s = self.eng._ramp_s(self.last_command_v)
         try:
@@ -1026,17 +1061,22 @@ class _Streamer:
             self.s.daq.safe_stop(ramp_s=ramp_s)
         except DeviceError as exc:
             log.error("safe stop failed: %s; disabling the amplifier", exc)
+            # the twin's and the myRIO service's watchdog alike (docs/reliability.md)
+            watchdog = "the rig's watchdog ramps the output to 0 V when the heartbeat stops"
             try:
                 self.s.amplifier.disable()
             except DeviceError as exc2:
                 # Both links are gone: the rig's own watchdog ramps the output (issue 7).
                 log.error("amplifier disable failed too: %s", exc2)
-            return
+                return (f"safe stop not possible ({exc.message}; amplifier: {exc2.message}): "
+                        + watchdog)
+            return f"safe stop not possible ({exc.message}): amplifier disabled; " + watchdog
         deadline = self.eng.clock() + ramp_s + 1.0
         while self.eng.clock() < deadline:
             try:
                 b = self.s.daq.read_block(timeout_s=min(0.5, ramp_s + 0.2))
-            except StreamError:
+            except DeviceError as exc:  # the ramp was asked for; its tail is only a record
+                log.warning("after the safe stop: %s", exc)
                 break
             if b is None:
                 break
@@ -1046,6 +1086,7 @@ class _Streamer:
                 except DeviceError:
                     break
         self._record_final_state(ramp_s)
+        return ""
 
     def _record_final_state(self, ramp_s: float) -> None:
         """Record one row of the state after the safe stop, read single-point.

@@ -251,21 +251,45 @@ class RigSession:
         self.last_preload = est
         return est
 
-    def sim_truth(self) -> dict[str, Any] | None:
-        """Ground truth for the record's sim group (never for the detector or analysis)."""
+    def sim_scenario(self) -> dict[str, Any] | None:
+        """The sim's scenario in force now (preload, offset, seed, pace), from sim control.
+
+        The engine reads it just before a run plays, so the record's truth is the scenario of
+        that run. None off the simulated rig.
+        """
         if self.sim_control is None:
             return None
-        truth: dict[str, Any] = {}
         state = _as_dict(self.sim_control.state())
-        for key in ("preload_n", "true_preload_n", "offset_mm", "seed", "pace"):
-            if key in state:
-                truth[key] = state[key]
+        return {k: state[k] for k in _SCENARIO_KEYS if k in state}
+
+    def sim_truth(self, at_start: dict[str, Any] | None = None) -> dict[str, Any] | None:
+        """Ground truth for the record's sim group (never for the detector or analysis).
+
+        at_start: sim_scenario() as read just before the run played. The true preload recorded
+        is the one in force during the run: sim control's state (the rig's own scenario, which
+        the model runs on) at the start of the run, else now. The truth stream's last value is
+        not used when sim control knows the preload: it is whatever truth block the subscriber
+        read last, which can be earlier playback (a previous run, a settle) — it once put the
+        previous run's preload into the record. Only a sim control without a preload in its
+        state falls back to it. A scenario changed during the run is recorded as such
+        (`*_at_end` keys and `scenario_changed_during_run`).
+        """
+        if self.sim_control is None:
+            return None
+        now = self.sim_scenario() or {}
+        start = dict(at_start) if at_start is not None else dict(now)
+        truth: dict[str, Any] = dict(start)
         if "true_preload_n" not in truth and "preload_n" in truth:
             truth["true_preload_n"] = truth["preload_n"]
-        if self.truth is not None:
+        if "true_preload_n" not in truth and self.truth is not None:
             tp = self.truth.true_preload_n()
             if tp is not None:
                 truth["true_preload_n"] = tp
+        changed = {k: now[k] for k in ("preload_n", "true_preload_n", "offset_mm")
+                   if k in now and k in start and now[k] != start[k]}
+        if changed:
+            truth.update({f"{k}_at_end": v for k, v in changed.items()})
+            truth["scenario_changed_during_run"] = True
         return truth
 
     def truth_contact(self, first_sample_index: int, n: int) -> np.ndarray:
@@ -337,6 +361,10 @@ class RigSession:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: Sim-control state keys that make up the scenario a run's ground truth records.
+_SCENARIO_KEYS = ("preload_n", "true_preload_n", "offset_mm", "seed", "pace")
 
 
 def _as_dict(obj: Any) -> dict[str, Any]:
