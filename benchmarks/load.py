@@ -211,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--watchdog-timeout-s", type=float, default=None,
                     help="the rig's lease/watchdog timeout for the stream runs (default: the "
                          "shipped configs/rig.toml value, 0.3 s)")
+    ap.add_argument("--only", choices=("baseline", "slow", "bounded"), action="append",
+                    default=None, help="run only these stream runs (repeatable; default all)")
     ap.add_argument("--no-faults", action="store_true", help="skip the fault figures")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
@@ -218,27 +220,26 @@ def main(argv: list[str] | None = None) -> int:
                                 ("--slow-factor", args.slow_factor, 1.0, 100.0)):
         if not lo <= value <= hi:
             ap.error(f"{name}: Value of {value:g} is not in range [{lo:g}, {hi:g}]")
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
-                  args.watchdog_timeout_s)
-    baseline = stream_run(cfg, args.seconds, 0.0)
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
-                  args.watchdog_timeout_s)
-    slow = stream_run(cfg, args.seconds, args.slow_factor)
-    cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
-                  args.watchdog_timeout_s)
-    bounded = stream_run(cfg, args.seconds, args.slow_factor, args.client_fifo_blocks)
-    out: dict[str, Any] = {"benchmark": "load", "baseline_fast_consumer": baseline,
-                           "slow_consumer": slow, "slow_consumer_bounded_client": bounded}
+    runs = {"baseline": ("baseline_fast_consumer", 0.0, 0),
+            "slow": ("slow_consumer", args.slow_factor, 0),
+            "bounded": ("slow_consumer_bounded_client", args.slow_factor, args.client_fifo_blocks)}
+    out: dict[str, Any] = {"benchmark": "load"}
+    for key in args.only or list(runs):
+        label, factor, fifo = runs[key]
+        cfg = _config(args.seconds, args.rate_hz, args.block_samples, args.fifo_blocks,
+                      args.watchdog_timeout_s)
+        out[label] = stream_run(cfg, args.seconds, factor, fifo)
     if not args.no_faults:
         with tempfile.TemporaryDirectory() as d:
             out["faults_time_to_safe_state"] = fault_figures(Path(d))
-    silent = any(r["samples_lost_silent"] != 0 for r in (baseline, slow, bounded))
+    done = [out[runs[k][0]] for k in args.only or list(runs)]
+    silent = any(r["samples_lost_silent"] != 0 for r in done)
     out["silent_loss"] = silent
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        for label, r in (("baseline (fast consumer)", baseline), ("slow consumer", slow),
-                         ("slow consumer, bounded client queue", bounded)):
+        for r in done:
+            label = f"slow factor {r['slow_factor']:g}, client queue {r['client_fifo_blocks']}"
             print(f"{label}: {r['aggregate_sps'] / 1e3:.0f} kS/s for {r['seconds']:g} s: "
                   f"played {r['samples_played']}, received {r['samples_received']}, lost "
                   f"(reported) {r['samples_lost_reported']}, lost (silent) "
