@@ -747,6 +747,11 @@ class _Streamer:
         self.stage_config: dict[str, Any] = {}
         self.detector_error = ""
         self.link_lost = False
+        # A DAQ that takes load_waveform(final=True) (the twin server says so in its hello)
+        # ends a streamed waveform at its final load as "complete" and flags an underflow
+        # only on the block that really ran dry; with any other the engine tells the two apart.
+        self.final_aware = bool(getattr(self.s.daq, "load_marks_final", False))
+        self._final_at = -1  # `loaded` when the last load was marked final
 
     # -- AO loading -------------------------------------------------------------------------
 
@@ -759,11 +764,22 @@ class _Streamer:
         """
         return max(int(self.eng.lead_s * self.rate), RUN_AHEAD_BLOCKS * self.eng.block_samples)
 
+    def _load(self, start: int, end: int, append: bool) -> None:
+        """Load waveform samples [start, end); marked final when loading stops there (the limit:
+        the end or a pause boundary) on a DAQ that takes the mark."""
+        if self.final_aware:
+            final = end >= self.limit
+            self.s.daq.load_waveform(self.ao_v[start:end], append=append,  # type: ignore[call-arg]
+                                     final=final)
+            self._final_at = end if final else -1
+        else:
+            self.s.daq.load_waveform(self.ao_v[start:end], append=append)
+        self.loaded = end
+
     def _load_more(self) -> None:
         target = min(self.limit, self.acquired + 2 * self._lead())
         if self.loaded < target and self.loaded - self.acquired < self._lead():
-            self.s.daq.load_waveform(self.ao_v[self.loaded:target], append=True)
-            self.loaded = target
+            self._load(self.loaded, target, append=True)
 
     def _start_at(self, index: int) -> None:
         """Load up to the lead and start playing at waveform index `index` (start or resume).
@@ -778,15 +794,18 @@ class _Streamer:
             self.limit = self.c.next_boundary(index + 1)
         end = min(self.limit, index + 2 * self._lead())
         if index == 0:
-            self.s.daq.load_waveform(self.ao_v[0:end], append=False)
-            self.loaded = end
+            self._load(0, end, append=False)
         elif end > self.loaded:
-            self.s.daq.load_waveform(self.ao_v[self.loaded:end], append=True)
-            self.loaded = end
+            self._load(self.loaded, end, append=True)
         self.s.daq.start(start_sample_index=index)
 
     def _limit_for_pause(self) -> int:
-        return self.c.next_boundary(max(self.loaded, self.acquired))
+        at = max(self.loaded, self.acquired)
+        if self.final_aware and at == self.loaded and self._final_at != self.loaded:
+            # loaded up to a boundary without the final mark: pause at the next one, which the
+            # next load reaches and marks (playback running dry here would be an underflow)
+            at += 1
+        return self.c.next_boundary(at)
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -910,11 +929,11 @@ class _Streamer:
             self._gap(f"block sequence jumped from {self.last_seq} to {b.seq}", first)
         self.last_seq = b.seq
         # Playback running dry where the engine stopped loading on purpose (the end of the
-        # waveform, or a pause boundary) is the intended end, not an underflow: a DAQ that
-        # streams an appended waveform cannot tell the two apart, the engine can. Once all it
-        # meant to load is loaded, an underflow flag (the twin's is sticky: it can arrive on the
-        # last few blocks before the end) says nothing was lost.
-        underflow = b.underflow and self.loaded < self.limit
+        # waveform, or a pause boundary) is the intended end, not an underflow. A final-aware
+        # DAQ (the twin) is told so with the last load and flags only a real underflow, on the
+        # block that ran dry. Any other DAQ streaming an appended waveform cannot tell the two
+        # apart: once all the engine meant to load is loaded, its flag says nothing was lost.
+        underflow = b.underflow if self.final_aware else b.underflow and self.loaded < self.limit
         if first != self.acquired or b.lost_samples or b.overflow or underflow:
             lost = max(b.lost_samples, first - self.acquired)
             flags = ", ".join(f for f, on in (("overflow", b.overflow),

@@ -273,6 +273,8 @@ class TwinDaq:
         self.acq = AcquisitionConfig(sample_rate_hz=self.config.sim.sample_rate_hz,
                                      block_samples=self.config.sim.block_samples)
         self.pace = "realtime"
+        #: the server honours load_waveform(final=True) (its hello says load_final)
+        self.load_marks_final = False
         self._ranges: dict[tuple[str, str], ChannelRange] = {}
         self._expect_seq = 0
         self._expect_index = 0
@@ -287,6 +289,7 @@ class TwinDaq:
     def connect(self) -> None:
         hello = self.link.open(want_control=True)
         self.pace = str(hello.get("pace", "realtime"))
+        self.load_marks_final = bool(hello.get("load_final", False))
         if not self.link.controller:
             self.link.close(release=False)
             raise NotController(self.name, "connect")
@@ -391,7 +394,17 @@ class TwinDaq:
         self.link.request(wire.DaqWriteAo(id=0, channel=channel, voltage_v=voltage_v))
 
     # ------------------------------------------------------------ waveform --------------------
-    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
+        """Load (or append) an AO waveform, in chunks of UPLOAD_CHUNK_SAMPLES.
+
+        final: nothing more is loaded after this for now (the end, or a pause boundary): the
+        DAQ then ends the stream there as "complete" rather than flagging an underflow. Only
+        sent to a server that honours it (`load_marks_final`, from its hello); refused with
+        another, which would flag the intended end as an underflow regardless.
+        """
+        if final and not self.load_marks_final:
+            raise DeviceError(self.name, "load_waveform", "this DAQ server does not take a "
+                              "final flag (no load_final in its hello)", code="not_available")
         arr = np.ascontiguousarray(ao_v, dtype=np.float64)
         if arr.ndim == 1:
             arr = arr[:, None]
@@ -403,7 +416,9 @@ class TwinDaq:
         self._hal_check("load_waveform", arr)
         for i in range(0, arr.shape[0], UPLOAD_CHUNK_SAMPLES):
             chunk = np.ascontiguousarray(arr[i:i + UPLOAD_CHUNK_SAMPLES])
-            self.link.request(wire.DaqLoadWaveform(id=0, append=append or i > 0), [chunk])
+            last = i + UPLOAD_CHUNK_SAMPLES >= arr.shape[0]
+            self.link.request(wire.DaqLoadWaveform(id=0, append=append or i > 0,
+                                                   final=final and last), [chunk])
         self._last_ao_v = arr[-1].copy()
 
     def start(self, start_sample_index: int = 0) -> None:

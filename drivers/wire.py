@@ -135,9 +135,16 @@ class DaqWriteAo(Request):
 
 
 class DaqLoadWaveform(Request):
-    """One chunk of an AO waveform (array frame: float64, shape (n, n_ao)); append adds to it."""
+    """One chunk of an AO waveform (array frame: float64, shape (n, n_ao)); append adds to it.
+
+    final: the client loads nothing after this chunk for now (the end of the waveform, or a
+    pause boundary), so a streamed waveform running out at its end is its intended end (reason
+    "complete"), not an AO FIFO underflow. A later append clears it. Servers that honour it say
+    ``load_final: true`` in their hello reply.
+    """
 
     append: bool = False
+    final: bool = False
 
 
 class DaqStart(Request):

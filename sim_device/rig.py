@@ -185,6 +185,9 @@ class RigBlock:
     streamed: bool
     end: bool = False
     reason: str = ""
+    #: this block is where a streamed waveform ran dry before its final chunk (per block, not
+    #: the rig's sticky `underflow` state: earlier blocks sent in the same turn are clean)
+    underflow: bool = False
 
     @property
     def n_samples(self) -> int:
@@ -214,7 +217,8 @@ class _Playback:
     position: int = 0  # next waveform sample index to play
     chunk: int = 0
     chunk_offset: int = 0
-    streamed: bool = False  # appended while playing: running out is then an underflow
+    streamed: bool = False  # appended while playing: running out is then an underflow ...
+    final: bool = False  # ... unless the client marked its last load final (wire: final)
 
 
 class SimRig:
@@ -401,7 +405,15 @@ class SimRig:
             self._play.streamed = True  # the client streams the waveform while it plays
         self._play.waveform_codes.append(codes)
         self._play.total_samples = total
+        self._play.final = False  # a new chunk: only mark_final() says it is the last
         return total
+
+    def mark_final(self, final: bool) -> None:
+        """Mark the waveform loaded so far as all the client means to load (wire: final).
+
+        Running out at its end is then the intended end ("complete"), not an underflow.
+        """
+        self._play.final = bool(final)
 
     def start(self, start_sample_index: int = 0) -> None:
         """Start playing the loaded waveform from start_sample_index."""
@@ -503,10 +515,11 @@ class SimRig:
         if self._play.position >= self._play.total_samples:
             self._play.playing = False
             blk.end = True
-            if self._play.streamed:
+            if self._play.streamed and not self._play.final:
                 # a streamed waveform that ran dry: the AO FIFO underflowed (the client's
                 # appends came too late); the output holds its last value, reported, not hidden
                 self.underflow = True
+                blk.underflow = True
                 blk.reason = "underflow"
             else:
                 blk.reason = "complete"

@@ -404,6 +404,9 @@ class RigServer:
         else:
             raise wire.WireError(wire.E_UNKNOWN, f"{mtype} is not a {name} request", header.id)
         result, out = twin.handle(mtype, header, arrays)
+        if isinstance(header, wire.DaqLoadWaveform):
+            # the twin loaded the chunk; its final flag is the client's "nothing more for now"
+            self.rig.mark_final(header.final)
         if isinstance(header, wire.DaqStart):
             self._on_started()
         if name == "sim_control":
@@ -421,7 +424,8 @@ class RigServer:
                 "controller": controller, "lease_timeout_s": self.config.watchdog.timeout_s,
                 "heartbeat_period_s": self.config.watchdog.heartbeat_period_s,
                 "sample_rate_hz": acq.sample_rate_hz, "block_samples": acq.block_samples,
-                "ai_channels": list(acq.ai_channels), "ao_channels": list(acq.ao_channels)}
+                "ai_channels": list(acq.ai_channels), "ao_channels": list(acq.ao_channels),
+                "load_final": True}  # honours daq.load_waveform's final flag
 
     def _on_started(self) -> None:
         self._rt_t0 = self.clock()
@@ -515,7 +519,7 @@ class RigServer:
             ao_channels=rig.acq.ao_channels,
             ai_low_v=tuple(r.low_v for r in rig.ai_ranges), ai_lsb_v=tuple(r.lsb_v for r in rig.ai_ranges),
             ao_low_v=tuple(r.low_v for r in rig.ao_ranges), ao_lsb_v=tuple(r.lsb_v for r in rig.ao_ranges),
-            overflow=st.pending_overflow, underflow=rig.underflow, end=blk.end, reason=blk.reason)
+            overflow=st.pending_overflow, underflow=blk.underflow, end=blk.end, reason=blk.reason)
         arrays = [blk.ai_codes, blk.ao_codes]
         frames = wire.encode(wire.with_arrays(hdr, arrays), arrays)
         try:

@@ -295,3 +295,61 @@ def test_myrio_daq_gets_the_amplifier_gain_from_the_rig_config(monkeypatch: pyte
     with pytest.raises(NotConnected):
         connect_devices(cfg, sim_control=False)
     assert seen["amplifier_gain_v_per_v"] == 15.0
+
+
+# -- 6. a final-aware DAQ is told where loading stops -------------------------------------------
+
+
+class _FinalAwareDaq(FakeDaq):
+    """Like the twin server: an appended waveform that runs out is an underflow unless its last
+    load was marked final (load_waveform(final=True))."""
+
+    load_marks_final = True
+
+    def __init__(self, base: FakeDaq) -> None:
+        self.__dict__.update(base.__dict__)
+        self.final = False
+        self.loads: list[tuple[int, bool]] = []  # (samples loaded after it, final)
+
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
+        super().load_waveform(ao_v, append)
+        self.final = final
+        self.loads.append((len(self.waveform), final))
+
+    def read_block(self, timeout_s: float = 1.0) -> AiBlock | None:
+        blk = super().read_block(timeout_s)
+        if blk is not None and not self.playing and blk.n_samples:
+            blk.underflow = self.appended and not self.final
+        return blk
+
+
+def test_the_last_load_is_marked_final_and_the_run_completes(tmp_path: Path) -> None:
+    rig = make_fake_rig()
+    daq = _with_daq(rig, _FinalAwareDaq(rig.daq)).daq
+    proto = Sine(frequency_hz=100, cycles=200, sample_rate_hz=RATE)  # 40 000 samples
+    res = _engine(rig, tmp_path, lead_s=0.01, block_samples=200).run(proto)  # forces appends
+    assert res.status == "complete", res.abort_reason
+    n = proto.compile().n_samples
+    assert len(daq.loads) > 2 and daq.loads[-1] == (n, True)
+    assert not any(final for _, final in daq.loads[:-1])
+    assert not [e for e in read_run(res.file).events if e["kind"] == "gap"]
+
+
+def test_a_pause_boundary_load_is_marked_final_and_resume_loses_nothing(tmp_path: Path) -> None:
+    rig = make_fake_rig()
+    daq = _with_daq(rig, _FinalAwareDaq(rig.daq)).daq
+    proto = Staircase(dwell_s=0.05, sample_rate_hz=RATE)
+    compiled = proto.compile()
+    handle = _engine(rig, tmp_path, lead_s=0.01, block_samples=200).start(proto)
+    handle.subscribe(lambda b: handle.pause() if b.first_sample_index == 0 else None)
+    try:
+        assert _wait_for(lambda: handle.progress().state == "paused")
+    finally:
+        handle.resume()
+        res = handle.wait(30)
+    assert res.status == "complete", res.abort_reason
+    boundaries = {s.start_index for s in compiled.segments}
+    finals = [loaded for loaded, final in daq.loads if final]
+    assert finals[-1] == compiled.n_samples and finals[0] in boundaries and len(finals) == 2
+    rec = read_run(res.file)
+    assert rec.data["sample_index"].tolist() == list(range(compiled.n_samples))
