@@ -11,20 +11,26 @@ What a run does, in order:
 2. compile the protocol at its sample rate; PZT V → AO V by dividing by the amplifier gain,
    refused outside the AO channel's range (never clipped).
 3. configure the DAQ, enable the amplifier, open the record (app.recorder.RunRecorder) and the
-   separation detector (app.detection.make_detector).
+   separation detector (app.detection.make_detector; it is told the sensor's range ends, so it
+   skips clipped samples).
 4. stream: the AO waveform is loaded ahead of playback by `lead_s` (load_waveform(append=True)),
    the DAQ plays it hardware-timed, and every AiBlock is converted (sensor V → µm, monitor V →
    amplifier V) and fanned out to the recorder, the detector, the live subscribers and an
    in-memory copy for the analysis at the end.
 5. pause/resume between segments: on pause, loading stops at the next segment boundary; the DAQ
-   plays up to it and holds the output; resume loads from there and starts at that sample index.
+   plays up to it and holds the output (the recorder is polled meanwhile, so buffered rows reach
+   the file); resume loads from there and starts at that sample index. A DAQ that takes it (the
+   twin) gets the load that ends at the limit marked final, so its end is not an underflow.
 6. stop safely on abort, emergency stop, sensor over-range, amplifier trip (polled between
-   blocks at `amplifier_poll_hz`), a stalled stream (read_block timeout) or, by config, a
-   sample-index gap or a detected separation: daq.safe_stop ramps the output to 0 V within the
-   slew limit and the record says why (status "aborted" with the reason).
+   blocks at `amplifier_poll_hz`), a stalled stream (read_block timeout), any DeviceError from a
+   device or sim control mid-run, or, by config, a sample-index gap or a detected separation:
+   daq.safe_stop ramps the output to 0 V within the slew limit and the record says why (status
+   "aborted" with the reason). With the DAQ link lost, the amplifier is disabled and the reason
+   says the rig's watchdog ramps the output.
 7. analysis (app.analysis.analyze) on the run's data, into the record and RunResult.results; on
-   the simulated rig, the ground truth (contact per sample, true preload) goes to the record's
-   sim group only — never to the detector or the analysis.
+   the simulated rig, the ground truth (contact per sample, the true preload sim control had in
+   force when the run started) goes to the record's sim group only — never to the detector or
+   the analysis. docs/experiments.md describes all of this for users.
 """
 
 from __future__ import annotations
