@@ -39,7 +39,7 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -335,8 +335,12 @@ class RunEngine:
         return self._handle is not None and not self._handle.done
 
     def start(self, protocol: Any, *, operator_step: Callable[[OperatorStep], bool] | None = None,
-              metadata: dict[str, Any] | None = None) -> RunHandle:
+              metadata: dict[str, Any] | None = None,
+              subscribers: Sequence[Callable[[LiveBlock], None]] = ()) -> RunHandle:
         """Start a protocol (or campaign) in a worker thread and return its handle.
+
+        subscribers are attached before the worker starts, so they see every block from the
+        first (RunHandle.subscribe after start may miss the first few).
 
         Raises RunRefused if the checks refuse it (single protocols; a campaign checks each run
         before it starts) and RuntimeError if a run is already going.
@@ -350,6 +354,8 @@ class RunEngine:
                     raise RunRefused(report, f"{protocol.label}: refused: {report.summary()}")
             self._estop.clear()
             handle = RunHandle(self, protocol, operator_step, dict(metadata or {}))
+            for callback in subscribers:
+                handle.subscribe(callback)
             self._handle = handle
         handle._thread.start()
         return handle
