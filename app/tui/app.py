@@ -488,11 +488,12 @@ class ConsoleApp(App[int]):
             if not ok:
                 return report, None
             try:
+                # the live view subscribes before the worker starts: it sees the first block
                 handle = self.backend.engine.start(protocol, operator_step=self._operator_step,
-                                                   metadata=metadata)
+                                                   metadata=metadata,
+                                                   subscribers=[self.live.push])
             except RunRefused as exc:
                 return exc.report or report, None
-            handle.subscribe(self.live.push)
             return report, handle
 
         self.run_worker(start, name="start", group="start", thread=True, exit_on_error=False)

@@ -275,10 +275,12 @@ class FakeEngine:
         return CheckReport(ok=True, items=items, min_preload_n=min_preload)
 
     def start(self, protocol: BaseModel, *, operator_step: Any = None,
-              metadata: dict[str, Any] | None = None) -> FakeHandle:
+              metadata: dict[str, Any] | None = None, subscribers: Any = ()) -> FakeHandle:
         self.runs += 1
         self.session.amplifier.enable()
         h = FakeHandle(self, protocol, operator_step)
+        for callback in subscribers:
+            h.subscribe(callback)
         self.handles.append(h)
         return h
 
