@@ -85,7 +85,7 @@ class DetectorConfig(BaseModel):
         default=True, description="use the calibrated model with the contact held closed as evidence"
     )
     reference_observer_tau_s: float = Field(
-        default=2e-3, ge=1e-4, le=10.0,
+        default=0.5e-3, ge=1e-4, le=10.0,
         description="time constant of the observer keeping the reference on the measured path, s",
     )
     reference_timing_floor: float = Field(
@@ -107,6 +107,36 @@ class DetectorConfig(BaseModel):
     reference_stat_gate: float = Field(
         default=2.0, ge=1.0, le=100.0,
         description="the reference residual is clipped at this many σ in its variance estimate",
+    )
+    shadow_pzt: bool = Field(
+        default=False,
+        description="start the gap observer's PZT from its free motion since the change point "
+        "(a shadow PZT snapped to the reference while it agrees), not from the held contact",
+    )
+    shadow_max_s: float = Field(
+        default=1e-3, ge=0.0, le=0.1,
+        description="the shadow PZT is used only if it has run free at most this long, s",
+    )
+    reference_velocity_gain: float = Field(
+        default=1.0, ge=0.0, le=4.0,
+        description="the reference observer's velocity gain, as c in L2 = c·g²·f_s (g: its "
+        "position gain per step; 0: positions only)",
+    )
+    gap_through_sensor_filter: bool = Field(
+        default=True,
+        description="the gap observer compares the measured stage with the PZT end passed "
+        "through the same sensor filter and averaged over the same raw samples",
+    )
+    hold_until_confirmed: bool = Field(
+        default=True,
+        description="keep the reference's contact held through an alarm until the gap observer "
+        "(a shadow PZT flying free from the alarm) confirms it; an unconfirmed alarm then "
+        "leaves the reference untouched instead of resyncing it",
+    )
+    resync_at_close: bool = Field(
+        default=False,
+        description="restart the held-contact reference the moment the gap observer's gap "
+        "closes (the free PZT's state at re-contact), not after the quiet time",
     )
     confirm_gap_um: float = Field(
         default=3.0, ge=0.0, le=100.0,
@@ -205,6 +235,12 @@ class StreamingDetector:
         c[K.C_CONFIRM_GAP] = cfg.confirm_gap_um
         c[K.C_FREE_TRUST] = round(cfg.free_pzt_trust_s * fs_d)
         c[K.C_REF_STAT_GATE] = cfg.reference_stat_gate
+        c[K.C_SHADOW_ON] = 1.0 if cfg.shadow_pzt else 0.0
+        c[K.C_CLOSE_RESYNC] = 1.0 if cfg.resync_at_close else 0.0
+        c[K.C_SHADOW_MAX] = round(cfg.shadow_max_s * fs_d)
+        c[K.C_REF_VGAIN] = cfg.reference_velocity_gain
+        c[K.C_GAP_FILTERED] = 1.0 if cfg.gap_through_sensor_filter else 0.0
+        c[K.C_HOLD] = 1.0 if cfg.hold_until_confirmed else 0.0
         self.notes: list[str] = []
         self._ref_arrays = self._build_reference(context, cfg, fs_d, c)
         arx = cfg.use_arx_evidence
@@ -280,7 +316,9 @@ class StreamingDetector:
         q[: ref.state.shape[0]] = ref.state
         q[K.F_S2] = 0.1**2
         c[K.C_REF_ON] = 1.0
-        return (ref.params, q, ref.plays, ref.thresholds_v, ref.weights)
+        params = ref.params.copy()
+        params[K.R_GAP_SHADOW] = 1.0 if cfg.hold_until_confirmed else 0.0
+        return (params, q, ref.plays, ref.thresholds_v, ref.weights)
 
     # -- helpers ---------------------------------------------------------------------------
     def _time_of_step(self, k: float) -> float:

@@ -73,7 +73,10 @@ S_DISCARDED = 38  # alarms the gap observer did not confirm
 S_REF_ACC_V = 39  # reference input accumulator (V) and count
 S_REF_ACC_N = 40
 S_REF_OUT = 41  # the reference's latest output, µm
-N_STATE = 44
+S_EV_CLOSED = 42  # 1 once the gap observer saw the gap close (the reference resynced there)
+S_ACC_PZT = 43  # sum of the PZT end's sensor-filtered output over the decimation group, µm
+S_PZT_AVG = 44  # ... its mean over the last complete group, µm
+N_STATE = 46
 
 # Indices into the float config vector `cfg`.
 C_D = 0  # decimation factor
@@ -115,7 +118,13 @@ C_CONFIRM_GAP = 35  # gap (µm) the gap observer must see before an alarm is rep
 C_REF_GROUP = 36  # raw samples per reference step
 C_FREE_TRUST = 37  # events shorter than this (steps) resync on the free PZT's state
 C_REF_STAT_GATE = 38  # clip of the reference residual in its variance estimate (σ units)
-N_CFG = 40
+C_SHADOW_ON = 39  # 1: the gap observer starts from the shadow PZT (free since the change point)
+C_CLOSE_RESYNC = 40  # 1: the reference resyncs the moment the gap closes (not after the quiet)
+C_SHADOW_MAX = 41  # the shadow PZT is used only if it has been free at most this many steps
+C_REF_VGAIN = 42  # the reference observer's velocity gain factor
+C_GAP_FILTERED = 43  # 1: the gap compares the PZT end through the sensor filter, group-averaged
+C_HOLD = 44  # 1: the reference stays held until an alarm is confirmed (the gap uses the shadow)
+N_CFG = 46
 
 # The reference's statistics live after its mechanical state (app/detection/reference.py uses
 # indices 0..4).
@@ -140,10 +149,16 @@ N_OUT = 8
 # to this file, so everything run_block calls lives here and reads only constants defined here.
 # ------------------------------------------------------------------------------------------------
 R_DT, R_NSUB, R_D, R_LIN, R_HREF, R_KP, R_MP, R_CP, R_KC, R_ALPHA = range(10)
-R_M, R_CS, R_K1, R_K2, R_KS, R_FF, R_VF, R_BASE, R_LEVER, R_XREF, R_ASENS = range(10, 21)
-N_RPAR = 21
-Q_UP, Q_VP, Q_US, Q_VS, Q_Y = range(5)
-N_RSTATE = 5
+R_M, R_CS, R_K1, R_K2, R_KS, R_FF, R_VF, R_BASE, R_LEVER, R_XREF, R_ASENS, R_BSENS = range(10, 22)
+R_GAP_SHADOW = 22  # not the model's: 1 when the gap observer's PZT is the shadow PZT (detector)
+N_RPAR = 23
+Q_UP, Q_VP, Q_US, Q_VS, Q_Y, Q_XPREV = range(6)
+N_RSTATE = 6
+# The shadow PZT (free, no contact force), snapped to the reference's PZT while the reference
+# agrees with the measurement: at an alarm it holds the PZT's free motion since the change point.
+Q_SUP, Q_SVP = 6, 7
+# The PZT end seen through the sensor's filter (as the stage is), for the gap observer.
+Q_PY, Q_PXPREV = 9, 10
 
 
 @njit(cache=True)
@@ -172,6 +187,9 @@ def reference_step(v_amp: float, p: np.ndarray, q: np.ndarray, z: np.ndarray, r:
     m_s, cs, k1, k2, ks = p[R_M], p[R_CS], p[R_K1], p[R_K2], p[R_KS]
     ff, vf, base = p[R_FF], p[R_VF], p[R_BASE]
     for _ in range(int(p[R_NSUB])):
+        # Shadow PZT, free: m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p (implicit damping).
+        q[Q_SVP] = (mp * q[Q_SVP] / dt + kp * (base + x0 - q[Q_SUP])) / (mp / dt + cp)
+        q[Q_SUP] += q[Q_SVP] * dt
         if free_pzt:
             v_p = (mp * v_p / dt + kp * (base + x0 - u_p)) / (mp / dt + cp)
             u_p += v_p * dt
@@ -183,19 +201,31 @@ def reference_step(v_amp: float, p: np.ndarray, q: np.ndarray, z: np.ndarray, r:
         spring = k1 * u_s + k2 * u_s * abs(u_s)
         if u_s > 0.0:
             spring += ks * u_s * math.sqrt(u_s)
-        th = math.tanh(v_s / vf)
-        dfr = ff * (1.0 - th * th) / vf
-        v_s = (m_s * v_s / dt + fc - spring - ff * th + dfr * v_s) / (m_s / dt + cs + dfr)
+        # Smoothed Coulomb friction f(v) = F_f·v/(|v| + v_f), linearised about v and taken
+        # implicitly (as the model does): v' = (m/dt·v + F − f(v) + f'(v)·v)/(m/dt + c_s + f'(v)),
+        # f'(v) = F_f·v_f/(|v| + v_f)².
+        qf = abs(v_s) + vf
+        qf2 = qf * qf
+        v_s = ((m_s / dt * v_s + fc - spring) * qf2 - ff * v_s * qf + ff * vf * v_s) / (
+            (m_s / dt + cs) * qf2 + ff * vf)
         u_p += v_p * dt
         u_s += v_s * dt
     q[Q_UP], q[Q_VP], q[Q_US], q[Q_VS] = u_p, v_p, u_s, v_s
     x_out = p[R_LEVER] * (u_s - p[R_XREF]) * 1e6
-    q[Q_Y] += (x_out - q[Q_Y]) * p[R_ASENS]
+    # Sensor: first-order low-pass, exact for an input linear between samples (first-order
+    # hold): y += (x_prev − y)·a + (x − x_prev)·b, as the model's sensor.
+    q[Q_Y] += (q[Q_XPREV] - q[Q_Y]) * p[R_ASENS] + (x_out - q[Q_XPREV]) * p[R_BSENS]
+    q[Q_XPREV] = x_out
+    # The PZT end through the same filter: the gap observer compares like with like.
+    x_pzt = p[R_LEVER] * ((q[Q_SUP] if p[R_GAP_SHADOW] > 0.5 else u_p) - p[R_XREF]) * 1e6
+    q[Q_PY] += (q[Q_PXPREV] - q[Q_PY]) * p[R_ASENS] + (x_pzt - q[Q_PXPREV]) * p[R_BSENS]
+    q[Q_PXPREV] = x_pzt
     return q[Q_Y]
 
 
 @njit(cache=True)
-def reference_nudge(p: np.ndarray, q: np.ndarray, error_um: float, gain: float) -> None:  # pragma: no cover
+def reference_nudge(p: np.ndarray, q: np.ndarray, error_um: float, gain: float,
+                    vgain_per_s: float) -> None:  # pragma: no cover
     """Observer correction: move both bodies (the contact unchanged) by gain × the output error.
 
     Keeps the reference on the measured path while in contact, so calibration and preload
@@ -204,7 +234,13 @@ def reference_nudge(p: np.ndarray, q: np.ndarray, error_um: float, gain: float) 
     du = gain * error_um * 1e-6 / p[R_LEVER]
     q[Q_US] += du
     q[Q_UP] += du
+    # and both velocities (a second-order observer: a velocity error left by a resync would
+    # otherwise ring on at the coupled mode and re-emerge once the position gain drops)
+    dv = vgain_per_s * error_um * 1e-6 / p[R_LEVER]
+    q[Q_VS] += dv
+    q[Q_VP] += dv
     q[Q_Y] += gain * error_um
+    q[Q_XPREV] += gain * error_um
 
 
 @njit(cache=True)
@@ -222,6 +258,7 @@ def reference_resync(p: np.ndarray, q: np.ndarray, z: np.ndarray, w: np.ndarray,
     q[Q_US] = u_s
     q[Q_VS] = v_s
     q[Q_Y] = y_um
+    q[Q_XPREV] = y_um
     if trust_free_pzt:
         if q[Q_UP] < u_s:
             q[Q_UP] = u_s  # the contact is closed again: no gap left
@@ -327,6 +364,16 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
                          * np.sqrt(max(rq[F_S2], cfg[C_S2_FLOOR]) + rel_ref * rel_ref))
         if s_ref <= 1.0:
             st[S_REF_LAST_OK] = k  # change-point estimate: the reference last agreed here
+            if st[S_IN_EVENT] < 0.5 and cfg[C_HOLD] < 0.5:
+                # the shadow PZT restarts from the held-contact PZT here
+                rq[Q_SUP] = rq[Q_UP]
+                rq[Q_SVP] = rq[Q_VP]
+        if cfg[C_HOLD] > 0.5 and st[S_IN_EVENT] < 0.5:
+            # Outside events the shadow PZT (the gap observer's) is the held-contact PZT; during
+            # an alarm it flies free from there while the reference itself stays held until
+            # the alarm is confirmed (an unconfirmed alarm then leaves the reference intact).
+            rq[Q_SUP] = rq[Q_UP]
+            rq[Q_SVP] = rq[Q_VP]
         if st[S_IN_EVENT] < 0.5 and not sat:
             # After an event (cooldown) the reference re-acquires the measured path fast, and
             # the cooldown lasts until it has (bounded by C_REARM_MAX steps).
@@ -336,7 +383,9 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
                 if abs(s_ref) > cfg[C_H_END] and st[S_REARM] < cfg[C_REARM_MAX]:
                     st[S_COOLDOWN] = max(st[S_COOLDOWN], 2.0)
                 st[S_REARM] += 1.0
-            reference_nudge(rp, rq, e_ref, gain)
+            # velocity gain L2 = c·g²·f_s (c = C_REF_VGAIN; c = 1/4 with L1 = g: the error's
+            # double-integrator dynamics critically damped)
+            reference_nudge(rp, rq, e_ref, gain, cfg[C_REF_VGAIN] * gain * gain * cfg[C_FS_D])
     # 4. leaky integrals of the standardised innovation (one-sided evidence)
     leak = cfg[C_LEAK]
     vv = leak * st[S_V] + eps
@@ -364,6 +413,8 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             trace[t_i, 8] = e_ref
             trace[t_i, 9] = s_ref
             trace[t_i, 10] = y_ref
+            if ref_on:
+                trace[t_i, 6] = st[S_PZT_AVG]  # PZT end through the sensor filter, µm
     in_event = st[S_IN_EVENT] > 0.5
     # A step with the sensor at a rail carries no information: no alarm, no learning, and the
     # evidence integrators restart once the sensor is back in range.
@@ -400,10 +451,24 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         if ref_on:
             # Gap observer: the PZT end moves freely (reference_step, free_pzt) while the stage
             # is where the sensor puts it; the event lasts while the stage is beyond the PZT.
-            gap_um = y_level - rp[R_LEVER] * (rq[Q_UP] - rp[R_XREF]) * 1e6
-            if gap_um > st[S_EV_MAX_GAP]:
-                st[S_EV_MAX_GAP] = gap_um
-            active = gap_um > 0.0
+            active = False
+            if st[S_EV_CLOSED] < 0.5:
+                # stage (measured) − PZT end, both through the sensor's filter and averaged
+                # over the same raw samples
+                gap_um = y_level - st[S_PZT_AVG]
+                if cfg[C_GAP_FILTERED] < 0.5:
+                    u_gap = rq[Q_SUP] if cfg[C_HOLD] > 0.5 else rq[Q_UP]
+                    gap_um = y_level - rp[R_LEVER] * (u_gap - rp[R_XREF]) * 1e6
+                if gap_um > st[S_EV_MAX_GAP]:
+                    st[S_EV_MAX_GAP] = gap_um
+                active = gap_um > 0.0
+                if (not active and st[S_EV_MAX_GAP] > 0.0 and cfg[C_CLOSE_RESYNC] > 0.5
+                        and (st[S_EV_CONFIRMED] > 0.5 or cfg[C_HOLD] < 0.5)):
+                    # Re-contact: the gap opened and has closed. Restart the held contact now,
+                    # the stage at the measurement and the PZT where its free flight took it
+                    # (waiting for the quiet time would let the free PZT fly on into the stage).
+                    reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D], True)
+                    st[S_EV_CLOSED] = 1.0
         else:
             active = abs(eps) > cfg[C_H_END]
         if active:
@@ -415,6 +480,11 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         # the stage really is beyond the PZT end (a reference mismatch alone is not enough).
         if st[S_EV_CONFIRMED] < 0.5 and st[S_EV_MAX_GAP] > cfg[C_CONFIRM_GAP]:
             st[S_EV_CONFIRMED] = 1.0
+            if cfg[C_HOLD] > 0.5:
+                # a real separation: the reference's PZT flies free from here, where the
+                # shadow's free flight since the alarm took it
+                rq[Q_UP] = rq[Q_SUP]
+                rq[Q_VP] = rq[Q_SVP]
             st[S_EV_ALARM_K] = k
             row = n_out
             out[row, O_KIND] = 1.0
@@ -443,9 +513,13 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
             st[S_IN_EVENT] = 0.0
             st[S_V] = 0.0
             st[S_G] = 0.0
-            if ref_on:
+            resync = ref_on and st[S_EV_CLOSED] < 0.5
+            if cfg[C_HOLD] > 0.5 and st[S_EV_CONFIRMED] < 0.5:
+                resync = False  # the reference stayed held through the unconfirmed alarm
+            if resync:
                 reference_resync(rp, rq, rz, rw, v, y_level, dy * cfg[C_FS_D],
                                  st[S_EV_STEPS] < cfg[C_FREE_TRUST])
+            st[S_EV_CLOSED] = 0.0
             st[S_LAST_NONPOS] = k
             st[S_COOLDOWN] = cfg[C_COOLDOWN]
             st[S_REARM] = 0.0
@@ -465,6 +539,12 @@ def _step(y, v, sat, st, cfg, yh, vh, sh, radii, play, theta, p_mat, phi, pphi, 
         if ref_on:
             st[S_EV_MAX_GAP] = 0.0
             st[S_EV_CONFIRMED] = 0.0  # reported once the gap observer confirms it
+            st[S_EV_CLOSED] = 0.0
+            # The gap observer's PZT: where its free motion since the change point took it
+            # (the held-contact PZT was dragged along with the stage until the alarm).
+            if cfg[C_SHADOW_ON] > 0.5 and k - st[S_REF_LAST_OK] <= cfg[C_SHADOW_MAX]:
+                rq[Q_UP] = rq[Q_SUP]
+                rq[Q_VP] = rq[Q_SVP]
         else:
             st[S_EV_CONFIRMED] = 1.0
             row = n_out
@@ -560,10 +640,14 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
             st[S_REF_ACC_N] += 1.0
             if st[S_REF_ACC_N] >= cfg[C_REF_GROUP]:
                 st[S_REF_OUT] = reference_step(st[S_REF_ACC_V] / st[S_REF_ACC_N], rp, rq, rz, rr,
-                                               rw, st[S_IN_EVENT] > 0.5)
+                                               rw, st[S_IN_EVENT] > 0.5
+                                               and st[S_EV_CLOSED] < 0.5
+                                               and (st[S_EV_CONFIRMED] > 0.5
+                                                    or cfg[C_HOLD] < 0.5))
                 st[S_REF_ACC_V] = 0.0
                 st[S_REF_ACC_N] = 0.0
             st[S_ACC_REF] += st[S_REF_OUT]
+            st[S_ACC_PZT] += rq[Q_PY]
         if y_raw[i] <= cfg[C_Y_LOW] or y_raw[i] >= cfg[C_Y_HIGH]:
             st[S_ACC_SAT] += 1.0
         if st[S_ACC_N] >= d:
@@ -571,6 +655,8 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
             st[S_ACC_SAT] = 0.0
             y_ref = st[S_ACC_REF] / st[S_ACC_N]
             st[S_ACC_REF] = 0.0
+            st[S_PZT_AVG] = st[S_ACC_PZT] / st[S_ACC_N]
+            st[S_ACC_PZT] = 0.0
             y = st[S_ACC_Y] / st[S_ACC_N]
             v = st[S_ACC_V] / st[S_ACC_N]
             st[S_ACC_Y] = 0.0

@@ -16,9 +16,10 @@ kernel.py: reference_step) mirror sim_device/model/kernel.py except the contact:
     F_c = k_c·δ + k_c·α·|δ|·δ̇,  δ = u_p − u_s     (no max(0, ·): the contact is held closed;
                                                     the damping stays dissipative when pulling)
     m_p·ü_p = k_p·(b + x0 − u_p) − c_p·u̇_p − F_c
-    M·ü_s  = F_c − (k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5) − c_s·u̇_s − F_f·tanh(u̇_s/v_f)
-    y = lever·(u_s − x_p), through the sensor's first-order bandwidth.
-The model engineer owns those equations: tests/detection/test_reference.py checks that this
+    M·ü_s  = F_c − (k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5) − c_s·u̇_s − F_f·u̇_s/(|u̇_s| + v_f)
+    x = lever·(u_s − x_ref); the sensor: first-order low-pass, first-order-hold discretised,
+        y += (x_prev − y)·a + (x − x_prev)·b.
+The model engineer owns those equations: tests/detection/test_on_the_model.py checks that this
 mirror tracks the model sample for sample while in contact, so a change there is caught.
 """
 
@@ -37,7 +38,7 @@ _FROM_MODEL = {
     "P_KP": K.R_KP, "P_MP": K.R_MP, "P_CP": K.R_CP, "P_KC": K.R_KC, "P_ALPHA": K.R_ALPHA,
     "P_M": K.R_M, "P_CS": K.R_CS, "P_K1": K.R_K1, "P_K2": K.R_K2, "P_KS": K.R_KS,
     "P_FF": K.R_FF, "P_VF": K.R_VF, "P_BASE": K.R_BASE, "P_LEVER": K.R_LEVER,
-    "P_XREF": K.R_XREF, "P_ASENS": K.R_ASENS,
+    "P_XREF": K.R_XREF, "P_ASENS": K.R_ASENS, "P_BSENS": K.R_BSENS,
 }
 _STATE_FROM_MODEL = {"S_UP": K.Q_UP, "S_VP": K.Q_VP, "S_US": K.Q_US, "S_VS": K.Q_VS}
 
@@ -63,11 +64,16 @@ class HeldContactReference:
         self.params = np.zeros(K.N_RPAR)
         for name, mine in _FROM_MODEL.items():
             self.params[mine] = model._p[getattr(model_kernel, name)]
-        self.state = np.zeros(K.N_RSTATE)
+        # the whole state vector reference_step writes (mechanics, sensor, shadow PZT, filter)
+        self.state = np.zeros(K.N_REF_STATE)
         for name, mine in _STATE_FROM_MODEL.items():
             self.state[mine] = model._s[getattr(model_kernel, name)]
         self.state[K.Q_Y] = (self.params[K.R_LEVER]
                              * (self.state[K.Q_US] - self.params[K.R_XREF]) * 1e6)
+        self.state[K.Q_XPREV] = self.state[K.Q_Y]
+        self.state[K.Q_SUP] = self.state[K.Q_UP]
+        pzt_um = self.params[K.R_LEVER] * (self.state[K.Q_UP] - self.params[K.R_XREF]) * 1e6
+        self.state[K.Q_PY] = self.state[K.Q_PXPREV] = pzt_um  # the PZT end through the filter
         self.plays = np.ascontiguousarray(model._z, dtype=np.float64).copy()
         self.thresholds_v = np.ascontiguousarray(model._r, dtype=np.float64).copy()
         self.weights = np.ascontiguousarray(model._w, dtype=np.float64).copy()
