@@ -139,7 +139,7 @@ class DetectorConfig(BaseModel):
         "closes (the free PZT's state at re-contact), not after the quiet time",
     )
     confirm_gap_um: float = Field(
-        default=3.0, ge=0.0, le=100.0,
+        default=2.0, ge=0.0, le=100.0,
         description="gap (output µm) the gap observer must see before an alarm is reported",
     )
     stage_path: str | None = Field(default=None, description="model config (default configs/stage.toml)")

@@ -39,11 +39,25 @@ def test_held_contact_reference_tracks_the_model_while_in_contact(factory) -> No
     ref = load_reference(FS, 7.0, 10.0)
     y_ref = np.array([reference_step(v, ref.params, ref.state, ref.plays, ref.thresholds_v,
                                      ref.weights, False) for v in out.amplifier_v])
-    # The reference holds each measured voltage over its sample (the model slews inside it):
-    # about 1 % of the step's motion at the edges, far below any separation's signature.
+    # Same equations (friction F_f·v/(|v|+v_f), first-order-hold sensor), the model's own
+    # amplifier output as the drive and the true preload: the mirror is exact to rounding.
     err = y_ref - out.sensor_um
-    assert np.max(np.abs(err)) < 0.5 and np.sqrt(np.mean(err**2)) < 0.1  # µm
+    assert np.max(np.abs(err)) < 1e-6  # µm
     assert np.ptp(out.sensor_um) > 20.0
+
+
+def test_held_contact_reference_departs_from_the_model_when_it_separates(factory) -> None:  # type: ignore[no-untyped-def]
+    # The paper's square at 0.5 N separates: there the held contact must no longer match.
+    case = Case("square", 20.0, 50.0, 50.0, 0.5, 7.0, 0.0, 1, 1, "t")
+    out = factory(case, FS).advance(waveform_v(case, FS) / 20.0)
+    assert not out.contact.all()
+    ref = load_reference(FS, 7.0, 0.5)
+    y_ref = np.array([reference_step(v, ref.params, ref.state, ref.plays, ref.thresholds_v,
+                                     ref.weights, False) for v in out.amplifier_v])
+    err = np.abs(y_ref - out.sensor_um)
+    first_free = int(np.argmin(out.contact))
+    assert err[:first_free].max() < 1e-6  # in contact: exact
+    assert err[first_free:].max() > 5.0  # µm: the free flight leaves the held contact
 
 
 def _run(case: Case, factory):  # type: ignore[no-untyped-def]
