@@ -124,7 +124,7 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
         try:
             daq.configure(AcquisitionConfig(rate, ("ao0",), AI_CHANNELS, bs))
             loaded = min(n_total, int((LEAD_S + CHUNK_S) * rate))
-            daq.load_waveform(_ao_chunk(0, loaded, rate))
+            daq.load_waveform(_ao_chunk(0, loaded, rate), final=loaded >= n_total)
             daq.start()
             t0 = time.monotonic()
             blocks = overflow_blocks = 0
@@ -135,7 +135,9 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
                 played = (now - t0) * rate
                 if loaded < n_total and loaded - played < LEAD_S * rate:
                     k = min(n_total - loaded, int(CHUNK_S * rate))
-                    daq.load_waveform(_ao_chunk(loaded, k, rate), append=True)
+                    # final on the last chunk: its end is the intended end, not an AO underflow
+                    daq.load_waveform(_ao_chunk(loaded, k, rate), append=True,
+                                      final=loaded + k >= n_total)
                     loaded += k
                 try:
                     blk = daq.read_block(timeout_s=5.0)
