@@ -618,8 +618,10 @@ def run_block(y_raw, v_raw, st, cfg, yh, vh, sh, radii, play, theta, p_mat, out,
               rz, rr, rw):  # pragma: no cover
     """Walk one block of raw samples; return the number of event rows written into `out`.
 
-    trace: (n_steps, 8) array filled with e, ε, v/σ_v, g/σ_g, Δy, Δŷ, r_oe, r_oe score per
-    decimated step when it has rows (diagnostics); pass a (0, 8) array otherwise.
+    trace: (n_steps, 8 or 11) array filled with e, ε, v/σ_v, g/σ_g, Δy, Δŷ, r_oe (with the
+    reference on: the gap observer's PZT end through the sensor filter, µm), r_oe score and, with
+    11 columns, the reference's residual, score and output per decimated step when it has rows
+    (diagnostics); pass a (0, 8) array otherwise.
     """
     d = cfg[C_D]
     na = int(cfg[C_NA])
