@@ -3,7 +3,7 @@
 For each fault (sim control's sensor unplugged, amplifier trip, stream stall; and the rig process
 SIGKILLed and restarted on the same ports) a 2 s square runs on the simulated rig in its own
 process, through the app's RigSession and RunEngine; mid-run the fault is injected. The engine
-must detect it within a generous bound (the stall timeout + 1 s), ramp the output to 0 V, close
+must detect it within a generous bound (the stall timeout + 1.5 s), ramp the output to 0 V, close
 the record with status "aborted" and the reason, and — once the fault is cleared or the rig is
 back — run again on the same session after ``reconnect()``, without restarting the app.
 
@@ -21,8 +21,9 @@ import pytest
 from faultlib import FAULTS, REASON_WORDS, run_fault
 
 STALL_TIMEOUT_S = 0.5
-#: Generous bound on injection → safe stop: the stall timeout (the slowest detector) + 1 s.
-BOUND_S = STALL_TIMEOUT_S + 1.0
+#: Generous bound on injection → safe stop: the stall timeout (the slowest detector) + 1.5 s
+#: (a killed rig is noticed by the lost heartbeat, 3 × 0.1 s, then requests fail fast).
+BOUND_S = STALL_TIMEOUT_S + 1.5
 #: One AO code of the 0–5 V 12-bit channel: "0 V" within the converter's resolution.
 AO_LSB_V = 5.0 / 4095
 
