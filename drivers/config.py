@@ -16,6 +16,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import zmq.auth
 from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -427,3 +428,31 @@ def rig_config_from_dict(data: Mapping[str, Any], source: str = "<dict>") -> Rig
         return RigConfig.model_validate(dict(data))
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, RigConfig, source)) from None
+
+
+def load_curve_keys(config: RigConfig) -> tuple[bytes, bytes, set[bytes]] | None:
+    """(server public, server secret, allowed client public keys) from [security], or None when
+    not configured; shared by the simulated rig's server and the myRIO service."""
+    sec = config.security
+    keys_dir = sec.keys_path()
+    if keys_dir is None:
+        return None
+    secret_file = keys_dir / f"{sec.server_key}.key_secret"
+    try:
+        public, secret = zmq.auth.load_certificate(str(secret_file))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"security.server_key: cannot load {secret_file}: {exc}") from None
+    if secret is None:
+        raise ConfigError(f"security.server_key: {secret_file} holds no secret key")
+    if not sec.allowed_clients:
+        raise ConfigError("security.allowed_clients: Value of [] is not allowed: CurveZMQ needs "
+                          "at least one allowed client public key")
+    allowed: set[bytes] = set()
+    for name in sec.allowed_clients:
+        f = keys_dir / f"{name}.key"
+        try:
+            pub, _ = zmq.auth.load_certificate(str(f))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"security.allowed_clients: cannot load {f}: {exc}") from None
+        allowed.add(pub)
+    return public, secret, allowed

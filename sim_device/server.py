@@ -42,7 +42,13 @@ import zmq.utils.z85
 from zmq.auth.thread import ThreadAuthenticator
 
 from drivers import wire
-from drivers.config import ConfigError, EndpointsConfig, RigConfig, host_is_loopback
+from drivers.config import (
+    ConfigError,
+    EndpointsConfig,
+    RigConfig,
+    host_is_loopback,
+    load_curve_keys,
+)
 from drivers.errors import DeviceError
 from sim_device.rig import PlantFactory, RigBlock, SimRig
 from sim_device.twins.control import ControlTwin
@@ -106,33 +112,6 @@ class StreamStats:
 class SerialPort:
     twin: Any
     buffers: dict[bytes, bytearray] = field(default_factory=dict)
-
-
-def _load_curve(config: RigConfig) -> tuple[bytes, bytes, set[bytes]] | None:
-    """(server public, server secret, allowed client public keys) or None when not configured."""
-    sec = config.security
-    keys_dir = sec.keys_path()
-    if keys_dir is None:
-        return None
-    secret_file = keys_dir / f"{sec.server_key}.key_secret"
-    try:
-        public, secret = zmq.auth.load_certificate(str(secret_file))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"security.server_key: cannot load {secret_file}: {exc}") from None
-    if secret is None:
-        raise ConfigError(f"security.server_key: {secret_file} holds no secret key")
-    if not sec.allowed_clients:
-        raise ConfigError("security.allowed_clients: Value of [] is not allowed: CurveZMQ needs "
-                          "at least one allowed client public key")
-    allowed: set[bytes] = set()
-    for name in sec.allowed_clients:
-        f = keys_dir / f"{name}.key"
-        try:
-            pub, _ = zmq.auth.load_certificate(str(f))
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"security.allowed_clients: cannot load {f}: {exc}") from None
-        allowed.add(pub)
-    return public, secret, allowed
 
 
 class _AllowList:
@@ -223,7 +202,7 @@ class RigServer:
         """Create and bind every socket; return the endpoints actually bound."""
         cfg = self.config
         host = cfg.endpoints.host
-        curve = _load_curve(cfg)
+        curve = load_curve_keys(cfg)
         if not host_is_loopback(host) and curve is None:
             raise ConfigError(f"endpoints.host: Value of {host!r} is not a loopback address, and "
                               "binding beyond loopback needs CurveZMQ: set security.keys_dir "

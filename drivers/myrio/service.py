@@ -49,7 +49,13 @@ from pydantic import ValidationError
 from zmq.auth.thread import ThreadAuthenticator
 
 from drivers import wire
-from drivers.config import ConfigError, RigConfig, host_is_loopback, load_rig_config
+from drivers.config import (
+    ConfigError,
+    RigConfig,
+    host_is_loopback,
+    load_curve_keys,
+    load_rig_config,
+)
 from drivers.errors import DeviceError, LimitError, StreamError
 from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, Daq
 
@@ -144,7 +150,7 @@ class DaqService:
         """Connect the backend, bind `daq` and `daq_stream`; return the bound ports."""
         cfg = self.config
         host = cfg.endpoints.host
-        curve = load_curve(cfg)
+        curve = load_curve_keys(cfg)
         if not host_is_loopback(host) and curve is None:
             raise ConfigError(f"endpoints.host: Value of {host!r} is not a loopback address, and "
                               "binding beyond loopback needs CurveZMQ: set security.keys_dir and "
@@ -483,33 +489,6 @@ class _AllowList:
 
     def callback(self, domain: str, key: bytes) -> bool:
         return key in self.allowed
-
-
-def load_curve(config: RigConfig) -> tuple[bytes, bytes, set[bytes]] | None:
-    """(server public, server secret, allowed client keys) from [security], or None if unset."""
-    sec = config.security
-    keys_dir = sec.keys_path()
-    if keys_dir is None:
-        return None
-    secret_file = keys_dir / f"{sec.server_key}.key_secret"
-    try:
-        public, secret = zmq.auth.load_certificate(str(secret_file))
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"security.server_key: cannot load {secret_file}: {exc}") from None
-    if secret is None:
-        raise ConfigError(f"security.server_key: {secret_file} holds no secret key")
-    if not sec.allowed_clients:
-        raise ConfigError("security.allowed_clients: Value of [] is not allowed: CurveZMQ needs "
-                          "at least one allowed client public key")
-    allowed: set[bytes] = set()
-    for name in sec.allowed_clients:
-        f = keys_dir / f"{name}.key"
-        try:
-            pub, _ = zmq.auth.load_certificate(str(f))
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"security.allowed_clients: cannot load {f}: {exc}") from None
-        allowed.add(pub)
-    return public, secret, allowed
 
 
 def load_myrio_config(path: str | Path) -> Any:
