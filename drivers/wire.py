@@ -372,7 +372,8 @@ def decode(frames: Sequence[bytes | memoryview]) -> tuple[str, Message, list[np.
     if cls is None:
         raise WireError(E_UNKNOWN, f"unknown message type {name!r:.40}", _peek_id(raw_header))
     try:
-        header = cls.model_validate_json(raw_header)
+        # strict on the wire: "1" is not a version, 1.0 is not a request id, "true" is not a bool
+        header = cls.model_validate_json(raw_header, strict=True)
     except ValidationError as err:
         rid = _peek_id(raw_header)
         try:
