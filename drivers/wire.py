@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -441,3 +442,41 @@ def codes_to_volts_2d(codes: np.ndarray, low_v: Sequence[float], lsb_v: Sequence
     low = np.asarray(low_v, dtype=np.float64)
     lsb = np.asarray(lsb_v, dtype=np.float64)
     return low[None, :] + codes.astype(np.float64) * lsb[None, :]
+
+
+# ---------------------------------------------------------------- control lease ----------------
+@dataclass
+class Lease:
+    """The control lease: one controlling session per endpoint at a time.
+
+    It expires timeout_s after the holder's last request or heartbeat; others may watch. Shared by
+    every server that speaks this protocol (the simulated rig, the myRIO service).
+    """
+
+    timeout_s: float
+    holder: str = ""
+    last_seen: float = 0.0
+
+    def active(self, now: float) -> bool:
+        return bool(self.holder) and now - self.last_seen <= self.timeout_s
+
+    def claim(self, session: str, now: float) -> bool:
+        """Take or renew the lease for session if free, expired or already held; True if held."""
+        if not session:
+            return False
+        if self.holder == session or not self.active(now):
+            self.holder = session
+            self.last_seen = now
+            return True
+        return False
+
+    def touch(self, session: str, now: float) -> bool:
+        """Renew (never take) the lease; True if session holds it."""
+        if session and self.holder == session and self.active(now):
+            self.last_seen = now
+            return True
+        return False
+
+    def release(self, session: str) -> None:
+        if self.holder == session:
+            self.holder = ""

@@ -67,39 +67,6 @@ MAX_BLOCKS_PER_TURN = 16
 
 
 @dataclass
-class Lease:
-    """One controlling session per endpoint; expires timeout_s after its last request."""
-
-    timeout_s: float
-    holder: str = ""
-    last_seen: float = 0.0
-
-    def active(self, now: float) -> bool:
-        return bool(self.holder) and now - self.last_seen <= self.timeout_s
-
-    def claim(self, session: str, now: float) -> bool:
-        """Take or renew the lease for session if free, expired or already held; True if held."""
-        if not session:
-            return False
-        if self.holder == session or not self.active(now):
-            self.holder = session
-            self.last_seen = now
-            return True
-        return False
-
-    def touch(self, session: str, now: float) -> bool:
-        """Renew (never take) the lease; True if session holds it."""
-        if session and self.holder == session and self.active(now):
-            self.last_seen = now
-            return True
-        return False
-
-    def release(self, session: str) -> None:
-        if self.holder == session:
-            self.holder = ""
-
-
-@dataclass
 class StreamStats:
     blocks_sent: int = 0
     blocks_dropped: int = 0
@@ -156,7 +123,7 @@ class RigServer:
         self.rig = SimRig(config, plant_factory, amplifier=amplifier, torque=torque)
         self.twins: dict[str, Any] = {"daq": DaqTwin(self.rig), "sensor": SensorTwin(self.rig),
                                       "sim_control": ControlTwin(self.rig)}
-        self.leases = {n: Lease(config.watchdog.timeout_s) for n in self.twins}
+        self.leases = {n: wire.Lease(config.watchdog.timeout_s) for n in self.twins}
         self.serial: dict[str, SerialPort] = {}
         if amplifier is not None:
             self.serial["amplifier"] = SerialPort(amplifier)

@@ -69,32 +69,6 @@ STALL_S = 1.0
 
 
 @dataclass
-class Lease:
-    """One controlling session; expires timeout_s after its last request or heartbeat."""
-
-    timeout_s: float
-    holder: str = ""
-    last_seen: float = 0.0
-
-    def active(self, now: float) -> bool:
-        return bool(self.holder) and now - self.last_seen <= self.timeout_s
-
-    def claim(self, session: str, now: float) -> bool:
-        if not session:
-            return False
-        if self.holder == session or not self.active(now):
-            self.holder, self.last_seen = session, now
-            return True
-        return False
-
-    def touch(self, session: str, now: float) -> bool:
-        if session and self.holder == session and self.active(now):
-            self.last_seen = now
-            return True
-        return False
-
-
-@dataclass
 class Watchdog:
     trips: int = 0
     detected_after_s: float = 0.0
@@ -122,7 +96,7 @@ class DaqService:
         self._auth: ThreadAuthenticator | None = None
         self._socks: dict[str, zmq.Socket[Any]] = {}
         self._stop = threading.Event()
-        self.lease = Lease(config.watchdog.timeout_s)
+        self.lease = wire.Lease(config.watchdog.timeout_s)
         self.watchdog = Watchdog()
         self.acq = AcquisitionConfig(sample_rate_hz=config.sim.sample_rate_hz,
                                      ao_channels=tuple(config.daq.ao),
