@@ -2,7 +2,7 @@
 
 Source: Wang, Zheng, Sun, Chen, "Coupling and Preload Analysis of Piezoelectric Actuator and
 Nonlinear Stiffness Mechanism", Micromachines 2025, 16, 1024, doi 10.3390/mi16091024 (CC BY 4.0),
-as transcribed in /work/shared/spec/stage-model.md ("Calibration targets").
+as transcribed in the shared spec, spec/stage-model.md ("Calibration targets").
 """
 
 from __future__ import annotations
