@@ -39,17 +39,15 @@ import numpy as np
 import zmq
 import zmq.auth
 import zmq.utils.z85
-from zmq.auth.thread import ThreadAuthenticator
 
 from drivers import wire
 from drivers.config import (
     ConfigError,
     EndpointsConfig,
     RigConfig,
-    host_is_loopback,
-    load_curve_keys,
 )
 from drivers.errors import DeviceError
+from drivers.security import CurveServer
 from sim_device.rig import PlantFactory, RigBlock, SimRig
 from sim_device.twins.control import ControlTwin
 from sim_device.twins.daq import DaqTwin
@@ -79,25 +77,6 @@ class StreamStats:
 class SerialPort:
     twin: Any
     buffers: dict[bytes, bytearray] = field(default_factory=dict)
-
-
-class _AllowList:
-    """CURVE credentials provider for ThreadAuthenticator: accept only listed public keys."""
-
-    def __init__(self, allowed: set[bytes]) -> None:
-        self.allowed = {_z85(k) for k in allowed}
-
-    def callback(self, domain: str, key: bytes) -> bool:
-        return _z85(key) in self.allowed
-
-
-def _z85(key: bytes) -> bytes:
-    """A CURVE public key in its z85 text form (40 bytes) whether given raw (32) or z85."""
-    return zmq.utils.z85.encode(key) if len(key) == 32 else key
-
-
-#: ZAP domain of every CURVE socket of the rig.
-ZAP_DOMAIN = "stagelab"
 
 
 class RigServer:
@@ -139,7 +118,7 @@ class RigServer:
         self._truth_seq = 0
         self._ctx = context or zmq.Context()
         self._own_ctx = context is None
-        self._auth: ThreadAuthenticator | None = None
+        self._security: CurveServer | None = None
         self._socks: dict[str, zmq.Socket[Any]] = {}
         self.endpoints: EndpointsConfig | None = None
         self._rt_t0: float | None = None
@@ -169,16 +148,7 @@ class RigServer:
         """Create and bind every socket; return the endpoints actually bound."""
         cfg = self.config
         host = cfg.endpoints.host
-        curve = load_curve_keys(cfg)
-        if not host_is_loopback(host) and curve is None:
-            raise ConfigError(f"endpoints.host: Value of {host!r} is not a loopback address, and "
-                              "binding beyond loopback needs CurveZMQ: set security.keys_dir "
-                              "(keys from `stagelab keys`) and security.allowed_clients")
-        if curve is not None:
-            self._auth = ThreadAuthenticator(self._ctx)
-            self._auth.start()
-            self._auth.configure_curve_callback(domain=ZAP_DOMAIN,
-                                                credentials_provider=_AllowList(curve[2]))
+        self._security = CurveServer(self._ctx, cfg)  # refuses non-loopback without keys
         kinds = {"daq": zmq.ROUTER, "daq_stream": zmq.ROUTER, "sensor": zmq.ROUTER,
                  "sim_control": zmq.ROUTER, "truth": zmq.XPUB}
         ports = cfg.endpoints.ports()
@@ -187,11 +157,7 @@ class RigServer:
             s = self._ctx.socket(kind)
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.MAXMSGSIZE, cfg.server.max_message_bytes)
-            if curve is not None:
-                s.curve_secretkey = curve[1]
-                s.curve_publickey = curve[0]
-                s.curve_server = True
-                s.zap_domain = ZAP_DOMAIN.encode()
+            self._security.secure(s)
             if name == "daq_stream":
                 s.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 s.setsockopt(zmq.SNDHWM, cfg.sim.fifo_blocks)
@@ -200,7 +166,7 @@ class RigServer:
                 s.setsockopt(zmq.XPUB_VERBOSE, 1)  # every (un)subscription, so they can be counted
             bound[name] = self._bind(s, host, name, ports)
             self._socks[name] = s
-        serial_host = host if curve is None else "127.0.0.1"
+        serial_host = "127.0.0.1" if self._security.enabled else host
         for name in self.serial:
             s = self._ctx.socket(zmq.STREAM)
             s.setsockopt(zmq.LINGER, 0)
@@ -579,9 +545,9 @@ class RigServer:
         for s in self._socks.values():
             s.close(linger=0)
         self._socks.clear()
-        if self._auth is not None:
-            self._auth.stop()
-            self._auth = None
+        if self._security is not None:
+            self._security.stop()
+            self._security = None
         if self._own_ctx:
             self._ctx.term()
 

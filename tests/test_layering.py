@@ -65,10 +65,11 @@ def _drivers_imports(path: Path) -> list[tuple[str, str]]:
     return out
 
 
-#: What sim_device may take from drivers: the shared wire messages, the rig configuration, the
+#: What sim_device may take from drivers: the shared wire messages and their server-side security,
+#: the rig configuration, the
 #: typed errors and interface dataclasses -- and, from the device modules, only config models.
-SHARED_MODULES = ("drivers.wire", "drivers.config", "drivers.interfaces", "drivers.errors",
-                  "drivers.myrio.config")
+SHARED_MODULES = ("drivers.wire", "drivers.security", "drivers.config", "drivers.interfaces",
+                  "drivers.errors", "drivers.myrio.config")
 CONFIG_ONLY_MODULES = ("drivers.amplifier", "drivers.torque", "drivers.sensor", "drivers.preload")
 
 

@@ -46,18 +46,16 @@ import numpy as np
 import zmq
 import zmq.auth
 from pydantic import ValidationError
-from zmq.auth.thread import ThreadAuthenticator
 
 from drivers import wire
 from drivers.config import (
     ConfigError,
     RigConfig,
-    host_is_loopback,
-    load_curve_keys,
     load_rig_config,
 )
 from drivers.errors import DeviceError, LimitError, StreamError
 from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, Daq
+from drivers.security import CurveServer
 
 COMMANDS = frozenset({"daq.configure", "daq.write_ao", "daq.load_waveform", "daq.start",
                       "daq.stop", "daq.safe_stop"})
@@ -93,7 +91,7 @@ class DaqService:
         self._random = random_ports
         self._ctx = context or zmq.Context()
         self._own_ctx = context is None
-        self._auth: ThreadAuthenticator | None = None
+        self._security: CurveServer | None = None
         self._socks: dict[str, zmq.Socket[Any]] = {}
         self._stop = threading.Event()
         self.lease = wire.Lease(config.watchdog.timeout_s)
@@ -124,19 +122,9 @@ class DaqService:
         """Connect the backend, bind `daq` and `daq_stream`; return the bound ports."""
         cfg = self.config
         host = cfg.endpoints.host
-        curve = load_curve_keys(cfg)
-        if not host_is_loopback(host) and curve is None:
-            raise ConfigError(f"endpoints.host: Value of {host!r} is not a loopback address, and "
-                              "binding beyond loopback needs CurveZMQ: set security.keys_dir and "
-                              "security.allowed_clients")
+        self._security = CurveServer(self._ctx, cfg)  # refuses non-loopback without keys
         self.daq.connect()
         self.daq.configure(self.acq)
-        if curve is not None:
-            self._auth = ThreadAuthenticator(self._ctx)
-            self._auth.start()
-            allowed = curve[2]
-            self._auth.configure_curve_callback(
-                domain="*", credentials_provider=_AllowList(allowed))
         wanted = {"daq": cfg.endpoints.daq_port, "daq_stream": cfg.endpoints.daq_stream_port}
         for name, port in wanted.items():
             s = self._ctx.socket(zmq.ROUTER)
@@ -145,9 +133,7 @@ class DaqService:
             if name == "daq_stream":
                 s.setsockopt(zmq.ROUTER_MANDATORY, 1)
                 s.setsockopt(zmq.SNDHWM, cfg.sim.fifo_blocks)
-            if curve is not None:
-                s.curve_publickey, s.curve_secretkey = curve[0], curve[1]
-                s.curve_server = True
+            self._security.secure(s)
             if self._random:
                 self.ports[name] = int(s.bind_to_random_port(f"tcp://{host}", min_port=20000,
                                                              max_port=60000, max_tries=200))
@@ -176,9 +162,9 @@ class DaqService:
             for s in self._socks.values():
                 s.close(linger=0)
             self._socks.clear()
-            if self._auth is not None:
-                self._auth.stop()
-                self._auth = None
+            if self._security is not None:
+                self._security.stop()
+                self._security = None
             if self._own_ctx:
                 self._ctx.term()
 
@@ -453,16 +439,6 @@ class DaqService:
         self.watchdog.detected_after_s = detected_after_s
         self.watchdog.ramp_s = ramp_s
         self.watchdog.last_reason = "controller heartbeat lost"
-
-
-class _AllowList:
-    """CURVE credentials provider: accept only the listed client public keys."""
-
-    def __init__(self, allowed: set[bytes]) -> None:
-        self.allowed = {zmq.utils.z85.decode(k) if len(k) == 40 else k for k in allowed}
-
-    def callback(self, domain: str, key: bytes) -> bool:
-        return key in self.allowed
 
 
 def load_myrio_config(path: str | Path) -> Any:
