@@ -29,7 +29,7 @@ from pydantic_core import PydanticCustomError
 
 from drivers.errors import DeviceError, DeviceFault, LimitError, ProtocolError, check_range
 from drivers.interfaces import AmplifierState
-from drivers.serial_link import PortFactory, SerialLink, printable
+from drivers.serial_link import PortFactory, SerialDevice, SerialLink, printable
 
 #: Standard baud rates accepted for both serial devices.
 BAUD_RATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400)
@@ -186,7 +186,7 @@ def parse_text_reply(device: str, request: str, line: bytes) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-class SerialAmplifier:
+class SerialAmplifier(SerialDevice):
     """`Amplifier` (drivers/interfaces.py) over the MDT69xB-style serial dialect.
 
     No I/O in __init__: call connect() (or use as a context manager). connect() checks that the
@@ -206,52 +206,32 @@ class SerialAmplifier:
         )
         self.identity = ""
 
-    # -- lifecycle
-    def connect(self) -> None:
-        """Open the port, read the identity and check the device against the config."""
-        self._link.open()
-        try:
-            self.identity = self._text("id?")
-            vlimit_v = self._float("vlimit?")
-            if abs(vlimit_v - self.config.vlimit_v) > 0.5:
+    # -- lifecycle (connect/close/context manager: SerialDevice)
+    def _check(self) -> None:
+        """Read the identity and check the device against the config."""
+        self.identity = self._text("id?")
+        vlimit_v = self._float("vlimit?")
+        if abs(vlimit_v - self.config.vlimit_v) > 0.5:
+            raise DeviceFault(
+                self.name, "vlimit?",
+                f"hardware limit switch at {vlimit_v:g} V, config says "
+                f"{self.config.vlimit_v} V", code="config_mismatch",
+            )
+        if self.config.extensions:
+            gain = self._float("gain?")
+            if not math.isclose(gain, self.config.gain_v_per_v, rel_tol=0.01):
                 raise DeviceFault(
-                    self.name, "vlimit?",
-                    f"hardware limit switch at {vlimit_v:g} V, config says "
-                    f"{self.config.vlimit_v} V", code="config_mismatch",
+                    self.name, "gain?",
+                    f"device gain {gain:g} V/V, config says {self.config.gain_v_per_v:g} V/V",
+                    code="config_mismatch",
                 )
-            if self.config.extensions:
-                gain = self._float("gain?")
-                if not math.isclose(gain, self.config.gain_v_per_v, rel_tol=0.01):
-                    raise DeviceFault(
-                        self.name, "gain?",
-                        f"device gain {gain:g} V/V, config says {self.config.gain_v_per_v:g} V/V",
-                        code="config_mismatch",
-                    )
-                ilimit_a = self._float("ilimit?")
-                if not math.isclose(ilimit_a, self.config.current_limit_a, rel_tol=0.01):
-                    raise DeviceFault(
-                        self.name, "ilimit?",
-                        f"device current limit {ilimit_a:g} A, config says "
-                        f"{self.config.current_limit_a:g} A", code="config_mismatch",
-                    )
-        except DeviceError:
-            self._link.close()
-            raise
-
-    def close(self) -> None:
-        self._link.close()
-
-    def __enter__(self) -> SerialAmplifier:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def link(self) -> SerialLink:
-        """The serial link (for diagnostics: retry and reconnect counters)."""
-        return self._link
+            ilimit_a = self._float("ilimit?")
+            if not math.isclose(ilimit_a, self.config.current_limit_a, rel_tol=0.01):
+                raise DeviceFault(
+                    self.name, "ilimit?",
+                    f"device current limit {ilimit_a:g} A, config says "
+                    f"{self.config.current_limit_a:g} A", code="config_mismatch",
+                )
 
     # -- Amplifier protocol
     def state(self) -> AmplifierState:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol, Self, TypeVar
 
 import serial
 
@@ -306,3 +306,41 @@ class HandlerPort:
             return self
 
         return open_port
+
+
+class SerialDevice:
+    """Lifecycle shared by the serial drivers: open the link, check the device, close on failure.
+
+    A subclass sets `self._link` in __init__ (no I/O there) and implements `_check()`, the
+    exchange that proves the device answers as configured; connect() closes the port again if
+    that check raises, so a refused device never holds its port.
+    """
+
+    _link: SerialLink
+
+    def _check(self) -> None:
+        raise NotImplementedError
+
+    def connect(self) -> None:
+        """Open the port and check the device (see _check); the port is closed if it fails."""
+        self._link.open()
+        try:
+            self._check()
+        except DeviceError:
+            self._link.close()
+            raise
+
+    def close(self) -> None:
+        self._link.close()
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def link(self) -> SerialLink:
+        """The serial link (for diagnostics: retry and reconnect counters)."""
+        return self._link

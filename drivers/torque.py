@@ -29,7 +29,7 @@ from drivers.amplifier import check_baudrate, check_terminator
 from drivers.errors import DeviceError, ProtocolError, check_range
 from drivers.interfaces import TorqueReading
 from drivers.preload import PreloadConfig
-from drivers.serial_link import PortFactory, SerialLink, printable
+from drivers.serial_link import PortFactory, SerialDevice, SerialLink, printable
 
 # Conversion to N·m. 1 kgf = 9.80665 N (exact, standard gravity); 1 lbf = 4.4482216152605 N;
 # 1 ozf = lbf/16 = 0.27801385095378 N; 1 in = 0.0254 m (exact).
@@ -202,7 +202,7 @@ class TorqueToolConfig(BaseModel):
         return re.compile(self.reply_regex)
 
 
-class SerialTorqueTool:
+class SerialTorqueTool(SerialDevice):
     """`TorqueTool` (drivers/interfaces.py) over a configurable ASCII request/reply dialect."""
 
     def __init__(self, config: TorqueToolConfig, port_factory: PortFactory | None = None) -> None:
@@ -217,28 +217,9 @@ class SerialTorqueTool:
         )
         self._pattern = config.pattern
 
-    def connect(self) -> None:
-        """Open the port and take one reading to check the tool answers in the expected form."""
-        self._link.open()
-        try:
-            self.read_torque()
-        except DeviceError:
-            self._link.close()
-            raise
-
-    def close(self) -> None:
-        self._link.close()
-
-    def __enter__(self) -> SerialTorqueTool:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def link(self) -> SerialLink:
-        return self._link
+    def _check(self) -> None:
+        """Take one reading: the tool answers in the expected form (connect: SerialDevice)."""
+        self.read_torque()
 
     def read_torque(self) -> TorqueReading:
         """One current reading, converted to N·m."""
