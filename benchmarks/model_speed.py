@@ -39,12 +39,8 @@ class ReferenceModel(TimeDomainModel):
     """The same model stepped by the plain-Python kernel (numba's .py_func): the baseline."""
 
     def _run(self, drive: np.ndarray, mode: float):  # type: ignore[no-untyped-def]
-        orig_step = K.step_block
-        K.step_block = K.step_block.py_func  # type: ignore[assignment]
-        try:
+        with K.interpreted():
             return super()._run(drive, mode)
-        finally:
-            K.step_block = orig_step
 
 
 def main(argv: list[str] | None = None) -> int:

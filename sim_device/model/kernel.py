@@ -29,6 +29,8 @@ Sensor: first-order low-pass of the true output (time constant τ = 1/(2π·f_s)
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 from numba import njit
@@ -105,6 +107,68 @@ def _mix_scalar(x: np.uint64) -> np.uint64:
     return x ^ (x >> np.uint64(31))
 
 
+@njit(cache=True, inline="always")
+def pi_free_stroke(v_amp: float, z: np.ndarray, r: np.ndarray, w: np.ndarray, lin: float,
+                   h_ref: float, d_eff: float) -> float:
+    """Prandtl–Ishlinskii hysteresis: update the plays z at voltage v_amp, return the free stroke, m.
+
+    z_i <- clamp(z_i, V − r_i, V + r_i); H = w_0·V + Σ w_i·z_i − H_ref; x0 = d_eff·H.
+    Shared by step_block and anything else that needs the PZT's free stroke from a voltage.
+    """
+    h = lin * v_amp - h_ref
+    for i in range(z.shape[0]):
+        lo_i = v_amp - r[i]
+        hi_i = v_amp + r[i]
+        zi = z[i]
+        if zi < lo_i:
+            zi = lo_i
+        elif zi > hi_i:
+            zi = hi_i
+        z[i] = zi
+        h += w[i] * zi
+    return d_eff * h
+
+
+@njit(cache=True, inline="always")
+def contact_substep(x0: float, u_p: float, v_p: float, u_s: float, v_s: float, dt: float,
+                    kp: float, mp_dt: float, inv_p: float, kc: float, alpha: float,
+                    ms_dt: float, cs: float, k1: float, k2: float, ks: float, ff: float,
+                    vf: float, base: float) -> tuple[float, float, float, float, float]:
+    """One sub-step dt of the two bodies in unilateral contact; returns (u_p, v_p, u_s, v_s, F_c).
+
+    The equations of the module docstring (PZT branch, Hunt–Crossley contact that cannot pull,
+    hardening stage spring, implicit damping and linearised friction, symplectic Euler).
+    mp_dt = m_p/dt, inv_p = 1/(m_p/dt + c_p), ms_dt = M/dt. Shared by step_block and the
+    separation detector's model bank (app/detection/bank.py), so there is one copy of them.
+    """
+    # Unilateral contact with Hunt–Crossley-type damping.
+    delta = u_p - u_s
+    fc = 0.0
+    if delta > 0.0:
+        fc = kc * delta * (1.0 + alpha * (v_p - v_s))
+        if fc < 0.0:
+            fc = 0.0
+    # PZT branch: implicit viscous damping.
+    f_p = kp * (base + x0 - u_p) - fc
+    v_p = (mp_dt * v_p + f_p) * inv_p
+    # Stage: hardening spring explicit; damping and linearised friction implicit.
+    spring = k1 * u_s + k2 * u_s * abs(u_s)
+    if u_s > 0.0:
+        spring += ks * u_s * math.sqrt(u_s)
+    f_s = fc - spring
+    # Smoothed Coulomb friction f(v) = F_f·v/q, q = |v| + v_f, slope f'(v) = F_f·v_f/q²,
+    # linearised about v and taken implicitly:
+    #   v' = (m/dt·v + f_s − f(v) + f'(v)·v) / (m/dt + c_s + f'(v)),
+    # both sides multiplied by q² to need a single division.
+    q = abs(v_s) + vf
+    q2 = q * q
+    v_s = ((ms_dt * v_s + f_s) * q2 - ff * v_s * q + ff * vf * v_s) / (
+        (ms_dt + cs) * q2 + ff * vf)
+    u_p += v_p * dt
+    u_s += v_s * dt
+    return u_p, v_p, u_s, v_s, fc
+
+
 @njit(cache=True, error_model="numpy")
 def step_block(
     drive: np.ndarray,
@@ -162,7 +226,6 @@ def step_block(
     mp_dt = mp / dt
     inv_p = 1.0 / (mp_dt + cp)
     ms_dt = m_s / dt
-    n_play = z.shape[0]
 
     v_amp = s[S_VAMP]
     u_p = s[S_UP]
@@ -194,43 +257,10 @@ def step_block(
                     dv = -slew
                 v_amp += dv
                 # Prandtl–Ishlinskii plays on the amplifier output.
-                h = lin * v_amp - h_ref
-                for i in range(n_play):
-                    lo_i = v_amp - r[i]
-                    hi_i = v_amp + r[i]
-                    zi = z[i]
-                    if zi < lo_i:
-                        zi = lo_i
-                    elif zi > hi_i:
-                        zi = hi_i
-                    z[i] = zi
-                    h += w[i] * zi
-                x0 = d_eff * h
-            # Unilateral contact with Hunt–Crossley-type damping.
-            delta = u_p - u_s
-            fc = 0.0
-            if delta > 0.0:
-                fc = kc * delta * (1.0 + alpha * (v_p - v_s))
-                if fc < 0.0:
-                    fc = 0.0
-            # PZT branch: implicit viscous damping.
-            f_p = kp * (base + x0 - u_p) - fc
-            v_p = (mp_dt * v_p + f_p) * inv_p
-            # Stage: hardening spring explicit; damping and linearised friction implicit.
-            spring = k1 * u_s + k2 * u_s * abs(u_s)
-            if u_s > 0.0:
-                spring += ks * u_s * math.sqrt(u_s)
-            f_s = fc - spring
-            # Smoothed Coulomb friction f(v) = F_f·v/q, q = |v| + v_f, slope f'(v) = F_f·v_f/q²,
-            # linearised about v and taken implicitly:
-            #   v' = (m/dt·v + f_s − f(v) + f'(v)·v) / (m/dt + c_s + f'(v)),
-            # both sides multiplied by q² to need a single division.
-            q = abs(v_s) + vf
-            q2 = q * q
-            v_s = ((ms_dt * v_s + f_s) * q2 - ff * v_s * q + ff * vf * v_s) / (
-                (ms_dt + cs) * q2 + ff * vf)
-            u_p += v_p * dt
-            u_s += v_s * dt
+                x0 = pi_free_stroke(v_amp, z, r, w, lin, h_ref, d_eff)
+            u_p, v_p, u_s, v_s, fc = contact_substep(
+                x0, u_p, v_p, u_s, v_s, dt, kp, mp_dt, inv_p, kc, alpha, ms_dt, cs, k1, k2, ks,
+                ff, vf, base)
         x_out = lever * (u_s - x_ref) * 1e6
         # Sensor: exact discretisation of the first-order low-pass for an input varying
         # linearly between samples (first-order hold), so a ramp lags by exactly 1/(2π·f_c).
@@ -252,3 +282,21 @@ def step_block(
     s[S_VS] = v_s
     s[S_YSENS] = y_sens
     s[S_XPREV] = x_prev
+
+
+@contextmanager
+def interpreted() -> Iterator[None]:
+    """Within this block the module's kernels run in the Python interpreter (numba's .py_func).
+
+    step_block calls the helpers through the module's globals, so swapping all three makes the
+    whole chain plain Python: the benchmark's baseline and the tests' reference.
+    """
+    g = globals()
+    names = ("step_block", "pi_free_stroke", "contact_substep")
+    saved = {n: g[n] for n in names}
+    try:
+        for n in names:
+            g[n] = saved[n].py_func
+        yield
+    finally:
+        g.update(saved)

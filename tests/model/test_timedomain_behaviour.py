@@ -50,8 +50,10 @@ def test_compiled_kernel_matches_the_python_reference(stage: StageParams,
     rows = np.empty((K.N_OUT, n))
     contact = np.empty(n, dtype=bool)
     ctr = np.array([ref._noise_key, 0], dtype=np.uint64)
-    K.step_block.py_func(ao, ref._p, ref._s, ref._z, ref._r, ref._w, ref._noise_table, ctr,
-                         rows, contact)
+    with K.interpreted():
+        K.step_block(ao, ref._p, ref._s, ref._z, ref._r, ref._w, ref._noise_table, ctr,
+                     rows, contact)
+    assert K.step_block.py_func is not None  # the compiled kernel is back after the block
     assert not a.contact.all()
     np.testing.assert_array_equal(a.contact, contact)
     for name, row in (("amplifier_v", K.O_AMP), ("pzt_um", K.O_PZT),
