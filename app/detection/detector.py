@@ -13,7 +13,7 @@ block is one compiled pass (app/detection/kernel.py); see docs/detection.md for 
 from __future__ import annotations
 
 import math
-from typing import Protocol, runtime_checkable
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -137,6 +137,48 @@ class DetectorConfig(BaseModel):
         default=False,
         description="restart the held-contact reference the moment the gap observer's gap "
         "closes (the free PZT's state at re-contact), not after the quiet time",
+    )
+    method: Literal["bank", "held_reference"] = Field(
+        default="bank",
+        description="bank: the calibrated two-body model at a ladder of preloads, weighted by how "
+        "well each explains the measured motion (app/detection/bank.py); held_reference: the "
+        "first method, one held-contact reference at the preload estimate plus a gap observer "
+        "(this module's kernel). Without a preload estimate or a calibrated model both fall "
+        "back to the online ARX residuals",
+    )
+    bank_rate_hz: float = Field(
+        default=100_000.0, ge=10_000.0, le=1_000_000.0,
+        description="the bank steps at the sample rate divided down to at least this, Hz",
+    )
+    bank_step: float = Field(
+        default=0.06, ge=0.005, le=0.5,
+        description="relative step between neighbouring preloads of the bank's ladder",
+    )
+    bank_span: float = Field(
+        default=1.7, ge=1.01, le=10.0,
+        description="the ladder reaches from estimate/span to estimate·span",
+    )
+    bank_prior_uncertainty: float = Field(
+        default=0.25, ge=0.01, le=2.0,
+        description="relative uncertainty of the preload estimate when the context gives none",
+    )
+    bank_memory_s: float = Field(
+        default=0.2, ge=1e-3, le=100.0,
+        description="forgetting time of the members' log-likelihoods, s",
+    )
+    bank_observer_tau_s: float = Field(
+        default=5e-3, ge=0.0, le=100.0,
+        description="time constant of the observer keeping each member on the measured path, s "
+        "(0: none)",
+    )
+    bank_zero_dv: float = Field(
+        default=0.5, ge=0.0, le=20.0,
+        description="while the amplifier voltage stays within this of its first value, V, the "
+        "bank zeroes its outputs on the measurement (the sensor's zero) and learns nothing",
+    )
+    bank_onset_probability: float = Field(
+        default=0.5, gt=0.0, lt=1.0,
+        description="posterior probability of separation that opens an event",
     )
     confirm_gap_um: float = Field(
         default=2.0, ge=0.0, le=100.0,
@@ -439,7 +481,7 @@ class StreamingDetector:
 
 
 def make_detector(sample_rate_hz: float, context: DetectorContext | None = None,
-                  config: DetectorConfig | None = None) -> StreamingDetector:
+                  config: DetectorConfig | None = None) -> Detector:
     """Build the detector for a run (the engine's entry point).
 
     sample_rate_hz: the DAQ's sample rate, Hz, [1e3, 2e6]. context: what is known before the run
@@ -456,4 +498,14 @@ def make_detector(sample_rate_hz: float, context: DetectorContext | None = None,
         prior = 1.0 - cfg.prior_weight
     elif check.predicted_separation is False:
         prior = 1.0 + cfg.prior_weight
+    if cfg.method == "bank" and cfg.use_reference and ctx.preload_estimate_n is not None:
+        from app.detection.bank import BankDetector
+
+        try:
+            return BankDetector(sample_rate_hz, ctx, cfg)
+        except (OSError, ValueError, AttributeError) as exc:  # no/bad stage.toml: fall back
+            fallback = StreamingDetector(sample_rate_hz, ctx, cfg, prior_factor=prior)
+            text = str(exc)
+            fallback.notes.append("model bank off: " + (text if len(text) <= 200 else text[:200] + "…"))
+            return fallback
     return StreamingDetector(sample_rate_hz, ctx, cfg, prior_factor=prior)

@@ -1,0 +1,259 @@
+"""The model bank's per-sample loop, compiled with numba (see app/detection/bank.py).
+
+Each member is the calibrated two-body model (sim_device.model) at one preload of a ladder around
+the estimate, driven by the MEASURED amplifier voltage. The equations are not copied: the
+hysteresis and the contact sub-step are the model kernel's own functions (`pi_free_stroke`,
+`contact_substep`), inlined here. Per member step (d raw samples boxcar-averaged into one):
+
+    x0 = d_eff·(w_0·V̄ + Σ w_i·play_{r_i}(V̄) − H_ref)          (one hysteresis, shared)
+    (u_p, v_p, u_s, v_s, F_c) ← n_sub × contact_substep(x0, …)    (unilateral contact)
+    x = lever·(u_s − x_ref)·1e6 + c_j;  y += (x_prev − y)·a + (x − x_prev)·b   (sensor filter)
+    ŷ = y − (y − y_prev)·(d − 1)/(2d)                             (mean over the d raw samples)
+    e_j = ȳ − ŷ;  L_j ← L0_j + λ·(L_j − L0_j) − e_j²/(2σ²)        (log-likelihood, forgetting
+                                                                 towards the prior L0_j)
+    observer: u_s, y, x_prev += g·e_j (and u_p with them while in contact)
+    zeroing: while V̄ stays within C_ZERO_DV of the run's first voltage, c_j is the running mean
+    of the innovation (the sensor's zero), and nothing is learned
+
+The posterior weight of member j is w_j ∝ exp(L_j); P(separated) = Σ_j w_j·[F_c,j = 0]. σ² is
+the running mean square of the best member's innovation, floored. Events: P(separated) above
+the onset level opens one, below it for the quiet time closes it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from sim_device.model.kernel import contact_substep, pi_free_stroke
+
+# Member parameters (per row of the (n_members, N_MP) array)
+M_DT, M_NSUB, M_KP, M_MPDT, M_INVP, M_KC, M_ALPHA, M_MSDT, M_CS = 0, 1, 2, 3, 4, 5, 6, 7, 8
+M_K1, M_K2, M_KS, M_FF, M_VF, M_BASE, M_LEVER, M_XREF, M_PRELOAD, M_PRIOR = (
+    9, 10, 11, 12, 13, 14, 15, 16, 17, 18)
+N_MP = 19
+# Member state (per row of the (n_members, N_MS) array)
+Q_UP, Q_VP, Q_US, Q_VS, Q_Y, Q_XPREV, Q_FC, Q_OFFSET, Q_SEP_SINCE, Q_LL = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9
+N_MS = 10
+# Shared configuration
+C_D, C_DLIN, C_HREF, C_ASENS, C_BSENS, C_LAMBDA, C_GAIN, C_S2_ALPHA, C_S2_FLOOR = (
+    0, 1, 2, 3, 4, 5, 6, 7, 8)
+C_ON, C_QUIET, C_WARM, C_MAX_EVENT, C_Y_LOW, C_Y_HIGH, C_LIN, C_ZERO_DV = (
+    9, 10, 11, 12, 13, 14, 15, 16)
+N_CFG = 17
+# Shared state
+S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_ALARM = (
+    0, 1, 2, 3, 4, 5, 6, 7, 8)
+S_EV_LAST, S_EV_PEAK, S_EV_GAP, S_EV_FIT, S_PSEP, S_BEST, S_FIT2, S_VALID_STEPS = (
+    9, 10, 11, 12, 13, 14, 15, 16)
+S_ZEROING, S_ZERO_N, S_V_START = 17, 18, 19
+N_ST = 20
+# Output rows: one per onset (kind 1) or completion (kind 2)
+O_KIND, O_START_K, O_END_K, O_ALARM_K, O_PEAK, O_GAP, O_BEST, O_FIT = 0, 1, 2, 3, 4, 5, 6, 7
+N_OUT = 8
+# Trace columns (diagnostics, one row per member step): ȳ, ŷ_best, P(sep), best, σ
+N_TRACE = 5
+
+
+@njit(cache=True, error_model="numpy")
+def _member_step(x0: float, mp: np.ndarray, q: np.ndarray, a_s: float, b_s: float,
+                 mid: float) -> float:
+    """Advance one member by one step at the held free stroke x0; return its predicted ȳ, µm."""
+    u_p = q[Q_UP]
+    v_p = q[Q_VP]
+    u_s = q[Q_US]
+    v_s = q[Q_VS]
+    dt = mp[M_DT]
+    fc = 0.0
+    for _ in range(int(mp[M_NSUB])):
+        u_p, v_p, u_s, v_s, fc = contact_substep(
+            x0, u_p, v_p, u_s, v_s, dt, mp[M_KP], mp[M_MPDT], mp[M_INVP], mp[M_KC],
+            mp[M_ALPHA], mp[M_MSDT], mp[M_CS], mp[M_K1], mp[M_K2], mp[M_KS], mp[M_FF],
+            mp[M_VF], mp[M_BASE])
+    x_out = mp[M_LEVER] * (u_s - mp[M_XREF]) * 1e6 + q[Q_OFFSET]
+    y_old = q[Q_Y]
+    y_new = y_old + (q[Q_XPREV] - y_old) * a_s + (x_out - q[Q_XPREV]) * b_s
+    q[Q_UP] = u_p
+    q[Q_VP] = v_p
+    q[Q_US] = u_s
+    q[Q_VS] = v_s
+    q[Q_Y] = y_new
+    q[Q_XPREV] = x_out
+    q[Q_FC] = fc
+    return y_new - (y_new - y_old) * mid
+
+
+@njit(cache=True, error_model="numpy")
+def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.ndarray,
+               qs: np.ndarray, z: np.ndarray, r: np.ndarray, w: np.ndarray, st: np.ndarray,
+               out: np.ndarray, n_out: int, trace: np.ndarray) -> int:
+    k = st[S_K]
+    d = cfg[C_D]
+    mid = (d - 1.0) / (2.0 * d)
+    x0 = pi_free_stroke(vbar, z, r, w, cfg[C_LIN], cfg[C_HREF], cfg[C_DLIN])
+    n_m = mps.shape[0]
+    s2 = st[S_S2]
+    inv2s2 = 0.5 / s2
+    lam = cfg[C_LAMBDA]
+    g = cfg[C_GAIN]
+    # Zeroing: while the drive still rests at its starting voltage, each member's output is
+    # re-zeroed on the running mean of its innovation (the sensor's zero is the rig's).
+    zeroing = st[S_ZEROING] > 0.5
+    if zeroing and abs(vbar - st[S_V_START]) > cfg[C_ZERO_DV]:
+        zeroing = False
+        st[S_ZEROING] = 0.0
+    if zeroing and valid:
+        st[S_ZERO_N] += 1.0
+    learn = valid and k >= cfg[C_WARM] and not zeroing
+    best = 0
+    best_ll = -1e300
+    best_e = 0.0
+    for j in range(n_m):
+        mp = mps[j]
+        q = qs[j]
+        yhat = _member_step(x0, mp, q, cfg[C_ASENS], cfg[C_BSENS], mid)
+        e = ybar - yhat
+        if learn:
+            prior = mp[M_PRIOR]
+            q[Q_LL] = prior + lam * (q[Q_LL] - prior) - e * e * inv2s2
+        if zeroing and valid:
+            dz = e / st[S_ZERO_N]
+            q[Q_OFFSET] += dz
+            q[Q_Y] += dz
+            q[Q_XPREV] += dz
+        elif valid:
+            # Observer: pull the member's stage (and the PZT with it while in contact) onto the
+            # measured path, g of the innovation per step; the sensor filter's states move too.
+            corr = g * e
+            du = corr / (mp[M_LEVER] * 1e6)
+            q[Q_US] += du
+            if q[Q_FC] > 0.0:
+                q[Q_UP] += du
+            q[Q_Y] += corr
+            q[Q_XPREV] += corr
+        if q[Q_FC] > 0.0:
+            q[Q_SEP_SINCE] = -1.0
+        elif q[Q_SEP_SINCE] < 0.0:
+            q[Q_SEP_SINCE] = k
+        if q[Q_LL] > best_ll:
+            best_ll = q[Q_LL]
+            best = j
+            best_e = e
+    # Posterior weights and the probability of separation.
+    wsum = 0.0
+    psep = 0.0
+    for j in range(n_m):
+        wj = math.exp(qs[j, Q_LL] - best_ll)
+        wsum += wj
+        if qs[j, Q_FC] <= 0.0:
+            psep += wj
+    psep /= wsum
+    if valid:
+        a2 = cfg[C_S2_ALPHA]
+        s2 = (1.0 - a2) * s2 + a2 * best_e * best_e
+        if s2 < cfg[C_S2_FLOOR]:
+            s2 = cfg[C_S2_FLOOR]
+        st[S_S2] = s2
+        st[S_FIT2] = (1.0 - a2) * st[S_FIT2] + a2 * best_e * best_e
+        st[S_VALID_STEPS] += 1.0
+    st[S_PSEP] = psep
+    st[S_BEST] = best
+    qb = qs[best]
+    gap = (qb[Q_US] - qb[Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
+    sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM]
+    if st[S_IN_EVENT] < 0.5:
+        if sep_now:
+            st[S_IN_EVENT] = 1.0
+            since = qb[Q_SEP_SINCE]
+            start = since if (0.0 <= since <= k) else k
+            st[S_EV_START] = start
+            st[S_EV_ALARM] = k
+            st[S_EV_LAST] = k
+            st[S_EV_PEAK] = psep
+            st[S_EV_GAP] = gap if gap > 0.0 else 0.0
+            st[S_EV_FIT] = math.sqrt(st[S_FIT2])
+            row = out[n_out]
+            row[O_KIND] = 1.0
+            row[O_START_K] = start
+            row[O_END_K] = -1.0
+            row[O_ALARM_K] = k
+            row[O_PEAK] = psep
+            row[O_GAP] = st[S_EV_GAP]
+            row[O_BEST] = best
+            row[O_FIT] = st[S_EV_FIT]
+            n_out += 1
+    else:
+        if sep_now:
+            st[S_EV_LAST] = k
+            if psep > st[S_EV_PEAK]:
+                st[S_EV_PEAK] = psep
+            if gap > st[S_EV_GAP]:
+                st[S_EV_GAP] = gap
+        too_long = k - st[S_EV_START] >= cfg[C_MAX_EVENT]
+        if k - st[S_EV_LAST] >= cfg[C_QUIET] or too_long:
+            row = out[n_out]
+            row[O_KIND] = 2.0
+            row[O_START_K] = st[S_EV_START]
+            row[O_END_K] = st[S_EV_LAST]
+            row[O_ALARM_K] = st[S_EV_ALARM]
+            row[O_PEAK] = st[S_EV_PEAK]
+            row[O_GAP] = st[S_EV_GAP]
+            row[O_BEST] = best
+            row[O_FIT] = st[S_EV_FIT]
+            n_out += 1
+            st[S_IN_EVENT] = 0.0
+    if trace.shape[0] > 0:
+        t_i = int(k) % trace.shape[0]
+        trace[t_i, 0] = ybar
+        trace[t_i, 1] = ybar - best_e
+        trace[t_i, 2] = psep
+        trace[t_i, 3] = best
+        trace[t_i, 4] = math.sqrt(s2)
+    st[S_K] = k + 1.0
+    return n_out
+
+
+@njit(cache=True, error_model="numpy")
+def bank_run_block(y_raw: np.ndarray, v_raw: np.ndarray, cfg: np.ndarray, mps: np.ndarray,
+                   qs: np.ndarray, z: np.ndarray, r: np.ndarray, w: np.ndarray,
+                   st: np.ndarray, out: np.ndarray, trace: np.ndarray) -> int:
+    """Feed one block of raw samples; return the number of event rows written to out.
+
+    Raw samples are averaged in groups of cfg[C_D] (a group may straddle blocks: the partial
+    sums live in st), so any split of the stream into blocks gives the same decisions.
+    """
+    d = int(cfg[C_D])
+    y_lo = cfg[C_Y_LOW]
+    y_hi = cfg[C_Y_HIGH]
+    n_out = 0
+    for i in range(y_raw.shape[0]):
+        y = y_raw[i]
+        st[S_ACC_Y] += y
+        st[S_ACC_V] += v_raw[i]
+        st[S_ACC_N] += 1.0
+        if y <= y_lo or y >= y_hi:
+            st[S_ACC_SAT] = 1.0
+        if int(st[S_ACC_N]) >= d:
+            ybar = st[S_ACC_Y] / d
+            vbar = st[S_ACC_V] / d
+            valid = st[S_ACC_SAT] < 0.5
+            st[S_ACC_Y] = 0.0
+            st[S_ACC_V] = 0.0
+            st[S_ACC_N] = 0.0
+            st[S_ACC_SAT] = 0.0
+            n_out = _bank_step(ybar, vbar, valid, cfg, mps, qs, z, r, w, st, out, n_out, trace)
+    return n_out
+
+
+@njit(cache=True, error_model="numpy")
+def bank_prime(v_seq: np.ndarray, cfg: np.ndarray, mps: np.ndarray, qs: np.ndarray,
+               z: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
+    """Drive every member (and the shared hysteresis) through v_seq without learning or events."""
+    d = cfg[C_D]
+    mid = (d - 1.0) / (2.0 * d)
+    for i in range(v_seq.shape[0]):
+        x0 = pi_free_stroke(v_seq[i], z, r, w, cfg[C_LIN], cfg[C_HREF], cfg[C_DLIN])
+        for j in range(mps.shape[0]):
+            _member_step(x0, mps[j], qs[j], cfg[C_ASENS], cfg[C_BSENS], mid)
