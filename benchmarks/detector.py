@@ -2,21 +2,25 @@
 
     python benchmarks/detector.py [--rate-hz 500000] [--seconds 4] [--block-samples 5000] [--json]
 
-A synthetic 500 kS/s stream (a 300 Hz, 80 V peak-to-peak drive through a lightly damped 214 Hz
-second-order response, 0.02 µm rms noise, quantised like the rig's 12-bit AI channels) is fed
-block by block (best of --passes full passes) to `make_detector` with a full context (so the held-contact reference runs when
-configs/stage.toml loads). JIT compilation happens before the clock starts and is reported.
+The stream is the calibrated lumped model itself (sim_device.model, configs/stage.toml) at
+500 kS/s: a 300 Hz sine of 80 V peak-to-peak on a 50 V bias at Δy = 0 and 10 N, 0.02 µm rms
+sensor noise, converted like the rig's DAQ (configs/rig.toml: 12-bit AI for the sensor and the
+amplifier monitor). It is fed block by block (best of --passes full passes) to `make_detector`
+with the run's context, so the default method runs: the model bank (app/detection/bank.py).
+JIT compilation happens before the clock starts and is reported.
 
-`realtime_factor` is the block duration over the median time to process a block (the detector's
-typical cost; robust to other processes' time slices on a shared machine);
-`realtime_factor_wall_best_pass` is the stream duration over the best full pass's wall clock, and
+`realtime_factor` is the block duration over the median time to process a block (the
+detector's typical cost; robust to other processes' time slices on a shared machine);
+`realtime_factor_wall_best_pass` is the stream duration over the best full pass's wall clock;
 the 1-minute load average is printed with them.
 
 Printed in the same run, for comparison:
-- `baseline_copy_realtime_factor`: the raw per-block cost of only copying the three input arrays
-  (the floor any detector pays to look at the data);
-- `baseline_python_realtime_factor`: the same detector kernel interpreted by Python (numba's
-  `.py_func`, per-sample loop, reference off), timed on a short stretch and scaled — what the
+- `baseline_copy_realtime_factor`: only copying each block's three arrays (the floor any
+  detector pays to look at the data);
+- `baseline_held_reference_realtime_factor`: the first method (one held-contact reference and
+  a gap observer, `DetectorConfig(method="held_reference")`), the same stream;
+- `baseline_python_realtime_factor`: the bank's kernels interpreted by Python (numba's
+  `.py_func`, `bank_kernel.interpreted()`), timed on a short stretch and scaled — what the
   compiled kernel buys.
 """
 
@@ -34,24 +38,45 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.detection import DetectorConfig, DetectorContext, make_detector
-from app.detection import kernel as K
+from app.detection import bank_kernel as B
+from app.detection.evaluate import daq_view_from_rig
 
 
-def synthetic_stream(rate_hz: float, seconds: float, seed: int = 0) -> tuple[np.ndarray, ...]:
-    """Command (AO V), amplifier monitor (V) and displacement (µm) arrays, rig-quantised."""
-    from scipy.signal import bilinear, lfilter
+def model_stream(rate_hz: float, seconds: float, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """Command (AO V), amplifier monitor (V) and displacement (µm) arrays, as the DAQ sees them."""
+    from sim_device.model.params import load_model_params
+    from sim_device.model.timedomain import TimeDomainModel
 
+    daq = daq_view_from_rig()
+    stage, chain = load_model_params()
+    chain = chain.model_copy(update={"sensor_noise_um_rms": 0.02})
     n = int(rate_hz * seconds)
     t = np.arange(n) / rate_hz
-    amp_v = 50.0 - 40.0 * np.minimum(1.0, t * 300.0 / 3.0) * np.cos(2 * np.pi * 300.0 * t)
-    # y'' + 2ζω y' + ω² y = ω²·g·V   (ζ = 0.02, f = 214 Hz, g = 2.1 µm/V), discretised bilinearly
-    w = 2 * np.pi * 214.0
-    b, a = bilinear([w * w * 2.1], [1.0, 2 * 0.02 * w, w * w], fs=rate_hz)
-    y = lfilter(b, a, amp_v) + np.random.default_rng(seed).normal(0.0, 0.02, n)
-    lsb_um = 25.0 * 20.0 / 4095  # sensor 25 µm/V into a ±10 V 12-bit AI
-    lsb_v = 30.0 * 5.0 / 4095  # monitor 1/30 into a 0–5 V 12-bit AI
-    return (np.round(amp_v / 20.0 / (5.0 / 4095)) * (5.0 / 4095),
-            np.round(amp_v / lsb_v) * lsb_v, np.round(y / lsb_um) * lsb_um)
+    # fade in over 3 cycles (a sine switched on at full amplitude jerks the stage)
+    pzt_v = 50.0 - 40.0 * np.minimum(1.0, t * 300.0 / 3.0) * np.cos(2 * np.pi * 300.0 * t)
+    ao = daq.ao(pzt_v)
+    out = TimeDomainModel(stage, chain, rate_hz, 0.0, 10.0, seed=seed).advance(ao)
+    return ao, daq.amplifier_v(out.amplifier_v), daq.displacement_um(out.sensor_um)
+
+
+def _passes(make: object, fs: float, nb: int, data: tuple[np.ndarray, ...], passes: int
+            ) -> tuple[float, list[float], int, object]:
+    cmd, amp, y = data
+    best_s, best_times, best_events, det = float("inf"), [], 0, None
+    for _ in range(passes):
+        d = make()  # type: ignore[operator]
+        times = []
+        n_ev = 0
+        t_start = time.perf_counter()
+        for i in range(0, y.shape[0], nb):
+            tb = time.perf_counter()
+            n_ev += len(d.feed(i, cmd[i:i + nb], y[i:i + nb], amp[i:i + nb]))
+            times.append(time.perf_counter() - tb)
+        run_s = time.perf_counter() - t_start
+        n_ev += len(d.finish())
+        if run_s < best_s:
+            best_s, best_times, best_events, det = run_s, times, n_ev, d
+    return best_s, best_times, best_events, det
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,73 +91,49 @@ def main(argv: list[str] | None = None) -> int:
         print("--rate-hz must be in [1e3, 2e6] and --seconds in [0.05, 600]", file=sys.stderr)
         return 2
     fs, nb = args.rate_hz, args.block_samples
-    cmd, amp, y = synthetic_stream(fs, args.seconds)
+    data = model_stream(fs, args.seconds)
+    cmd, amp, y = data
+    daq = daq_view_from_rig()
     ctx = DetectorContext(offset_mm=0.0, preload_estimate_n=10.0, preload_uncertainty_n=2.5,
                           protocol_kind="sine", drive_hz=300.0, amplitude_v=40.0, bias_v=50.0,
-                          amplifier_gain_v_per_v=20.0, sensor_range_um=(-50.0, 250.0))
+                          amplifier_gain_v_per_v=daq.gain_v_per_v,
+                          sensor_range_um=(daq.sensor_range_low_um, daq.sensor_range_high_um))
+    held = DetectorConfig(method="held_reference")
 
     # JIT compile (cached on disk after the first run) outside the timing.
     t0 = time.perf_counter()
-    warm = make_detector(fs, ctx)
-    warm.feed(0, cmd[:nb], y[:nb], amp[:nb])
+    for cfg in (None, held):
+        make_detector(fs, ctx, cfg).feed(0, cmd[:nb], y[:nb], amp[:nb])
     compile_s = time.perf_counter() - t0
 
-    # Best of `passes` full passes (the machine is shared: the best pass is the detector's own
-    # cost, the others include other processes' time). Each pass is a fresh detector.
-    per_block: list[float] = []
-    elapsed = float("inf")
-    events = 0
-    for _ in range(args.passes):
-        det = make_detector(fs, ctx)
-        times = []
-        n_ev = 0
-        t_start = time.perf_counter()
-        for i in range(0, y.shape[0], nb):
-            tb = time.perf_counter()
-            n_ev += len(det.feed(i, cmd[i:i + nb], y[i:i + nb], amp[i:i + nb]))
-            times.append(time.perf_counter() - tb)
-        run_s = time.perf_counter() - t_start
-        n_ev += len(det.finish())
-        if run_s < elapsed:
-            elapsed, per_block, events = run_s, times, n_ev
-
-    # Baseline 1: only copying each block's three arrays (best of the same number of passes).
+    elapsed, per_block, events, det = _passes(lambda: make_detector(fs, ctx), fs, nb, data,
+                                              args.passes)
+    held_s, held_blocks, _, _ = _passes(lambda: make_detector(fs, ctx, held), fs, nb, data,
+                                        args.passes)
     copy_s = float("inf")
     for _ in range(args.passes):
         t_copy = time.perf_counter()
         for i in range(0, y.shape[0], nb):
             _ = (cmd[i:i + nb].copy(), y[i:i + nb].copy(), amp[i:i + nb].copy())
         copy_s = min(copy_s, time.perf_counter() - t_copy)
-
-    # Baseline 2: the same kernel interpreted (numba's py_func), on a short stretch.
-    short = min(y.shape[0], int(0.02 * fs))
-    interp = make_detector(fs, ctx, DetectorConfig(use_reference=False))
-    interp.feed(0, cmd[:1], y[:1], amp[:1])  # prime its state with one sample
-    st, cfg = interp._st, interp._cfg
-    d = interp.decimation
-    na = int(cfg[K.C_NA])
-    npar = na + int(cfg[K.C_NB]) + int(cfg[K.C_NPLAY])
-    phi, pphi = np.zeros(npar), np.zeros(npar)
-    out = np.zeros((short // d + 2, K.N_OUT))
-    trace = np.zeros((0, 11))
-    empty = np.zeros(0)
-    ref_q = np.zeros(K.N_REF_STATE)
+    # The bank interpreted by Python, on a short stretch, scaled.
+    short = min(y.shape[0], int(0.004 * fs))
+    interp = make_detector(fs, ctx)
+    interp.feed(0, cmd[:1], y[:1], amp[:1])
     t_py = time.perf_counter()
-    n_out = 0
-    for k in range(1, short // d):
-        sl = slice(k * d, (k + 1) * d)
-        n_out = K._step.py_func(float(y[sl].mean()), float(amp[sl].mean()), False, st, cfg,
-                                interp._yh, interp._vh, interp._sh, interp.radii_v, interp._play,
-                                interp._theta, interp._p, phi, pphi, out, n_out, trace, 0,
-                                empty, ref_q, empty, empty, empty, 0.0)
-    py_s = (time.perf_counter() - t_py) * (y.shape[0] / short)
+    with B.interpreted():
+        interp.feed(1, cmd[1:short], y[1:short], amp[1:short])
+    py_s = (time.perf_counter() - t_py) * (y.shape[0] / (short - 1))
 
     stream_s = y.shape[0] / fs
     result = {
-        # typical cost: block duration / median block time (robust to other processes' time
-        # slices on a shared machine); the best full pass by wall clock is printed beside it
         "realtime_factor": round(nb / fs / float(np.percentile(per_block, 50)), 1),
         "realtime_factor_wall_best_pass": round(stream_s / elapsed, 1),
+        "method": getattr(det, "evidence", "?"),
+        "bank_members": int(getattr(det, "member_preloads_n", np.zeros(0)).shape[0]),
+        "bank_step_rate_hz": getattr(det, "step_rate_hz", None),
+        "preload_fit_n": getattr(det, "preload_fit_n", None),
+        "events_on_clean_stream": events,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),
         "passes": args.passes,
@@ -143,14 +144,13 @@ def main(argv: list[str] | None = None) -> int:
         "per_block_us_p50": round(float(np.percentile(per_block, 50)) * 1e6, 1),
         "per_block_us_p99": round(float(np.percentile(per_block, 99)) * 1e6, 1),
         "compile_and_first_block_s": round(compile_s, 3),
-        "decimated_rate_hz": det.decimated_rate_hz,
-        "reference_used": not any("reference off" in n for n in det.notes),
-        "notes": det.notes,
-        "events_on_clean_stream": events,
+        "notes": list(getattr(det, "notes", [])),
         "baseline_copy_realtime_factor": round(stream_s / max(copy_s, 1e-9), 1),
-        "baseline_python_realtime_factor": round(stream_s / py_s, 3),
-        "baseline_python_note": "same kernel interpreted (numba .py_func), reference off, "
-                                f"timed on {short} samples and scaled",
+        "baseline_held_reference_realtime_factor": round(
+            nb / fs / float(np.percentile(held_blocks, 50)), 1),
+        "baseline_held_reference_wall_best_pass": round(stream_s / held_s, 1),
+        "baseline_python_realtime_factor": round(stream_s / py_s, 4),
+        "baseline_python_note": f"the bank's kernels interpreted, timed on {short} samples and scaled",
     }
     if args.json:
         print(json.dumps(result, indent=2))

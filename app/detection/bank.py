@@ -106,6 +106,7 @@ class BankDetector:
             mp[B.M_BASE] = p[MK.P_BASE]
             mp[B.M_LEVER] = p[MK.P_LEVER]
             mp[B.M_XREF] = p[MK.P_XREF]
+            mp[B.M_UPREF] = p[MK.P_UPREF]
             mp[B.M_PRELOAD] = pre
             # prior: log-normal about the estimate with the estimate's relative uncertainty
             mp[B.M_PRIOR] = -0.5 * (math.log(pre / max(est, MIN_MEMBER_PRELOAD_N)) / sigma_ln) ** 2
@@ -118,6 +119,7 @@ class BankDetector:
             q[B.Q_FC] = 1.0
             q[B.Q_SEP_SINCE] = -1.0
             q[B.Q_LL] = mp[B.M_PRIOR]
+            q[B.Q_ACTIVE] = 1.0
         assert model is not None  # the ladder always holds the estimate's own member
         mp0 = model._p
         # the hysteresis is the chain's (the same for every member): one copy of its plays
@@ -141,6 +143,8 @@ class BankDetector:
         c[B.C_WARM] = round(cfg.warmup_s * fs_d)
         c[B.C_MAX_EVENT] = max(2.0, round(cfg.max_event_s * fs_d))
         c[B.C_ZERO_DV] = cfg.bank_zero_dv
+        c[B.C_WINDOW] = cfg.bank_window
+        c[B.C_PRUNE_K] = round(cfg.bank_settle_s * fs_d)
         if context.sensor_range_um is not None:
             lo, hi = context.sensor_range_um
             margin = 0.01 * (hi - lo)
@@ -205,12 +209,13 @@ class BankDetector:
             ramp = v0 * 0.5 * (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n))
             seq = np.concatenate([ramp, np.full(n, v0)])
             B.bank_prime(seq, self._cfg, self._mps, self._qs, self._z, self._r, self._w)
-        for q in self._qs:
-            off = y0 - q[B.Q_Y]
-            q[B.Q_OFFSET] = off
-            q[B.Q_Y] += off
-            q[B.Q_XPREV] += off
-        self._st[B.S_ZEROING] = 1.0
+        if self.config.bank_zero_dv > 0.0:
+            for q in self._qs:
+                off = y0 - q[B.Q_Y]
+                q[B.Q_OFFSET] = off
+                q[B.Q_Y] += off
+                q[B.Q_XPREV] += off
+        self._st[B.S_ZEROING] = 1.0 if self.config.bank_zero_dv > 0.0 else 0.0
         self._st[B.S_ZERO_N] = 0.0
         self._st[B.S_V_START] = v0
         self._primed = True

@@ -23,6 +23,8 @@ the onset level opens one, below it for the quiet time closes it.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 from numba import njit
@@ -31,18 +33,20 @@ from sim_device.model.kernel import contact_substep, pi_free_stroke
 
 # Member parameters (per row of the (n_members, N_MP) array)
 M_DT, M_NSUB, M_KP, M_MPDT, M_INVP, M_KC, M_ALPHA, M_MSDT, M_CS = 0, 1, 2, 3, 4, 5, 6, 7, 8
-M_K1, M_K2, M_KS, M_FF, M_VF, M_BASE, M_LEVER, M_XREF, M_PRELOAD, M_PRIOR = (
-    9, 10, 11, 12, 13, 14, 15, 16, 17, 18)
-N_MP = 19
+M_K1, M_K2, M_KS, M_FF, M_VF, M_BASE, M_LEVER, M_XREF, M_PRELOAD, M_PRIOR, M_UPREF = (
+    9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19)
+N_MP = 20
 # Member state (per row of the (n_members, N_MS) array)
-Q_UP, Q_VP, Q_US, Q_VS, Q_Y, Q_XPREV, Q_FC, Q_OFFSET, Q_SEP_SINCE, Q_LL = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9
-N_MS = 10
+Q_UP, Q_VP, Q_US, Q_VS, Q_Y, Q_XPREV, Q_FC, Q_OFFSET, Q_SEP_SINCE, Q_LL, Q_ACTIVE = (
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
+N_MS = 11
 # Shared configuration
 C_D, C_DLIN, C_HREF, C_ASENS, C_BSENS, C_LAMBDA, C_GAIN, C_S2_ALPHA, C_S2_FLOOR = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
 C_ON, C_QUIET, C_WARM, C_MAX_EVENT, C_Y_LOW, C_Y_HIGH, C_LIN, C_ZERO_DV = (
     9, 10, 11, 12, 13, 14, 15, 16)
-N_CFG = 17
+C_WINDOW, C_PRUNE_K = 17, 18
+N_CFG = 19
 # Shared state
 S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_ALARM = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
@@ -57,31 +61,34 @@ N_OUT = 8
 N_TRACE = 5
 
 
-@njit(cache=True, error_model="numpy")
-def _member_step(x0: float, mp: np.ndarray, q: np.ndarray, a_s: float, b_s: float,
+@njit(cache=True, error_model="numpy", inline="always")
+def _member_step(x0: float, mps: np.ndarray, qs: np.ndarray, j: int, a_s: float, b_s: float,
                  mid: float) -> float:
-    """Advance one member by one step at the held free stroke x0; return its predicted ȳ, µm."""
-    u_p = q[Q_UP]
-    v_p = q[Q_VP]
-    u_s = q[Q_US]
-    v_s = q[Q_VS]
-    dt = mp[M_DT]
+    """Advance member j by one step at the held free stroke x0; return its predicted ȳ, µm.
+
+    (2-D indexing throughout: a row view per member and step costs reference counting.)
+    """
+    u_p = qs[j, Q_UP]
+    v_p = qs[j, Q_VP]
+    u_s = qs[j, Q_US]
+    v_s = qs[j, Q_VS]
+    dt = mps[j, M_DT]
     fc = 0.0
-    for _ in range(int(mp[M_NSUB])):
+    for _ in range(int(mps[j, M_NSUB])):
         u_p, v_p, u_s, v_s, fc = contact_substep(
-            x0, u_p, v_p, u_s, v_s, dt, mp[M_KP], mp[M_MPDT], mp[M_INVP], mp[M_KC],
-            mp[M_ALPHA], mp[M_MSDT], mp[M_CS], mp[M_K1], mp[M_K2], mp[M_KS], mp[M_FF],
-            mp[M_VF], mp[M_BASE])
-    x_out = mp[M_LEVER] * (u_s - mp[M_XREF]) * 1e6 + q[Q_OFFSET]
-    y_old = q[Q_Y]
-    y_new = y_old + (q[Q_XPREV] - y_old) * a_s + (x_out - q[Q_XPREV]) * b_s
-    q[Q_UP] = u_p
-    q[Q_VP] = v_p
-    q[Q_US] = u_s
-    q[Q_VS] = v_s
-    q[Q_Y] = y_new
-    q[Q_XPREV] = x_out
-    q[Q_FC] = fc
+            x0, u_p, v_p, u_s, v_s, dt, mps[j, M_KP], mps[j, M_MPDT], mps[j, M_INVP], mps[j, M_KC],
+            mps[j, M_ALPHA], mps[j, M_MSDT], mps[j, M_CS], mps[j, M_K1], mps[j, M_K2], mps[j, M_KS], mps[j, M_FF],
+            mps[j, M_VF], mps[j, M_BASE])
+    x_out = mps[j, M_LEVER] * (u_s - mps[j, M_XREF]) * 1e6 + qs[j, Q_OFFSET]
+    y_old = qs[j, Q_Y]
+    y_new = y_old + (qs[j, Q_XPREV] - y_old) * a_s + (x_out - qs[j, Q_XPREV]) * b_s
+    qs[j, Q_UP] = u_p
+    qs[j, Q_VP] = v_p
+    qs[j, Q_US] = u_s
+    qs[j, Q_VS] = v_s
+    qs[j, Q_Y] = y_new
+    qs[j, Q_XPREV] = x_out
+    qs[j, Q_FC] = fc
     return y_new - (y_new - y_old) * mid
 
 
@@ -111,41 +118,51 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     best_ll = -1e300
     best_e = 0.0
     for j in range(n_m):
-        mp = mps[j]
-        q = qs[j]
-        yhat = _member_step(x0, mp, q, cfg[C_ASENS], cfg[C_BSENS], mid)
+        if qs[j, Q_ACTIVE] < 0.5:
+            continue
+        yhat = _member_step(x0, mps, qs, j, cfg[C_ASENS], cfg[C_BSENS], mid)
         e = ybar - yhat
         if learn:
-            prior = mp[M_PRIOR]
-            q[Q_LL] = prior + lam * (q[Q_LL] - prior) - e * e * inv2s2
+            prior = mps[j, M_PRIOR]
+            qs[j, Q_LL] = prior + lam * (qs[j, Q_LL] - prior) - e * e * inv2s2
         if zeroing and valid:
             dz = e / st[S_ZERO_N]
-            q[Q_OFFSET] += dz
-            q[Q_Y] += dz
-            q[Q_XPREV] += dz
+            qs[j, Q_OFFSET] += dz
+            qs[j, Q_Y] += dz
+            qs[j, Q_XPREV] += dz
         elif valid:
             # Observer: pull the member's stage (and the PZT with it while in contact) onto the
             # measured path, g of the innovation per step; the sensor filter's states move too.
             corr = g * e
-            du = corr / (mp[M_LEVER] * 1e6)
-            q[Q_US] += du
-            if q[Q_FC] > 0.0:
-                q[Q_UP] += du
-            q[Q_Y] += corr
-            q[Q_XPREV] += corr
-        if q[Q_FC] > 0.0:
-            q[Q_SEP_SINCE] = -1.0
-        elif q[Q_SEP_SINCE] < 0.0:
-            q[Q_SEP_SINCE] = k
-        if q[Q_LL] > best_ll:
-            best_ll = q[Q_LL]
+            du = corr / (mps[j, M_LEVER] * 1e6)
+            qs[j, Q_US] += du
+            if qs[j, Q_FC] > 0.0:
+                qs[j, Q_UP] += du
+            qs[j, Q_Y] += corr
+            qs[j, Q_XPREV] += corr
+        if qs[j, Q_FC] > 0.0:
+            qs[j, Q_SEP_SINCE] = -1.0
+        elif qs[j, Q_SEP_SINCE] < 0.0:
+            qs[j, Q_SEP_SINCE] = k
+        if qs[j, Q_LL] > best_ll:
+            best_ll = qs[j, Q_LL]
             best = j
             best_e = e
+    # Keep the log-likelihoods relative to the best (differences, and so the weights, are
+    # unchanged: every active member shifts by the same amount), so a member that leaves the
+    # active window keeps a value comparable with the others'.
+    for j in range(n_m):
+        if qs[j, Q_ACTIVE] > 0.5:
+            qs[j, Q_LL] -= best_ll
+    best_ll = 0.0
     # Posterior weights and the probability of separation.
     wsum = 0.0
     psep = 0.0
     for j in range(n_m):
-        wj = math.exp(qs[j, Q_LL] - best_ll)
+        dl = qs[j, Q_LL] - best_ll
+        if dl < -40.0 or qs[j, Q_ACTIVE] < 0.5:  # weight below 4e-18: nothing to add
+            continue
+        wj = math.exp(dl)
         wsum += wj
         if qs[j, Q_FC] <= 0.0:
             psep += wj
@@ -160,13 +177,36 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
         st[S_VALID_STEPS] += 1.0
     st[S_PSEP] = psep
     st[S_BEST] = best
-    qb = qs[best]
-    gap = (qb[Q_US] - qb[Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
+    # Active window: once the fit has settled, only the members within C_WINDOW rungs of the
+    # best are stepped; a rung re-entering the window starts from the best member's state
+    # (moved by the difference of their operating points) with the likelihood it had when it
+    # left the window (at most 10 below the best's).
+    win = cfg[C_WINDOW]
+    if win > 0.0 and k >= cfg[C_PRUNE_K]:
+        for j in range(n_m):
+            inside = abs(j - best) <= win
+            if inside and qs[j, Q_ACTIVE] < 0.5:
+                qs[j, Q_US] = qs[best, Q_US] - mps[best, M_XREF] + mps[j, M_XREF]
+                qs[j, Q_UP] = qs[best, Q_UP] - mps[best, M_UPREF] + mps[j, M_UPREF]
+                qs[j, Q_VS] = qs[best, Q_VS]
+                qs[j, Q_VP] = qs[best, Q_VP]
+                qs[j, Q_Y] = qs[best, Q_Y]
+                qs[j, Q_XPREV] = qs[best, Q_XPREV]
+                qs[j, Q_FC] = qs[best, Q_FC]
+                qs[j, Q_OFFSET] = qs[best, Q_OFFSET]
+                qs[j, Q_SEP_SINCE] = qs[best, Q_SEP_SINCE]
+                # its likelihood is the one it had when it left the window (it was far then)
+                if qs[j, Q_LL] > -10.0:
+                    qs[j, Q_LL] = -10.0
+                qs[j, Q_ACTIVE] = 1.0
+            elif not inside:
+                qs[j, Q_ACTIVE] = 0.0
+    gap = (qs[best, Q_US] - qs[best, Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
     sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM]
     if st[S_IN_EVENT] < 0.5:
         if sep_now:
             st[S_IN_EVENT] = 1.0
-            since = qb[Q_SEP_SINCE]
+            since = qs[best, Q_SEP_SINCE]
             start = since if (0.0 <= since <= k) else k
             st[S_EV_START] = start
             st[S_EV_ALARM] = k
@@ -256,4 +296,20 @@ def bank_prime(v_seq: np.ndarray, cfg: np.ndarray, mps: np.ndarray, qs: np.ndarr
     for i in range(v_seq.shape[0]):
         x0 = pi_free_stroke(v_seq[i], z, r, w, cfg[C_LIN], cfg[C_HREF], cfg[C_DLIN])
         for j in range(mps.shape[0]):
-            _member_step(x0, mps[j], qs[j], cfg[C_ASENS], cfg[C_BSENS], mid)
+            _member_step(x0, mps, qs, j, cfg[C_ASENS], cfg[C_BSENS], mid)
+
+
+@contextmanager
+def interpreted() -> Iterator[None]:
+    """Within this block the bank's kernels (and the model functions they call) run in the
+    Python interpreter (numba's .py_func): the benchmark's baseline."""
+    g = globals()
+    names = ("bank_run_block", "bank_prime", "_bank_step", "_member_step", "pi_free_stroke",
+             "contact_substep")
+    saved = {n: g[n] for n in names}
+    try:
+        for n in names:
+            g[n] = saved[n].py_func
+        yield
+    finally:
+        g.update(saved)

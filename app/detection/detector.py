@@ -172,9 +172,20 @@ class DetectorConfig(BaseModel):
         "(0: none)",
     )
     bank_zero_dv: float = Field(
-        default=0.5, ge=0.0, le=20.0,
-        description="while the amplifier voltage stays within this of its first value, V, the "
-        "bank zeroes its outputs on the measurement (the sensor's zero) and learns nothing",
+        default=0.0, ge=0.0, le=20.0,
+        description="for a sensor not zeroed at rest: while the amplifier voltage stays within "
+        "this of its first value, V, the bank zeroes its outputs on the measurement and learns "
+        "nothing (0: off, the sensor reads 0 µm at rest at 0 V)",
+    )
+    bank_window: int = Field(
+        default=3, ge=0, le=100,
+        description="after bank_settle_s only the members within this many rungs of the best "
+        "one are stepped (0: all, always); the cost of the bank scales with it",
+    )
+    bank_settle_s: float = Field(
+        default=0.02, ge=0.0, le=100.0,
+        description="time from the start of the run after which the bank keeps only its "
+        "active window, s",
     )
     bank_onset_probability: float = Field(
         default=0.5, gt=0.0, lt=1.0,
