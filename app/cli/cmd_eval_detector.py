@@ -26,6 +26,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--block-samples", type=int, default=100,
                    help="samples per block fed to the detector (default 100 = 1 ms at 100 kHz)")
     p.add_argument("--seed", type=int, default=1, help="first noise seed of the matrix")
+    p.add_argument("--mismatch", type=float, default=0.0,
+                   help="move the simulated plant's parameters this fraction away from the "
+                   "calibrated model the detector uses (mass, stiffnesses, damping, friction, "
+                   "stroke; see docs/detection.md), [0, 0.3], default 0")
+    p.add_argument("--method", choices=("bank", "held_reference"), default="bank",
+                   help="detector method (default bank; held_reference is the first method)")
     p.add_argument("--limit", type=int, default=None,
                    help="run only the first N cases of the matrix (for smoke tests)")
     p.set_defaults(func=run)
@@ -39,6 +45,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return f"--block-samples: Value of {args.block_samples} is not in range [1, 1000000]"
     if args.limit is not None and args.limit < 1:
         return f"--limit: Value of {args.limit} is not in range [1, inf)"
+    if not (0.0 <= args.mismatch <= 0.3):
+        return f"--mismatch: Value of {args.mismatch:g} is not in range [0, 0.3]"
     if args.seed < 0:
         return f"--seed: Value of {args.seed} is not in range [0, inf)"
     return None
@@ -52,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         daq = ev.daq_view_from_rig(args.rig)
-        factory = ev.model_plant_factory(args.stage)
+        factory = ev.model_plant_factory(args.stage, mismatch=args.mismatch)
     except (OSError, ValueError) as exc:  # config errors name the file, field, value and range
         return fail(str(exc))
     cases = ev.build_matrix(args.quick, factory, args.sample_rate_hz, seed=args.seed)
@@ -63,9 +71,14 @@ def run(args: argparse.Namespace) -> int:
         if sys.stderr.isatty() and not args.json:
             print(f"\r  case {done}/{total}", end="", file=sys.stderr, flush=True)
 
+    from app.detection.detector import DetectorConfig
+
+    config = DetectorConfig(method=args.method, stage_path=args.stage)
     result = ev.evaluate(cases, factory, daq, sample_rate_hz=args.sample_rate_hz,
-                         block_samples=args.block_samples, progress=progress)
+                         block_samples=args.block_samples, config=config, progress=progress)
     result["quick"] = bool(args.quick)
+    result["plant_mismatch"] = args.mismatch
+    result["method"] = args.method
     if args.json:
         print_json(result)
         return 0

@@ -303,11 +303,39 @@ def daq_view_from_rig(rig_path: str | None = None) -> DaqView:
     )
 
 
+#: How `mismatched_stage` moves each parameter, as a multiple of the mismatch fraction m:
+#: the plant's value is the calibrated one × (1 + sign·m). Signs chosen so that the errors do
+#: not cancel in the static gain (heavier, softer, more damped and more frictional stage, a
+#: stronger PZT stroke), the shape of a real calibration error rather than a lucky one.
+MISMATCH_SIGNS = {
+    "stage_mass_kg": +1.0,
+    "pzt_stiffness_n_per_um": -1.0,
+    "contact_stiffness_n_per_um": -1.0,
+    "stage_damping_ratio": +1.0,
+    "stage_friction_n": +1.0,
+    "pzt_mass_kg": +1.0,
+    "pzt_free_stroke_um_per_v": +0.5,
+}
+
+
+def mismatched_stage(stage: Any, fraction: float) -> Any:
+    """The plant that is NOT the detector's model: MISMATCH_SIGNS applied with m = fraction."""
+    if not (0.0 <= fraction <= 0.3):
+        raise ValueError(f"mismatch: Value of {fraction:g} is not in range [0, 0.3]")
+    if fraction == 0.0:
+        return stage
+    update = {name: getattr(stage, name) * (1.0 + sign * fraction)
+              for name, sign in MISMATCH_SIGNS.items()}
+    return stage.model_copy(update=update)
+
+
 def model_plant_factory(stage_path: str | None = None, stage: Any = None,
-                        chain: Any = None) -> PlantFactory:
+                        chain: Any = None, mismatch: float = 0.0) -> PlantFactory:
     """Plants from the calibrated lumped model (sim_device.model), one per case.
 
     stage_path: the model's config (default configs/stage.toml); or pass StageParams/ChainParams.
+    mismatch: the plant's parameters moved away from the calibrated ones (mismatched_stage) —
+    the detector keeps the calibrated model, as it would on a real rig.
     """
     from sim_device.model.params import ChainParams, load_model_params
     from sim_device.model.timedomain import TimeDomainModel
@@ -315,6 +343,7 @@ def model_plant_factory(stage_path: str | None = None, stage: Any = None,
     if stage is None:
         stage, chain = load_model_params(stage_path)
     chain = chain if chain is not None else ChainParams()
+    stage = mismatched_stage(stage, mismatch)
 
     def make(case: Case, sample_rate_hz: float) -> Plant:
         ch = chain.model_copy(update={"sensor_noise_um_rms": case.noise_um_rms})
@@ -539,6 +568,7 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
             "min_separation_ms": min_separation_s * 1e3, "merge_gap_ms": merge_gap_s * 1e3,
             "match_tolerance_ms": match_tolerance_s * 1e3,
             "preload_estimate_error_rms": PRELOAD_ESTIMATE_ERROR,
+            "detector_method": (config or DetectorConfig()).method,
             "latency": "true onset → end of the block in which the alarm was raised",
         },
         "matrix": {
