@@ -202,7 +202,8 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
             elif not inside:
                 qs[j, Q_ACTIVE] = 0.0
     gap = (qs[best, Q_US] - qs[best, Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
-    sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM]
+    # No new event from the model alone: the step's measurement must be usable (not at a rail).
+    sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM] and (valid or st[S_IN_EVENT] > 0.5)
     if st[S_IN_EVENT] < 0.5:
         if sep_now:
             st[S_IN_EVENT] = 1.0
