@@ -186,6 +186,15 @@ def stream_run(cfg: RigConfig, seconds: float, slow_factor: float,
         "ended_early": played < n_total,
         "watchdog": st.get("watchdog", {}),
         "heartbeat_misses_at_end": daq.link.heartbeat_misses,
+        # the lease margin: the client's longest interval between heartbeats and round trip,
+        # the longest silence of the client as the rig saw it, and the rig's longest loop turn
+        "heartbeat_period_s": cfg.watchdog.heartbeat_period_s,
+        "lease_timeout_s": cfg.watchdog.timeout_s,
+        "heartbeat_max_interval_s": daq.link.heartbeat_max_interval_s,
+        "heartbeat_max_rtt_s": daq.link.heartbeat_max_rtt_s,
+        "lease_max_gap_s": float(st.get("lease", {}).get("max_gap_s", float("nan"))),
+        "rig_max_turn_s": float(st.get("lease", {}).get("max_turn_s", float("nan"))),
+        "lease_trips": int(st.get("watchdog", {}).get("trips", 0)),
     }
 
 

@@ -115,6 +115,11 @@ class TwinLink:
         #: heartbeat state: last reply time (monotonic), consecutive misses, controller flag
         self.last_heartbeat_ok = 0.0
         self.heartbeat_misses = 0
+        #: heartbeat timing: last send (monotonic), longest interval between sends, longest
+        #: round trip (diagnostics for the lease margin; benchmarks/load.py reports them)
+        self.last_heartbeat_sent = 0.0
+        self.heartbeat_max_interval_s = 0.0
+        self.heartbeat_max_rtt_s = 0.0
         self.controller = False
         self.link_lost = False
 
@@ -208,6 +213,7 @@ class TwinLink:
         if self._hb_thread is not None:
             return
         self._hb_stop.clear()
+        self.last_heartbeat_sent = 0.0
         self._hb_thread = threading.Thread(target=self._heartbeat, args=(period_s, miss_limit),
                                            name=f"{self.device}-heartbeat", daemon=True)
         self._hb_thread.start()
@@ -219,15 +225,32 @@ class TwinLink:
             self._hb_thread = None
 
     def _heartbeat(self, period_s: float, miss_limit: int) -> None:
+        """Send a heartbeat every period_s, on a fixed schedule, until stop_heartbeat().
+
+        Runs on its own daemon thread and socket, so a consumer that is busy, blocked or slow in
+        a callback does not delay it. The schedule does not wait on replies: a heartbeat is due
+        period_s after the previous one was due (a reply that comes late, or not at all, only
+        counts as a miss), so the rig sees one every period_s plus this thread's wake-up jitter,
+        well inside its lease timeout (≥ 2 periods, configs' [watchdog]).
+        """
         s = self.socket()
         try:
             rid = 0
-            while not self._hb_stop.wait(period_s):
+            due = time.monotonic() + period_s
+            while not self._hb_stop.wait(max(0.0, due - time.monotonic())):
                 rid += 1
+                sent = time.monotonic()
+                if self.last_heartbeat_sent:
+                    self.heartbeat_max_interval_s = max(self.heartbeat_max_interval_s,
+                                                        sent - self.last_heartbeat_sent)
+                self.last_heartbeat_sent = sent
                 s.send_multipart(wire.encode(wire.Heartbeat(id=rid, session=self.session)))
+                due += period_s
+                if due <= sent:  # woke a whole period late: resume the schedule from now
+                    due = sent + period_s
                 got = False
-                deadline = time.monotonic() + period_s
-                while (left := deadline - time.monotonic()) > 0 and s.poll(int(left * 1000) + 1):
+                # wait for this heartbeat's reply until the next one is due
+                while (left := due - time.monotonic()) > 0 and s.poll(int(left * 1000) + 1):
                     try:
                         _, header, _ = wire.decode(s.recv_multipart())
                     except wire.WireError:
@@ -239,6 +262,8 @@ class TwinLink:
                 if got:
                     self.heartbeat_misses = 0
                     self.last_heartbeat_ok = time.monotonic()
+                    self.heartbeat_max_rtt_s = max(self.heartbeat_max_rtt_s,
+                                                   self.last_heartbeat_ok - sent)
                     self.link_lost = False  # the rig answers (again)
                 else:
                     self.heartbeat_misses += 1

@@ -449,31 +449,61 @@ def codes_to_volts_2d(codes: np.ndarray, low_v: Sequence[float], lsb_v: Sequence
 class Lease:
     """The control lease: one controlling session per endpoint at a time.
 
-    It expires timeout_s after the holder's last request or heartbeat; others may watch. Shared by
-    every server that speaks this protocol (the simulated rig, the myRIO service).
+    It expires timeout_s after the holder's last request, heartbeat or stream credit; others may
+    watch. Shared by every server that speaks this protocol (the simulated rig, the myRIO
+    service).
+
+    A server sees a message only when its loop gets to it: one that waited in the socket queue
+    while the server was busy (a long turn, the process descheduled) may have arrived long before
+    it is handled. ``arrived_after`` on claim/touch is the earliest the message can have arrived
+    (the end of the server's previous look at its sockets, when they were empty); the holder's
+    lease is judged at that moment, so a client that was on time is not cut off for the server's
+    own delay. This never lengthens the lease of a client that went quiet: with no message
+    nothing is renewed, and expiry (``active``) always uses the current time.
     """
 
     timeout_s: float
     holder: str = ""
     last_seen: float = 0.0
+    #: longest interval between two renewals of the same holder as the server handled them, s
+    #: (the margin used of timeout_s; a diagnostic the servers' status reports)
+    max_gap_s: float = 0.0
 
     def active(self, now: float) -> bool:
         return bool(self.holder) and now - self.last_seen <= self.timeout_s
 
-    def claim(self, session: str, now: float) -> bool:
-        """Take or renew the lease for session if free, expired or already held; True if held."""
+    def _held_at(self, session: str, now: float, arrived_after: float | None) -> bool:
+        at = now if arrived_after is None else min(arrived_after, now)
+        return bool(session) and self.holder == session and self.active(at)
+
+    def _renew(self, now: float) -> None:
+        self.max_gap_s = max(self.max_gap_s, now - self.last_seen)
+        self.last_seen = max(self.last_seen, now)
+
+    def claim(self, session: str, now: float, arrived_after: float | None = None) -> bool:
+        """Take or renew the lease for session if free, expired or already held; True if held.
+
+        arrived_after: the earliest the request can have arrived (≤ now; None = now).
+        """
         if not session:
             return False
+        if self._held_at(session, now, arrived_after):
+            self._renew(now)
+            return True
         if self.holder == session or not self.active(now):
             self.holder = session
             self.last_seen = now
+            self.max_gap_s = 0.0
             return True
         return False
 
-    def touch(self, session: str, now: float) -> bool:
-        """Renew (never take) the lease; True if session holds it."""
-        if session and self.holder == session and self.active(now):
-            self.last_seen = now
+    def touch(self, session: str, now: float, arrived_after: float | None = None) -> bool:
+        """Renew (never take) the lease; True if session holds it.
+
+        arrived_after: the earliest the message can have arrived (≤ now; None = now).
+        """
+        if self._held_at(session, now, arrived_after):
+            self._renew(now)
             return True
         return False
 

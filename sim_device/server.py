@@ -124,6 +124,10 @@ class RigServer:
         self._rt_t0: float | None = None
         self._rt_played0 = 0
         self._last_stream_hb = 0.0
+        #: when the loop last finished reading its sockets: a message read later arrived after
+        #: it (the lease judges the holder there, see drivers.wire.Lease); and the longest turn
+        self._looked_at = clock()
+        self.max_turn_s = 0.0
         self._stop = threading.Event()
 
     # ------------------------------------------------------------ construction ----------------
@@ -196,29 +200,43 @@ class RigServer:
 
     def serve(self, stop: threading.Event | None = None) -> None:
         """Run the polling loop until request_stop() (or stop is set)."""
+        poller = self.poller()
+        ev = stop or self._stop
+        self._looked_at = self.clock()
+        while not (ev.is_set() or self._stop.is_set()):
+            self.turn(poller)
+
+    def poller(self) -> zmq.Poller:
+        """A poller over every socket (binding them first if needed), for serve() or turn()."""
         if self.endpoints is None:
             self.bind()
         poller = zmq.Poller()
         for s in self._socks.values():
             poller.register(s, zmq.POLLIN)
-        ev = stop or self._stop
-        while not (ev.is_set() or self._stop.is_set()):
-            ready = dict(poller.poll(self._poll_timeout_ms()))
-            for name, s in self._socks.items():
-                if s in ready:
-                    self._drain_socket(name, s)
-            now = self.clock()
-            try:
-                self._check_leases(now)
-                if self._pending_end is not None:
-                    blk, self._pending_end = self._pending_end, None
-                    self._send_block(blk)
-                self._produce(now)
-                self._flush_outbox()
-                self._stream_heartbeat(now)
-            except Exception:  # a bug in the rig must not take the server down: stop safely
-                traceback.print_exc(file=sys.stderr)
-                self._fail_safe()
+        return poller
+
+    def turn(self, poller: zmq.Poller) -> None:
+        """One loop turn: wait (≤ 20 ms) for messages, answer them, check the leases, produce
+        and send what is due. serve() calls it in a loop; tests may call it one turn at a time."""
+        ready = dict(poller.poll(self._poll_timeout_ms()))
+        for name, s in self._socks.items():
+            if s in ready:
+                self._drain_socket(name, s)
+        now = self.clock()
+        # the sockets were read up to now: what the next turn reads arrived after this
+        self.max_turn_s = max(self.max_turn_s, now - self._looked_at)
+        self._looked_at = now
+        try:
+            self._check_leases(now)
+            if self._pending_end is not None:
+                blk, self._pending_end = self._pending_end, None
+                self._send_block(blk)
+            self._produce(now)
+            self._flush_outbox()
+            self._stream_heartbeat(now)
+        except Exception:  # a bug in the rig must not take the server down: stop safely
+            traceback.print_exc(file=sys.stderr)
+            self._fail_safe()
 
     def _fail_safe(self) -> None:
         """After an internal error: end the waveform and ramp to 0 V; the server keeps serving."""
@@ -298,21 +316,22 @@ class RigServer:
         twin = self.twins[name]
         session = header.session
         if isinstance(header, wire.Hello):
-            controller = lease.claim(session, now) if header.want_control else lease.touch(session, now)
+            controller = (lease.claim(session, now, self._looked_at) if header.want_control
+                          else lease.touch(session, now, self._looked_at))
             return self._hello_result(name, controller), []
         if isinstance(header, wire.Heartbeat):
-            controller = lease.touch(session, now)
+            controller = lease.touch(session, now, self._looked_at)
             return {"controller": controller, "rig_sample_index": self.rig.rig_sample_index,
                     "running": self.rig.playing, "lease_timeout_s": lease.timeout_s}, []
         if isinstance(header, wire.Release):
             lease.release(session)
             return {"controller": False}, []
         if mtype in twin.COMMANDS:
-            if not lease.claim(session, now):
+            if not lease.claim(session, now, self._looked_at):
                 raise DeviceError(name, mtype, "another client holds control; this one may watch "
                                   "but not command", code=wire.E_NOT_CONTROLLER)
         elif mtype in twin.QUERIES:
-            lease.touch(session, now)
+            lease.touch(session, now, self._looked_at)
         else:
             raise wire.WireError(wire.E_UNKNOWN, f"{mtype} is not a {name} request", header.id)
         result, out = twin.handle(mtype, header, arrays)
@@ -328,6 +347,10 @@ class RigServer:
             result["overflow"] = st.blocks_dropped > 0
             result["stream"] = {"blocks_sent": st.blocks_sent, "blocks_dropped": st.blocks_dropped,
                                 "samples_dropped": st.samples_dropped, "credit": st.credit}
+            # the margin the controlling client left: its longest silence as the server saw it
+            # (against the lease timeout), and the server's own longest loop turn
+            result["lease"] = {"timeout_s": lease.timeout_s, "max_gap_s": lease.max_gap_s,
+                               "max_turn_s": self.max_turn_s}
         return result, out
 
     def _hello_result(self, name: str, controller: bool) -> dict[str, Any]:
@@ -357,7 +380,7 @@ class RigServer:
             if not isinstance(header, wire.StreamCredit):
                 raise wire.WireError(wire.E_UNKNOWN, f"{mtype} is not accepted on the stream socket")
             lease = self.leases["daq"]
-            if not lease.touch(header.session, self.clock()):
+            if not lease.touch(header.session, self.clock(), self._looked_at):
                 raise wire.WireError(wire.E_NOT_CONTROLLER, "only the DAQ's controlling session "
                                      "may consume the AI stream")
         except wire.WireError as err:

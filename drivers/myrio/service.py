@@ -116,6 +116,10 @@ class DaqService:
         self.errors_sent = 0
         self.replies_dropped = 0
         self._next_index = 0
+        #: when the loop last finished reading its sockets: a message read later arrived after
+        #: it, and the lease judges the holder there (drivers.wire.Lease); the longest turn
+        self._looked_at = clock()
+        self.max_turn_s = 0.0
 
     # ------------------------------------------------------------------ sockets
     def bind(self) -> dict[str, int]:
@@ -176,6 +180,7 @@ class DaqService:
         poller = zmq.Poller()
         for s in self._socks.values():
             poller.register(s, zmq.POLLIN)
+        self._looked_at = self.clock()
         while not self._stop.is_set():
             ready = dict(poller.poll(0 if self._playing else 20))
             if self._socks["daq"] in ready:
@@ -183,6 +188,9 @@ class DaqService:
             if self._socks["daq_stream"] in ready:
                 self._drain_stream()
             now = self.clock()
+            # the sockets were read up to now: what the next turn reads arrived after this
+            self.max_turn_s = max(self.max_turn_s, now - self._looked_at)
+            self._looked_at = now
             self._check_watchdog(now)
             if self._playing:
                 self._forward_block(now)
@@ -228,8 +236,9 @@ class DaqService:
     def _dispatch(self, mtype: str, h: wire.Request, arrays: list[np.ndarray]) -> dict[str, Any]:
         now = self.clock()
         if isinstance(h, wire.Hello):
-            controller = self.lease.claim(h.session, now) if h.want_control \
-                else self.lease.touch(h.session, now)
+            seen = self._looked_at
+            controller = self.lease.claim(h.session, now, seen) if h.want_control \
+                else self.lease.touch(h.session, now, seen)
             acq = self.acq
             wd = self.config.watchdog
             return {"device": "daq", "protocol_version": wire.PROTOCOL_VERSION,
@@ -239,18 +248,19 @@ class DaqService:
                     "ai_channels": list(acq.ai_channels), "ao_channels": list(acq.ao_channels),
                     "backend": type(self.daq).__name__}
         if isinstance(h, wire.Heartbeat):
-            return {"controller": self.lease.touch(h.session, now), "running": self._playing,
+            return {"controller": self.lease.touch(h.session, now, self._looked_at),
+                    "running": self._playing,
                     "rig_sample_index": 0, "lease_timeout_s": self.lease.timeout_s}
         if isinstance(h, wire.Release):
             if self.lease.holder == h.session:
                 self.lease.holder = ""
             return {"controller": False}
         if mtype in COMMANDS:
-            if not self.lease.claim(h.session, now):
+            if not self.lease.claim(h.session, now, self._looked_at):
                 raise DeviceError("daq", mtype, "another client holds control; this one may "
                                   "watch but not command", code=wire.E_NOT_CONTROLLER)
         elif mtype in QUERIES:
-            self.lease.touch(h.session, now)
+            self.lease.touch(h.session, now, self._looked_at)
         else:
             raise wire.WireError(wire.E_UNKNOWN, f"{mtype} is not a daq request", h.id)
         return self._daq_request(h, arrays)
@@ -309,7 +319,10 @@ class DaqService:
                                  + self.watchdog.ramp_s},
                     "stream": {"blocks_sent": self.blocks_sent,
                                "blocks_dropped": self.blocks_dropped,
-                               "samples_dropped": self.samples_dropped}}
+                               "samples_dropped": self.samples_dropped},
+                    "lease": {"timeout_s": self.lease.timeout_s,
+                              "max_gap_s": self.lease.max_gap_s,
+                              "max_turn_s": self.max_turn_s}}
         raise wire.WireError(wire.E_UNKNOWN, f"{type(h).__name__} is not handled", h.id)
 
     def _config_result(self) -> dict[str, Any]:
@@ -336,7 +349,7 @@ class DaqService:
                 mtype, header, _ = wire.decode([f.buffer for f in frames[1:]])
                 if not isinstance(header, wire.StreamCredit):
                     raise wire.WireError(wire.E_UNKNOWN, f"{mtype} is not accepted on the stream")
-                if not self.lease.touch(header.session, self.clock()):
+                if not self.lease.touch(header.session, self.clock(), self._looked_at):
                     raise wire.WireError(wire.E_NOT_CONTROLLER, "only the DAQ's controlling "
                                          "session may consume the AI stream")
             except wire.WireError as err:
