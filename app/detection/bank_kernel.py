@@ -314,3 +314,42 @@ def interpreted() -> Iterator[None]:
         yield
     finally:
         g.update(saved)
+
+
+def _guard_stale_cache() -> None:
+    """Drop this module's compiled cache when the model kernel's source has changed.
+
+    numba's on-disk cache is keyed on the file a function lives in; the bank inlines the model
+    kernel's functions from another file, so an edit there would otherwise leave a stale
+    compiled bank. A stamp of the model kernel's source beside the cache decides.
+    """
+    import hashlib
+    import os
+
+    from sim_device.model import kernel as model_kernel
+
+    src = getattr(model_kernel, "__file__", None)
+    cache = bank_run_block._cache
+    path = getattr(cache, "cache_path", None)
+    if not src or not path:
+        return
+    with open(src, "rb") as fh:
+        digest = hashlib.sha256(fh.read()).hexdigest()
+    stamp = os.path.join(path, "bank_kernel.model-kernel.sha256")
+    try:
+        with open(stamp, encoding="ascii") as fh:
+            if fh.read().strip() == digest:
+                return
+    except OSError:
+        pass
+    for fn in (bank_run_block, bank_prime, _bank_step, _member_step):
+        fn._cache.flush()
+    try:
+        os.makedirs(path, exist_ok=True)
+        with open(stamp, "w", encoding="ascii") as fh:
+            fh.write(digest)
+    except OSError:  # a read-only install: the cache is then numba's own business
+        pass
+
+
+_guard_stale_cache()

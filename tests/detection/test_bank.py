@@ -211,3 +211,20 @@ def test_eval_cli_reports_method_and_mismatch(capsys: pytest.CaptureFixture[str]
     assert result["rules"]["detector_method"] == "held_reference"
     assert stagelab(["eval-detector", "--mismatch", "0.4"]) == 2
     assert "Value of 0.4 is not in range [0, 0.3]" in capsys.readouterr().err
+
+
+def test_a_changed_model_kernel_drops_the_banks_compiled_cache() -> None:
+    # The bank inlines the model kernel's functions from another file; numba keys its disk cache
+    # on the bank's own file only, so the guard stamps the model kernel's source beside it.
+    import os
+
+    path = B.bank_run_block._cache.cache_path
+    stamp = os.path.join(path, "bank_kernel.model-kernel.sha256")
+    with open(stamp, "w", encoding="ascii") as fh:
+        fh.write("not the model kernel's digest")
+    B._guard_stale_cache()
+    with open(stamp, encoding="ascii") as fh:
+        digest = fh.read()
+    assert len(digest) == 64 and digest != "not the model kernel's digest"
+    index = [f for f in os.listdir(path) if f.startswith("bank_kernel.bank_run_block") and f.endswith(".nbi")]
+    assert index == []  # flushed: the next call compiles against the current model kernel
