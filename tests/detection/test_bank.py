@@ -226,5 +226,5 @@ def test_a_changed_model_kernel_drops_the_banks_compiled_cache() -> None:
     with open(stamp, encoding="ascii") as fh:
         digest = fh.read()
     assert len(digest) == 64 and digest != "not the model kernel's digest"
-    index = [f for f in os.listdir(path) if f.startswith("bank_kernel.bank_run_block") and f.endswith(".nbi")]
-    assert index == []  # flushed: the next call compiles against the current model kernel
+    # flushed: the next call compiles against the current model kernel
+    assert not os.path.exists(B.bank_run_block._cache._cache_file._index_path)
