@@ -227,4 +227,4 @@ def test_a_changed_model_kernel_drops_the_banks_compiled_cache() -> None:
         digest = fh.read()
     assert len(digest) == 64 and digest != "not the model kernel's digest"
     # flushed: the next call compiles against the current model kernel
-    assert not os.path.exists(B.bank_run_block._cache._cache_file._index_path)
+    assert B.bank_run_block._cache._cache_file._load_index() == {}
