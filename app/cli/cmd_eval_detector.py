@@ -30,6 +30,9 @@ def register(subparsers: Any) -> None:
                    help="move the simulated plant's parameters this fraction away from the "
                    "calibrated model the detector uses (mass, stiffnesses, damping, friction, "
                    "stroke; see docs/detection.md), [0, 0.3], default 0")
+    p.add_argument("--preload-error", type=float, default=None,
+                   help="relative rms error of the preload estimate handed to the detector, "
+                   "[0, 0.5] (default 0.1; the torque tool's nut factor scatters by ±0.25)")
     p.add_argument("--method", choices=("bank", "held_reference"), default="bank",
                    help="detector method (default bank; held_reference is the first method)")
     p.add_argument("--limit", type=int, default=None,
@@ -47,6 +50,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return f"--limit: Value of {args.limit} is not in range [1, inf)"
     if not (0.0 <= args.mismatch <= 0.3):
         return f"--mismatch: Value of {args.mismatch:g} is not in range [0, 0.3]"
+    if args.preload_error is not None and not (0.0 <= args.preload_error <= 0.5):
+        return f"--preload-error: Value of {args.preload_error:g} is not in range [0, 0.5]"
     if args.seed < 0:
         return f"--seed: Value of {args.seed} is not in range [0, inf)"
     return None
@@ -75,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
 
     config = DetectorConfig(method=args.method, stage_path=args.stage)
     result = ev.evaluate(cases, factory, daq, sample_rate_hz=args.sample_rate_hz,
-                         block_samples=args.block_samples, config=config, progress=progress)
+                         block_samples=args.block_samples, config=config, progress=progress,
+                         preload_error=(ev.PRELOAD_ESTIMATE_ERROR if args.preload_error is None
+                                        else args.preload_error))
     result["quick"] = bool(args.quick)
     result["plant_mismatch"] = args.mismatch
     result["method"] = args.method

@@ -155,8 +155,10 @@ class DetectorConfig(BaseModel):
         description="relative step between neighbouring preloads of the bank's ladder",
     )
     bank_span: float = Field(
-        default=1.7, ge=1.01, le=10.0,
-        description="the ladder reaches from estimate/span to estimate·span",
+        default=5.0, ge=1.01, le=20.0,
+        description="the ladder reaches from estimate/span to estimate·span (wide: the active "
+        "window walks along it, so a badly wrong estimate is still found; only the first "
+        "bank_settle_s steps all rungs)",
     )
     bank_prior_uncertainty: float = Field(
         default=0.25, ge=0.01, le=2.0,

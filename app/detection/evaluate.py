@@ -451,7 +451,8 @@ def score_case(case: Case, events: list[SeparationEvent], contact: np.ndarray,
 
 def run_case(case: Case, plant_factory: PlantFactory, daq: DaqView, sample_rate_hz: float,
              block_samples: int, config: DetectorConfig | None = None,
-             preload_estimate_n: float | None = None
+             preload_estimate_n: float | None = None,
+             preload_error: float = PRELOAD_ESTIMATE_ERROR
              ) -> tuple[list[SeparationEvent], np.ndarray, np.ndarray]:
     """Drive one case through the plant and the detector.
 
@@ -461,9 +462,9 @@ def run_case(case: Case, plant_factory: PlantFactory, daq: DaqView, sample_rate_
     pzt_v = waveform_v(case, sample_rate_hz)
     if preload_estimate_n is None:
         # The detector gets a torque-tool ESTIMATE, not the true preload: relative error drawn
-        # per case (deterministic, from the case's seed), PRELOAD_ESTIMATE_ERROR rms.
+        # per case (deterministic, from the case's seed), preload_error rms.
         rng = np.random.default_rng(case.seed + 7919)
-        est = max(0.0, case.preload_n * (1.0 + PRELOAD_ESTIMATE_ERROR * rng.standard_normal()))
+        est = max(0.0, case.preload_n * (1.0 + preload_error * rng.standard_normal()))
     else:
         est = preload_estimate_n
     ctx = case.context(daq.gain_v_per_v, est,
@@ -494,14 +495,15 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
              sample_rate_hz: float = 100_000.0, block_samples: int = 100,
              config: DetectorConfig | None = None, min_separation_s: float = 0.2e-3,
              merge_gap_s: float = 1.0e-3, match_tolerance_s: float = 0.5e-3,
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[int, int], None] | None = None,
+             preload_error: float = PRELOAD_ESTIMATE_ERROR) -> dict[str, Any]:
     """Run every case and return the scores, the per-case results and the matrix."""
     case_list = list(cases)
     t0 = time.perf_counter()
     results: list[CaseResult] = []
     for n, case in enumerate(case_list):
         events, contact, sat = run_case(case, plant_factory, daq, sample_rate_hz, block_samples,
-                                        config)
+                                        config, preload_error=preload_error)
         results.append(score_case(case, events, contact, sample_rate_hz,
                                   min_separation_s=min_separation_s, merge_gap_s=merge_gap_s,
                                   match_tolerance_s=match_tolerance_s, saturated=sat))
@@ -567,7 +569,7 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
             "block_ms": block_samples / sample_rate_hz * 1e3,
             "min_separation_ms": min_separation_s * 1e3, "merge_gap_ms": merge_gap_s * 1e3,
             "match_tolerance_ms": match_tolerance_s * 1e3,
-            "preload_estimate_error_rms": PRELOAD_ESTIMATE_ERROR,
+            "preload_estimate_error_rms": preload_error,
             "detector_method": (config or DetectorConfig()).method,
             "latency": "true onset → end of the block in which the alarm was raised",
         },
