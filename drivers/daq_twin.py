@@ -304,6 +304,8 @@ class TwinDaq:
         self._expect_seq = 0
         self._expect_index = 0
         self._ended = True
+        #: the reason of the last waveform's end block (complete, underflow, watchdog, ...)
+        self.end_reason = ""
         self._last_ao_v: np.ndarray | None = None
         #: stream counters since connect: samples received, lost (gaps), duplicated
         self.received_samples = 0
@@ -452,6 +454,7 @@ class TwinDaq:
         self._expect_seq = 0
         self._expect_index = start_sample_index
         self._ended = False
+        self.end_reason = ""
         if self.pace == "fast":
             self._grant(CREDIT_WINDOW_BLOCKS)
 
@@ -514,8 +517,11 @@ class TwinDaq:
             self._grant(1)
         if h.end:
             self._ended = True
-            if h.n_samples == 0 and lost == 0:
-                return None
+            self.end_reason = h.reason
+            if h.n_samples == 0 and lost == 0 and not h.underflow:
+                return None  # an end marker with nothing to report
+            # (one that says underflow comes back as an empty block carrying the flag, so the
+            # reader sees where the waveform ran dry, as with a last block of data)
         ai_codes, ao_codes = arrays
         data_v = wire.codes_to_volts_2d(ai_codes, h.ai_low_v, h.ai_lsb_v)
         ao_v = wire.codes_to_volts_2d(ao_codes, h.ao_low_v, h.ao_lsb_v)

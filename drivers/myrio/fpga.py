@@ -85,11 +85,12 @@ class FpgaDaq:
         self._ao_ranges = [daq.ao_range(c) for c in myrio.ao_order]
         self._ai_ranges = [daq.ai_range(c) for c in myrio.ai_order]
         self._pending = np.zeros((0, len(myrio.ao_order)), dtype=np.uint16)  # codes to send
-        #: every AO code of the waveform from the start index on, to report what each block played
+        #: every AO code loaded since the last non-append load, indexed by waveform sample: what
+        #: start(i) plays from i on, and what each block played
         self._wave = self._pending
         self._base_index = 0
         self._last_ao_v: np.ndarray | None = None
-        self._scans_total = 0  # scans the FPGA is told to play (ScanCount)
+        self._scans_total = 0  # scans the FPGA is told to play in this run (ScanCount)
         self._scans_read = 0   # AI scans received since start
         self._expect_index = 0
         self._seq = 0
@@ -243,7 +244,9 @@ class FpgaDaq:
         """Queue an AO waveform (volts at the pins) for the AO FIFO; refuse out-of-range samples.
 
         Shape (n,) for one AO channel or (n, n_ao). With append=True the samples follow the ones
-        already queued (streaming a long waveform while it plays); ScanCount grows with them.
+        already queued (streaming a long waveform while it plays); ScanCount grows with them —
+        unless the FPGA's clock has already stopped at ScanCount (the waveform ran dry before this
+        chunk came): the run is over, and the samples stay loaded for a later start(i).
         """
         req = "load_waveform"
         arr = np.asarray(ao_v, dtype=np.float64)
@@ -263,41 +266,44 @@ class FpgaDaq:
                                  f"AO {self.myrio.ao_order[j]} voltage of {bad:g} V is not in "
                                  f"range [{rng.low_v:g}, {rng.high_v:g}] V")
         self._hal_check(req, arr, previous=self._last_ao_v if append else None)
-        total = (self._scans_total if append else 0) + arr.shape[0]
+        total = (self._wave.shape[0] if append else 0) + arr.shape[0]
         check_range(self.name, req, "waveform length", total, 1, self.daq.max_waveform_samples,
                     "samples")
         codes = np.stack([volts_to_codes(arr[:, j], rng) for j, rng in
                           enumerate(self._ao_ranges)], axis=1)
         if append:
-            self._pending = np.concatenate([self._pending, codes])
             self._wave = np.concatenate([self._wave, codes])
-            self._scans_total = total
-            if self._running:
+            if self._running and self._clock_running(req):
+                self._pending = np.concatenate([self._pending, codes])
+                self._scans_total += codes.shape[0]
                 self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
                 self._feed_ao()
         else:
             if self._running:
                 raise DeviceError(self.name, req, "stop before loading a new waveform",
                                   code="state")
-            self._pending = codes
             self._wave = codes
-            self._scans_total = total
         self._last_ao_v = arr[-1].copy()
 
+    def _clock_running(self, request: str) -> bool:
+        """False once the FPGA's clock has stopped at ScanCount: this run can take no more."""
+        return bool(self._reg(request, self.myrio.reg_running).read())
+
     def start(self, start_sample_index: int = 0) -> None:
-        """Prefill the AO FIFO and start the FPGA's sample clock (from that sample index)."""
+        """Prefill the AO FIFO and start the FPGA's sample clock (from that sample index of the
+        waveform loaded: a resume plays on from where an earlier run stopped)."""
         req = "start"
+        loaded = int(self._wave.shape[0])
         check_range(self.name, req, "start_sample_index", start_sample_index, 0,
-                    max(self._scans_total - 1, 0))
-        if self._scans_total == 0:
+                    max(loaded - 1, 0))
+        if loaded == 0:
             raise DeviceError(self.name, req, "no waveform loaded", code="state")
         if self._running:
             raise DeviceError(self.name, req, "already playing", code="state")
         s = self._s(req)
         skip = int(start_sample_index)
-        self._pending = self._pending[skip:]
-        self._wave = self._wave[skip:]
-        self._scans_total -= skip
+        self._pending = self._wave[skip:]
+        self._scans_total = loaded - skip
         self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
         depth = self.myrio.fifo_depth_scans
         # configure() returns the actual host-side depth (may exceed the request)
@@ -402,8 +408,7 @@ class FpgaDaq:
         underflow = bool(self._reg(req, self.myrio.reg_ao_underflow).read())
         n = int(codes.shape[0])
         # the FPGA plays the AO FIFO in order: this block's scans played these queued codes
-        k = first - self._base_index
-        ao_v = codes_to_volts_2d(self._wave[k:k + n], [r.low_v for r in self._ao_ranges],
+        ao_v = codes_to_volts_2d(self._wave[first:first + n], [r.low_v for r in self._ao_ranges],
                                  [r.lsb_v for r in self._ao_ranges])
         block = AiBlock(first_sample_index=first, seq=self._seq, data_v=data_v,
                         channels=tuple(self.myrio.ai_order), lost_samples=lost,
@@ -418,9 +423,15 @@ class FpgaDaq:
         s.fifos[self.myrio.ai_fifo].stop()
         s.fifos[self.myrio.ao_fifo].stop()
         self._running = False
-        if self._last_ao_v is not None:  # the DACs hold the last scan played
+        end = self._base_index + self._scans_total
+        if self._last_ao_v is not None and end == self._wave.shape[0]:
+            # the DACs hold the last scan played: the last one loaded
             for j, ch in enumerate(self.myrio.ao_order):
                 self._held_ao_v[ch] = float(self._last_ao_v[j])
+        elif 0 < end <= self._wave.shape[0]:
+            # the run ended before samples loaded later (too late for it): the last one played
+            for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges, strict=True)):
+                self._held_ao_v[ch] = float(rng.low_v + int(self._wave[end - 1, j]) * rng.lsb_v)
 
     def stop(self) -> None:
         """Stop the sample clock; the AO holds the last value it played."""
@@ -431,8 +442,8 @@ class FpgaDaq:
             self._finish_fifos()
             # the DACs hold the last scan played: ScansPlayed counts them (in FIFO order)
             played = int(self._reg(req, self.myrio.reg_scans_played).read()) - self._played0
-            if 0 < played <= self._wave.shape[0]:
-                codes = self._wave[played - 1]
+            if 0 < played <= self._scans_total:
+                codes = self._wave[self._base_index + played - 1]
                 for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges,
                                                   strict=True)):
                     self._held_ao_v[ch] = float(rng.low_v + int(codes[j]) * rng.lsb_v)

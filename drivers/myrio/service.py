@@ -19,6 +19,12 @@ built around the simulated rig), so this is a small loop of its own with the sam
   `watchdog.timeout_s`); other sessions may query, commands get `not_controller`;
 - **watchdog**: when the controlling session's lease expires while the output is live, the DAQ
   is `safe_stop`ped (AO ramped to 0 V over `watchdog.ramp_s`);
+- **final loads** (its hello says `load_final`), as the DAQ twin: the FPGA's clock stops when
+  it has played every scan loaded (`ScanCount`); if the waveform was extended while it played (a
+  streamed waveform) and the last chunk was not marked `final`, that end is an AO underflow (the
+  client's appends came too late): the end marker says `underflow` (reason and flag) and
+  `daq.status` `underflow` until the next start. Marked `final`, or never appended to, it is
+  `complete`;
 - **realtime only**: the FPGA's sample clock does not wait for anyone, so blocks are forwarded as
   the FIFO delivers them; a block the consumer cannot take is dropped and counted, and the next
   block says `overflow` (the first_sample_index gap says how much). Scans the FPGA itself lost
@@ -104,6 +110,13 @@ class DaqService:
         self.stream_identity: bytes | None = None
         self._wave_codes = np.zeros((0, len(self.acq.ao_channels)), dtype=np.uint16)
         self._playing = False
+        #: the waveform was extended while it played (a streamed waveform), and the client marked
+        #: its last load final (wire: final): running out is then the intended end, "complete";
+        #: without the mark it is an AO underflow, reported (as the DAQ twin does)
+        self._streamed = False
+        self._final = False
+        self._underflow = False
+        self._start_index = 0
         self._seq = 0
         self._last_data = 0.0
         self._last_hb = 0.0
@@ -246,7 +259,8 @@ class DaqService:
                     "lease_timeout_s": wd.timeout_s, "heartbeat_period_s": wd.heartbeat_period_s,
                     "sample_rate_hz": acq.sample_rate_hz, "block_samples": acq.block_samples,
                     "ai_channels": list(acq.ai_channels), "ao_channels": list(acq.ao_channels),
-                    "backend": type(self.daq).__name__}
+                    "backend": type(self.daq).__name__,
+                    "load_final": True}  # honours daq.load_waveform's final flag
         if isinstance(h, wire.Heartbeat):
             return {"controller": self.lease.touch(h.session, now, self._looked_at),
                     "running": self._playing,
@@ -288,14 +302,22 @@ class DaqService:
             daq.load_waveform(arr, append=h.append)
             codes = self._codes(arr, [daq.ao_range(c) for c in self.acq.ao_channels])
             self._wave_codes = np.concatenate([self._wave_codes, codes]) if h.append else codes
+            if not h.append:
+                self._streamed = False
+            elif self._playing:
+                self._streamed = True  # the client streams the waveform while it plays
+            # a new chunk clears the mark unless it is itself the last one meant for now
+            self._final = h.final
             return {"total_samples": int(self._wave_codes.shape[0])}
         if isinstance(h, wire.DaqStart):
             daq.start(h.start_sample_index)
             self._playing = True
             self._seq = 0
+            self._start_index = h.start_sample_index
             self._next_index = h.start_sample_index
             self._pending_overflow = False
             self._stall_reported = False
+            self._underflow = False
             self._last_data = self.clock()
             return {"total_samples": int(self._wave_codes.shape[0]) - h.start_sample_index}
         if isinstance(h, wire.DaqStop):
@@ -309,7 +331,8 @@ class DaqService:
         if isinstance(h, wire.DaqStatus):
             st = daq.status()
             return {"running": st.running, "samples_played": st.samples_played,
-                    "samples_acquired": st.samples_acquired, "underflow": st.underflow,
+                    "samples_acquired": st.samples_acquired,
+                    "underflow": st.underflow or self._underflow,
                     "overflow": st.overflow or self.blocks_dropped > 0, "ao_v": st.ao_v,
                     "config": self._config_result(), "detail": st.detail,
                     "watchdog": {"trips": self.watchdog.trips,
@@ -382,7 +405,17 @@ class DaqService:
                         0, "stream", f"no AI data from the FPGA for {STALL_S:g} s (stalled)"))
             return
         if block is None:
-            self._end_stream("complete")
+            # the FPGA's clock stopped at ScanCount: the intended end, unless a streamed waveform
+            # ran dry before its final chunk — an AO underflow (the client's appends came too
+            # late; the DACs hold the last scan), reported, not hidden. Samples loaded but not
+            # played (a chunk that came after the clock had stopped) say the same, mark or not.
+            played_to = self._start_index + self.daq.status().samples_played
+            short = played_to < self._wave_codes.shape[0]
+            if short or (self._streamed and not self._final):
+                self._underflow = True
+                self._end_stream("underflow")
+            else:
+                self._end_stream("complete")
             return
         self._last_data = now
         self._stall_reported = False
@@ -402,7 +435,8 @@ class DaqService:
             first, n = self._next_index, 0
             ai_codes = np.zeros((0, len(ai_r)), dtype=np.uint16)
             ao_codes = np.zeros((0, len(ao_r)), dtype=np.uint16)
-            overflow, underflow = self._pending_overflow, False
+            # the end marker of a waveform that ran dry carries the underflow
+            overflow, underflow = self._pending_overflow, reason == "underflow"
         hdr = wire.AiBlockHeader(
             seq=self._seq, first_sample_index=first, n_samples=n,
             ai_channels=acq.ai_channels, ao_channels=acq.ao_channels,
