@@ -145,6 +145,7 @@ class BankDetector:
         c[B.C_ZERO_DV] = cfg.bank_zero_dv
         c[B.C_WINDOW] = cfg.bank_window
         c[B.C_PRUNE_K] = round(cfg.bank_settle_s * fs_d)
+        c[B.C_MIN_GAP] = cfg.bank_min_gap_um
         if context.sensor_range_um is not None:
             lo, hi = context.sensor_range_um
             margin = 0.01 * (hi - lo)

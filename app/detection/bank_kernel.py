@@ -45,8 +45,8 @@ C_D, C_DLIN, C_HREF, C_ASENS, C_BSENS, C_LAMBDA, C_GAIN, C_S2_ALPHA, C_S2_FLOOR 
     0, 1, 2, 3, 4, 5, 6, 7, 8)
 C_ON, C_QUIET, C_WARM, C_MAX_EVENT, C_Y_LOW, C_Y_HIGH, C_LIN, C_ZERO_DV = (
     9, 10, 11, 12, 13, 14, 15, 16)
-C_WINDOW, C_PRUNE_K = 17, 18
-N_CFG = 19
+C_WINDOW, C_PRUNE_K, C_MIN_GAP = 17, 18, 19
+N_CFG = 20
 # Shared state
 S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_ALARM = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
@@ -205,7 +205,10 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     # No new event from the model alone: the step's measurement must be usable (not at a rail).
     sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM] and (valid or st[S_IN_EVENT] > 0.5)
     if st[S_IN_EVENT] < 0.5:
-        if sep_now:
+        # An event opens once the best member's contact has opened by at least C_MIN_GAP: a
+        # model a rung away from the truth near the threshold lifts off by a few hundredths of
+        # a µm at edges where the stage stays put; a real flight of 0.2 ms opens microns.
+        if sep_now and gap >= cfg[C_MIN_GAP]:
             st[S_IN_EVENT] = 1.0
             since = qs[best, Q_SEP_SINCE]
             start = since if (0.0 <= since <= k) else k

@@ -151,7 +151,7 @@ class DetectorConfig(BaseModel):
         description="the bank steps at the sample rate divided down to at least this, Hz",
     )
     bank_step: float = Field(
-        default=0.06, ge=0.005, le=0.5,
+        default=0.03, ge=0.005, le=0.5,
         description="relative step between neighbouring preloads of the bank's ladder",
     )
     bank_span: float = Field(
@@ -180,7 +180,7 @@ class DetectorConfig(BaseModel):
         "nothing (0: off, the sensor reads 0 µm at rest at 0 V)",
     )
     bank_window: int = Field(
-        default=3, ge=0, le=100,
+        default=4, ge=0, le=100,
         description="after bank_settle_s only the members within this many rungs of the best "
         "one are stepped (0: all, always); the cost of the bank scales with it",
     )
@@ -188,6 +188,12 @@ class DetectorConfig(BaseModel):
         default=0.02, ge=0.0, le=100.0,
         description="time from the start of the run after which the bank keeps only its "
         "active window, s",
+    )
+    bank_min_gap_um: float = Field(
+        default=0.2, ge=0.0, le=100.0,
+        description="an event opens once the best member's contact has opened by this much "
+        "(output µm); near the threshold a model a rung off lifts by hundredths of a µm where "
+        "the stage stays put",
     )
     bank_onset_probability: float = Field(
         default=0.5, gt=0.0, lt=1.0,

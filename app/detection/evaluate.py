@@ -141,7 +141,7 @@ def truly_separates(case: Case, plant_factory: PlantFactory, sample_rate_hz: flo
 
 def separation_threshold_n(case: Case, plant_factory: PlantFactory, sample_rate_hz: float,
                            low_n: float = 0.1, high_n: float = 40.0,
-                           iterations: int = 8) -> float | None:
+                           iterations: int = 14) -> float | None:
     """Bisect the smallest preload at which the case keeps contact throughout (ground truth).
 
     Returns 0.0 if it does not separate even at low_n, None if it still separates at high_n.
