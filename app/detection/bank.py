@@ -195,16 +195,20 @@ class BankDetector:
         return np.asarray(command_v, dtype=np.float64) * gain
 
     def _prime(self, y: np.ndarray, v: np.ndarray) -> None:
-        """Bring the members to the run's first state and zero their outputs on it.
+        """Bring the members to the run's first state.
 
         A run that does not start at 0 V: the members ride a raised-cosine ramp 0 → V(0)
         (PRIME_S) and a hold of the same length, so they stand where a stage driven there
-        would, hysteresis included. Then each member's output is offset onto the first
-        measured group (the sensor's zero is the rig's, not the model's).
+        would, hysteresis included. The members' outputs are 0 µm at rest at 0 V, as the rig's
+        sensor is zeroed there. For a sensor that is not (config.bank_zero_dv > 0) each
+        member's output is offset onto the first measured sample and re-zeroed on the mean of
+        the measurement while the drive rests at its first voltage. Off by default: at low
+        noise the quantiser's error at rest is a fixed fraction of an LSB (0.08 µm on this
+        rig's sensor), and taking it for the zero biased the preload fit by a rung.
         """
-        d = self.decimation
-        v0 = float(np.mean(v[:d]))
-        y0 = float(np.mean(y[:d]))
+        # the first sample only: any split of the stream into blocks primes the same way
+        v0 = float(v[0])
+        y0 = float(y[0])
         if abs(v0) > 1e-9:
             n = max(2, int(PRIME_S * self.step_rate_hz))
             ramp = v0 * 0.5 * (1.0 - np.cos(np.pi * np.arange(1, n + 1) / n))
