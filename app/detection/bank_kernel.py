@@ -52,8 +52,8 @@ S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_AL
     0, 1, 2, 3, 4, 5, 6, 7, 8)
 S_EV_LAST, S_EV_PEAK, S_EV_GAP, S_EV_FIT, S_PSEP, S_BEST, S_FIT2, S_VALID_STEPS = (
     9, 10, 11, 12, 13, 14, 15, 16)
-S_ZEROING, S_ZERO_N, S_V_START = 17, 18, 19
-N_ST = 20
+S_ZEROING, S_ZERO_N, S_V_START, S_LO, S_HI = 17, 18, 19, 20, 21
+N_ST = 22
 # Output rows: one per onset (kind 1) or completion (kind 2)
 O_KIND, O_START_K, O_END_K, O_ALARM_K, O_PEAK, O_GAP, O_BEST, O_FIT = 0, 1, 2, 3, 4, 5, 6, 7
 N_OUT = 8
@@ -101,6 +101,9 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     mid = (d - 1.0) / (2.0 * d)
     x0 = pi_free_stroke(vbar, z, r, w, cfg[C_LIN], cfg[C_HREF], cfg[C_DLIN])
     n_m = mps.shape[0]
+    # the active members lie in [lo, hi] (all of them until the window applies)
+    lo = int(st[S_LO])
+    hi = int(st[S_HI])
     s2 = st[S_S2]
     inv2s2 = 0.5 / s2
     lam = cfg[C_LAMBDA]
@@ -117,7 +120,7 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     best = 0
     best_ll = -1e300
     best_e = 0.0
-    for j in range(n_m):
+    for j in range(lo, hi + 1):
         if qs[j, Q_ACTIVE] < 0.5:
             continue
         yhat = _member_step(x0, mps, qs, j, cfg[C_ASENS], cfg[C_BSENS], mid)
@@ -151,14 +154,14 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     # Keep the log-likelihoods relative to the best (differences, and so the weights, are
     # unchanged: every active member shifts by the same amount), so a member that leaves the
     # active window keeps a value comparable with the others'.
-    for j in range(n_m):
+    for j in range(lo, hi + 1):
         if qs[j, Q_ACTIVE] > 0.5:
             qs[j, Q_LL] -= best_ll
     best_ll = 0.0
     # Posterior weights and the probability of separation.
     wsum = 0.0
     psep = 0.0
-    for j in range(n_m):
+    for j in range(lo, hi + 1):
         dl = qs[j, Q_LL] - best_ll
         if dl < -40.0 or qs[j, Q_ACTIVE] < 0.5:  # weight below 4e-18: nothing to add
             continue
@@ -183,8 +186,10 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     # left the window (at most 10 below the best's).
     win = cfg[C_WINDOW]
     if win > 0.0 and k >= cfg[C_PRUNE_K]:
-        for j in range(n_m):
-            inside = abs(j - best) <= win
+        new_lo = max(0, best - int(win))
+        new_hi = min(n_m - 1, best + int(win))
+        for j in range(min(lo, new_lo), max(hi, new_hi) + 1):
+            inside = new_lo <= j <= new_hi
             if inside and qs[j, Q_ACTIVE] < 0.5:
                 qs[j, Q_US] = qs[best, Q_US] - mps[best, M_XREF] + mps[j, M_XREF]
                 qs[j, Q_UP] = qs[best, Q_UP] - mps[best, M_UPREF] + mps[j, M_UPREF]
@@ -201,6 +206,8 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
                 qs[j, Q_ACTIVE] = 1.0
             elif not inside:
                 qs[j, Q_ACTIVE] = 0.0
+        st[S_LO] = new_lo
+        st[S_HI] = new_hi
     gap = (qs[best, Q_US] - qs[best, Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
     # No new event from the model alone: the step's measurement must be usable (not at a rail).
     sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM] and (valid or st[S_IN_EVENT] > 0.5)
