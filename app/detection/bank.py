@@ -37,11 +37,18 @@ PRIME_S = 0.02
 
 
 def member_preloads_n(estimate_n: float, step: float, span: float, max_n: float) -> np.ndarray:
-    """The ladder: estimate·(1+step)^k for |k| ≤ K, K = ceil(ln span / ln(1+step)), in range."""
+    """The ladder: estimate·(1+step)^k for |k| ≤ K, K = ceil(ln span / ln(1+step)), in range.
+
+    A ladder that reaches down to MIN_MEMBER_PRELOAD_N also gets a 0 N rung: a screw that is
+    not tightened at all is a case of its own (the model's assembly clearance is open there).
+    """
     centre = max(estimate_n, MIN_MEMBER_PRELOAD_N)
     n_side = max(1, math.ceil(math.log(span) / math.log1p(step)))
     ladder = centre * (1.0 + step) ** np.arange(-n_side, n_side + 1, dtype=np.float64)
+    reaches_bottom = bool(ladder.min() < MIN_MEMBER_PRELOAD_N * (1.0 + step))
     ladder = ladder[(ladder >= MIN_MEMBER_PRELOAD_N) & (ladder <= max_n)]
+    if reaches_bottom:
+        ladder = np.concatenate([[0.0, MIN_MEMBER_PRELOAD_N], ladder])
     return np.unique(np.round(ladder, 6))
 
 
@@ -109,7 +116,8 @@ class BankDetector:
             mp[B.M_UPREF] = p[MK.P_UPREF]
             mp[B.M_PRELOAD] = pre
             # prior: log-normal about the estimate with the estimate's relative uncertainty
-            mp[B.M_PRIOR] = -0.5 * (math.log(pre / max(est, MIN_MEMBER_PRELOAD_N)) / sigma_ln) ** 2
+            mp[B.M_PRIOR] = -0.5 * (math.log(max(pre, MIN_MEMBER_PRELOAD_N)
+                                             / max(est, MIN_MEMBER_PRELOAD_N)) / sigma_ln) ** 2
             q = self._qs[j]
             q[B.Q_UP] = s[MK.S_UP]
             q[B.Q_VP] = s[MK.S_VP]

@@ -188,7 +188,9 @@ def test_the_ladder_holds_the_estimate_and_stays_in_range() -> None:
     assert ladder.min() >= 2.0 / 1.7 / 1.07 and ladder.max() <= 2.0 * 1.7 * 1.07
     assert np.all(np.diff(ladder) > 0)
     assert member_preloads_n(45.0, 0.06, 1.7, 50.0).max() <= 50.0
-    assert member_preloads_n(0.0, 0.06, 1.7, 50.0).min() > 0.0  # a 0 N estimate still has rungs
+    low = member_preloads_n(0.0, 0.06, 1.7, 50.0)  # a 0 N estimate: 0 N and rungs above it
+    assert low[0] == 0.0 and low.size > 3 and np.all(np.diff(low) > 0)
+    assert member_preloads_n(2.0, 0.06, 1.7, 50.0).min() > 0.0  # far from 0: no 0 N rung
 
 
 def test_mismatched_plant_moves_the_parameters_and_refuses_bad_fractions() -> None:
