@@ -1186,6 +1186,14 @@ class _Streamer:
         }
         if self.detector_error:
             results["detector_error"] = self.detector_error
+        if self.det is not None:
+            results["detector_evidence"] = str(getattr(self.det, "evidence", ""))
+            # The model bank fits the preload on the run's own motion: a measurement of it,
+            # beside the torque tool's estimate (None for the other detectors).
+            fit = getattr(self.det, "preload_fit_n", None)
+            if fit is not None:
+                results["preload_fit_n"] = round(float(fit), 4)
+                results["model_fit_rms_um"] = round(float(getattr(self.det, "fit_rms_um", 0.0)), 4)
         if self.memory_truncated:
             results["analysis_skipped"] = (f"run longer than {self.eng.max_memory_samples} "
                                            "samples; analyse the file with `stagelab analyze`")

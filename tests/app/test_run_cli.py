@@ -105,6 +105,9 @@ def test_separation_at_low_preload_and_none_at_10_n(session, tmp_path: Path, pro
     assert enough.status == "complete", enough.abort_reason
     assert _separated(enough) == 0, (f"{_separated(enough)} separations flagged at 10 N; "
                                      f"true contact fraction {truth}")
+    # the model bank fits the preload on the run itself and the results carry it
+    assert "model bank" in enough.results["detector_evidence"]
+    assert enough.results["preload_fit_n"] == pytest.approx(10.0, rel=0.1)
 
 
 @pytest.mark.parametrize("proto", [Staircase(), Square(), Triangle(), Sine(frequency_hz=50),
