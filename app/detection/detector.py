@@ -185,7 +185,7 @@ class DetectorConfig(BaseModel):
         "one are stepped (0: all, always); the cost of the bank scales with it",
     )
     bank_settle_s: float = Field(
-        default=0.05, ge=0.0, le=100.0,
+        default=0.02, ge=0.0, le=100.0,
         description="time from the start of the run after which the bank keeps only its "
         "active window, s",
     )
