@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from app.detection import bank_kernel as B
-from app.detection.events import DetectorContext, SeparationEvent
+from app.detection.events import DetectorContext, SeparationEvent, check_block
 
 #: the bank's ladder never goes below this preload, N (the model's rest point at 0 N is soft)
 MIN_MEMBER_PRELOAD_N = 0.02
@@ -196,13 +196,6 @@ class BankDetector:
         return 0
 
     # -- the contract ------------------------------------------------------------------------
-    def _input_v(self, command_v: np.ndarray, amplifier_v: np.ndarray) -> np.ndarray:
-        amp = np.asarray(amplifier_v, dtype=np.float64)
-        if amp.size and np.isfinite(amp).all():
-            return amp
-        gain = self.context.amplifier_gain_v_per_v or 1.0
-        return np.asarray(command_v, dtype=np.float64) * gain
-
     def _prime(self, y: np.ndarray, v: np.ndarray) -> None:
         """Bring the members to the run's first state.
 
@@ -237,20 +230,12 @@ class BankDetector:
     def feed(self, first_sample_index: int, command_v: np.ndarray, displacement_um: np.ndarray,
              amplifier_v: np.ndarray) -> list[SeparationEvent]:
         """Process one block; return the events that became certain (onsets and completions)."""
-        y = np.asarray(displacement_um, dtype=np.float64)
+        y, v = check_block(first_sample_index, self._next_index, command_v, displacement_um,
+                           amplifier_v, self.context.amplifier_gain_v_per_v)
         n = y.shape[0]
-        if np.asarray(command_v).shape[0] != n or np.asarray(amplifier_v).shape[0] != n:
-            raise ValueError("command_v, displacement_um and amplifier_v must have the same length")
-        if self._next_index is not None and first_sample_index != self._next_index:
-            raise ValueError(
-                f"first_sample_index {first_sample_index} does not follow the previous block "
-                f"(expected {self._next_index}): the detector needs a contiguous stream")
         self._next_index = first_sample_index + n
         if n == 0:
             return []
-        if not np.isfinite(y).all():
-            raise ValueError("displacement_um contains NaN or inf")
-        v = self._input_v(command_v, amplifier_v)
         if not self._primed:
             self._prime(y, v)
         n_steps = n // self.decimation + 2

@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.detection import kernel as K
-from app.detection.events import DetectorContext, SeparationEvent
+from app.detection.events import DetectorContext, SeparationEvent, check_block
 
 
 @runtime_checkable
@@ -385,14 +385,6 @@ class StreamingDetector:
     def _time_of_step(self, k: float) -> float:
         return k * self.decimation / self.sample_rate_hz
 
-    def _input_v(self, command_v: np.ndarray, amplifier_v: np.ndarray) -> np.ndarray:
-        amp = np.asarray(amplifier_v, dtype=np.float64)
-        if amp.size and np.isfinite(amp).all():
-            return amp
-        # No usable monitor: the command (AO volts) through the amplifier's gain.
-        gain = self.context.amplifier_gain_v_per_v or 1.0
-        return np.asarray(command_v, dtype=np.float64) * gain
-
     def _prime(self, y0: float, v0: float) -> None:
         # Start the histories at the first sample so the first predictions are not wild.
         self._st[K.S_Y_PREV] = y0
@@ -410,21 +402,12 @@ class StreamingDetector:
         be contiguous (a gap raises ValueError — the engine reports lost samples itself).
         command_v (AO V), displacement_um (µm), amplifier_v (V at the PZT): same length.
         """
-        y = np.asarray(displacement_um, dtype=np.float64)
+        y, v = check_block(first_sample_index, self._next_index, command_v, displacement_um,
+                           amplifier_v, self.context.amplifier_gain_v_per_v)
         n = y.shape[0]
-        if np.asarray(command_v).shape[0] != n or np.asarray(amplifier_v).shape[0] != n:
-            raise ValueError("command_v, displacement_um and amplifier_v must have the same length")
-        if self._next_index is not None and first_sample_index != self._next_index:
-            raise ValueError(
-                f"first_sample_index {first_sample_index} does not follow the previous block "
-                f"(expected {self._next_index}): the detector needs a contiguous stream"
-            )
         self._next_index = first_sample_index + n
         if n == 0:
             return []
-        v = self._input_v(command_v, amplifier_v)
-        if not np.isfinite(y).all():
-            raise ValueError("displacement_um contains NaN or inf")
         if not self._primed:
             self._prime(float(y[0]), float(v[0]))
         n_steps = n // self.decimation + 2

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 ProtocolKind = Literal["square", "triangle", "sine", "sweep", "staircase", "unknown"]
@@ -142,3 +143,30 @@ class SeparationEvent:
         parts = [f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.evidence.items()]
         end = "ongoing" if self.end_s is None else f"{self.end_s:.6f} s"
         return f"separation {self.start_s:.6f} s → {end}, gap {self.severity:.3g} µm; " + ", ".join(parts)
+
+
+def check_block(first_sample_index: int, next_index: int | None, command_v: np.ndarray,
+                displacement_um: np.ndarray, amplifier_v: np.ndarray,
+                amplifier_gain_v_per_v: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The stream contract every detector keeps: returns (displacement µm, PZT voltage V).
+
+    Blocks must be contiguous (a gap raises ValueError — the engine reports lost samples
+    itself) and of one length; the displacement must be finite. The PZT voltage is the
+    amplifier monitor, or the command (AO V) × the amplifier's gain when the monitor is missing
+    or not finite.
+    """
+    y = np.asarray(displacement_um, dtype=np.float64)
+    n = y.shape[0]
+    if np.asarray(command_v).shape[0] != n or np.asarray(amplifier_v).shape[0] != n:
+        raise ValueError("command_v, displacement_um and amplifier_v must have the same length")
+    if next_index is not None and first_sample_index != next_index:
+        raise ValueError(
+            f"first_sample_index {first_sample_index} does not follow the previous block "
+            f"(expected {next_index}): the detector needs a contiguous stream")
+    if n and not np.isfinite(y).all():
+        raise ValueError("displacement_um contains NaN or inf")
+    amp = np.asarray(amplifier_v, dtype=np.float64)
+    if amp.size and np.isfinite(amp).all():
+        return y, amp
+    return y, np.asarray(command_v, dtype=np.float64) * (amplifier_gain_v_per_v or 1.0)
+
