@@ -33,6 +33,8 @@ RESULT_KEYS = (
     ("damping_ratio", "damping ratio"),
     ("separation_events", "separation events"),
     ("detected_separations", "separations detected live"),
+    ("preload_fit_n", "preload fitted on the run (N)"),
+    ("model_fit_rms_um", "model fit, rms (µm)"),
     ("amplitudes_um", "per-cycle amplitudes (µm)"),
     ("ringing_hz", "ringing (Hz)"),
 )

@@ -124,6 +124,13 @@ async def test_low_preload_on_the_sim_shows_the_separation_indicator(
         assert banner.has_class("-separated")
         assert "SEPARATION" in _text(app, "#sep-banner")
         assert app.history[-1].separations > 0
+        # the detector's model bank fitted the preload on the run; the results tab lists it
+        from app.tui.catalog import result_lines
+
+        fitted = app.history[-1].results["preload_fit_n"]
+        assert 0.0 <= fitted < 0.5, fitted  # the screw is not tightened at all
+        labels = [label for label, _ in result_lines(app.history[-1].results)]
+        assert "preload fitted on the run (N)" in labels
 
 
 @run_async
