@@ -165,6 +165,7 @@ class BankDetector:
         st[B.S_S2] = 0.1 ** 2
         st[B.S_FIT2] = 0.1 ** 2
         st[B.S_LO], st[B.S_HI] = 0.0, float(n_m - 1)
+        st[B.S_MOVED_K] = -1.0
         self._st = st
         self.evidence = "calibrated two-body model bank (preload fitted on the run)"
         self._primed = False

@@ -52,8 +52,8 @@ S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_AL
     0, 1, 2, 3, 4, 5, 6, 7, 8)
 S_EV_LAST, S_EV_PEAK, S_EV_GAP, S_EV_FIT, S_PSEP, S_BEST, S_FIT2, S_VALID_STEPS = (
     9, 10, 11, 12, 13, 14, 15, 16)
-S_ZEROING, S_ZERO_N, S_V_START, S_LO, S_HI = 17, 18, 19, 20, 21
-N_ST = 22
+S_ZEROING, S_ZERO_N, S_V_START, S_LO, S_HI, S_MOVED_K = 17, 18, 19, 20, 21, 22
+N_ST = 23
 # Output rows: one per onset (kind 1) or completion (kind 2)
 O_KIND, O_START_K, O_END_K, O_ALARM_K, O_PEAK, O_GAP, O_BEST, O_FIT = 0, 1, 2, 3, 4, 5, 6, 7
 N_OUT = 8
@@ -185,7 +185,12 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     # (moved by the difference of their operating points) with the likelihood it had when it
     # left the window (at most 10 below the best's).
     win = cfg[C_WINDOW]
-    if win > 0.0 and k >= cfg[C_PRUNE_K]:
+    # The settle time counts from the first step the drive leaves its starting voltage: a run
+    # that rests at 0 V says nothing about the preload, and the window must not narrow on the
+    # prior alone.
+    if st[S_MOVED_K] < 0.0 and abs(vbar - st[S_V_START]) > 0.5:
+        st[S_MOVED_K] = k
+    if win > 0.0 and st[S_MOVED_K] >= 0.0 and k - st[S_MOVED_K] >= cfg[C_PRUNE_K]:
         new_lo = max(0, best - int(win))
         new_hi = min(n_m - 1, best + int(win))
         for j in range(min(lo, new_lo), max(hi, new_hi) + 1):
@@ -210,7 +215,10 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
         st[S_HI] = new_hi
     gap = (qs[best, Q_US] - qs[best, Q_UP]) * mps[best, M_LEVER] * 1e6  # stage ahead of the PZT end, µm
     # No new event from the model alone: the step's measurement must be usable (not at a rail).
-    sep_now = psep > cfg[C_ON] and k >= cfg[C_WARM] and (valid or st[S_IN_EVENT] > 0.5)
+    # Nor before the drive has moved for C_WARM steps: at rest the fit is the prior's, not the
+    # data's (and a model at an untightened preload rests with its assembly clearance open).
+    sep_now = (psep > cfg[C_ON] and st[S_MOVED_K] >= 0.0 and k - st[S_MOVED_K] >= cfg[C_WARM]
+               and (valid or st[S_IN_EVENT] > 0.5))
     if st[S_IN_EVENT] < 0.5:
         # An event opens once the best member's contact has opened by at least C_MIN_GAP: a
         # model a rung away from the truth near the threshold lifts off by a few hundredths of
