@@ -230,3 +230,15 @@ def test_a_changed_model_kernel_drops_the_banks_compiled_cache() -> None:
     assert len(digest) == 64 and digest != "not the model kernel's digest"
     # flushed: the next call compiles against the current model kernel
     assert B.bank_run_block._cache._cache_file._load_index() == {}
+
+
+def test_a_badly_low_estimate_at_rest_raises_nothing(factory) -> None:  # type: ignore[no-untyped-def]
+    # A 100 Hz triangle from 0 V that keeps contact at 0.118 N, the torque estimate 58 % low
+    # (0.049 N): at rest the rungs near the estimate have the model's assembly clearance open.
+    # The fit may narrow, and an event may open, only once the drive has moved.
+    case = Case("triangle", 100.0, 50.0, 50.0, 0.118, 0.0, 0.02, 4, 8, "t")
+    ao, y, amp, contact, _ = _stream(case, factory)
+    assert contact.all()
+    det = make_detector(FS, _context(case, 0.049))
+    assert _feed(det, ao, y, amp, 100) == []
+    assert abs(det.preload_fit_n / 0.118 - 1.0) < 0.05
