@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from app.detection import bank_kernel as B
-from app.detection.events import DetectorContext, SeparationEvent, check_block
+from app.detection.events import DetectorContext, EventBook, SeparationEvent, check_block
 
 #: the bank's ladder never goes below this preload, N (the model's rest point at 0 N is soft)
 MIN_MEMBER_PRELOAD_N = 0.02
@@ -170,9 +170,7 @@ class BankDetector:
         self.evidence = "calibrated two-body model bank (preload fitted on the run)"
         self._primed = False
         self._next_index: int | None = None
-        self._event_id = 0
-        self._open: SeparationEvent | None = None
-        self.events: list[SeparationEvent] = []
+        self._book = EventBook(sample_rate_hz, d)
         self.keep_trace = False
         self.trace: list[np.ndarray] = []
         self._trace_k = 0
@@ -251,57 +249,33 @@ class BankDetector:
             self.trace.append(trace[idx].copy())
         return self._to_events(out[:n_out], first_sample_index + n)
 
+    @property
+    def events(self) -> list[SeparationEvent]:
+        """The completed events, in order."""
+        return self._book.events
+
     def finish(self) -> list[SeparationEvent]:
         """Close an event still open at the end of the stream and return it (completed)."""
-        if self._open is None:
-            return []
-        ev = self._open
-        end_k = float(self._st[B.S_EV_LAST]) + 1.0
-        done = SeparationEvent(
-            start_s=ev.start_s, end_s=self._time_of_step(end_k),
-            severity=float(max(self._st[B.S_EV_GAP], 0.0)),
-            evidence={**ev.evidence, "closed_by": "end of stream"},
-            detected_at_sample=ev.detected_at_sample, event_id=ev.event_id,
-            start_sample=ev.start_sample, end_sample=int(end_k * self.decimation))
-        self._open = None
+        done = self._book.close_open(float(self._st[B.S_EV_LAST]) + 1.0,
+                                     float(self._st[B.S_EV_GAP]))
         self._st[B.S_IN_EVENT] = 0.0
-        self.events.append(done)
-        return [done]
-
-    def _time_of_step(self, k: float) -> float:
-        return k * self.decimation / self.sample_rate_hz
+        return done
 
     def _to_events(self, rows: np.ndarray, block_end_index: int) -> list[SeparationEvent]:
         new: list[SeparationEvent] = []
         for row in rows:
-            start_k = float(row[B.O_START_K])
             evidence: dict[str, float | str] = {
                 "method": "model bank",
                 "probability": round(float(row[B.O_PEAK]), 4),
                 "preload_fit_n": float(self.member_preloads_n[int(row[B.O_BEST])]),
                 "fit_rms_um": round(float(row[B.O_FIT]), 4),
-                "alarm_s": self._time_of_step(float(row[B.O_ALARM_K]) + 1.0),
+                "alarm_s": self._book.time_of_step(float(row[B.O_ALARM_K]) + 1.0),
             }
             if row[B.O_KIND] == 1.0:
-                self._event_id += 1
-                ev = SeparationEvent(
-                    start_s=self._time_of_step(start_k), end_s=None,
-                    severity=float(row[B.O_GAP]), evidence=evidence,
-                    detected_at_sample=block_end_index, event_id=self._event_id,
-                    start_sample=int(start_k * self.decimation))
-                self._open = ev
+                new.append(self._book.onset(float(row[B.O_START_K]), float(row[B.O_GAP]),
+                                            evidence, block_end_index))
             else:
-                end_k = float(row[B.O_END_K]) + 1.0
-                opened = self._open
-                ev = SeparationEvent(
-                    start_s=self._time_of_step(start_k), end_s=self._time_of_step(end_k),
-                    severity=float(row[B.O_GAP]), evidence=evidence,
-                    detected_at_sample=(opened.detected_at_sample if opened is not None
-                                        else block_end_index),
-                    event_id=opened.event_id if opened is not None else self._event_id,
-                    start_sample=int(start_k * self.decimation),
-                    end_sample=int(end_k * self.decimation))
-                self._open = None
-                self.events.append(ev)
-            new.append(ev)
+                new.append(self._book.complete(float(row[B.O_START_K]),
+                                               float(row[B.O_END_K]) + 1.0,
+                                               float(row[B.O_GAP]), evidence, block_end_index))
         return new

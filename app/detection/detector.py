@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.detection import kernel as K
-from app.detection.events import DetectorContext, SeparationEvent, check_block
+from app.detection.events import DetectorContext, EventBook, SeparationEvent, check_block
 
 
 @runtime_checkable
@@ -341,9 +341,7 @@ class StreamingDetector:
         self._p = np.eye(npar) * 1e3
         self._primed = False
         self._next_index: int | None = None
-        self._event_id = 0
-        self._open: SeparationEvent | None = None
-        self.events: list[SeparationEvent] = []  # completed events, in order
+        self._book = EventBook(sample_rate_hz, d)
         #: diagnostics: per decimated step (e µm, ε, v/σ_v, g/σ_g, y µm, ŷ µm) when enabled
         self.keep_trace = False
         self.trace: list[np.ndarray] = []
@@ -426,59 +424,36 @@ class StreamingDetector:
         """Alarms the gap observer did not confirm (never reported), for diagnostics."""
         return int(self._st[K.S_DISCARDED])
 
+    @property
+    def events(self) -> list[SeparationEvent]:
+        """The completed events, in order."""
+        return self._book.events
+
     def finish(self) -> list[SeparationEvent]:
         """Close an event still open at the end of the stream and return it (completed)."""
-        if self._open is None:
-            return []
-        ev = self._open
-        end_k = float(self._st[K.S_EV_LAST_ACTIVE])
-        done = SeparationEvent(
-            start_s=ev.start_s, end_s=self._time_of_step(end_k + 1), severity=float(
-                max(self._st[K.S_EV_MAX_GAP], 0.0)),
-            evidence={**ev.evidence, "closed_by": "end of stream"},
-            detected_at_sample=ev.detected_at_sample, event_id=ev.event_id,
-            start_sample=ev.start_sample, end_sample=int((end_k + 1) * self.decimation),
-        )
-        self._open = None
+        done = self._book.close_open(float(self._st[K.S_EV_LAST_ACTIVE]) + 1.0,
+                                     float(self._st[K.S_EV_MAX_GAP]))
         self._st[K.S_IN_EVENT] = 0.0
-        self.events.append(done)
-        return [done]
+        return done
 
     def _to_events(self, rows: np.ndarray, block_end_index: int) -> list[SeparationEvent]:
         new: list[SeparationEvent] = []
         for row in rows:
             start_k = float(row[K.O_START_K])
-            start_sample = int(start_k * self.decimation)
             evidence: dict[str, float | str] = {
                 "score": float(row[K.O_PEAK_SCORE]),
                 "max_innovation": float(row[K.O_MAX_EPS]),
                 "alarm_s": self._time_of_step(float(row[K.O_ALARM_K]) + 1),
             }
             if row[K.O_KIND] == 1.0:
-                self._event_id += 1
-                ev = SeparationEvent(
-                    start_s=self._time_of_step(start_k), end_s=None,
-                    severity=float(row[K.O_GAP_UM]), evidence=evidence,
-                    detected_at_sample=block_end_index, event_id=self._event_id,
-                    start_sample=start_sample,
-                )
-                self._open = ev
+                new.append(self._book.onset(start_k, float(row[K.O_GAP_UM]), evidence,
+                                            block_end_index))
             else:
-                end_k = float(row[K.O_END_K]) + 1
                 # An impact at re-contact shows as a strongly negative innovation.
                 evidence["impact_innovation"] = float(row[K.O_MIN_EPS])
-                opened = self._open
-                ev = SeparationEvent(
-                    start_s=self._time_of_step(start_k), end_s=self._time_of_step(end_k),
-                    severity=float(row[K.O_GAP_UM]), evidence=evidence,
-                    detected_at_sample=(opened.detected_at_sample if opened is not None
-                                        else block_end_index),
-                    event_id=opened.event_id if opened is not None else self._event_id,
-                    start_sample=start_sample, end_sample=int(end_k * self.decimation),
-                )
-                self._open = None
-                self.events.append(ev)
-            new.append(ev)
+                new.append(self._book.complete(start_k, float(row[K.O_END_K]) + 1,
+                                               float(row[K.O_GAP_UM]), evidence,
+                                               block_end_index))
         return new
 
 

@@ -170,3 +170,63 @@ def check_block(first_sample_index: int, next_index: int | None, command_v: np.n
         return y, amp
     return y, np.asarray(command_v, dtype=np.float64) * (amplifier_gain_v_per_v or 1.0)
 
+
+class EventBook:
+    """The reports of one detector's events: an onset, then its completion with the same id.
+
+    Steps are the detector's own (samples_per_step raw samples each, from the run's first
+    sample); end steps are exclusive. `events` holds the completed events, in order.
+    """
+
+    def __init__(self, sample_rate_hz: float, samples_per_step: int):
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.samples_per_step = int(samples_per_step)
+        self.events: list[SeparationEvent] = []
+        self.open_event: SeparationEvent | None = None
+        self._last_id = 0
+
+    def time_of_step(self, k: float) -> float:
+        return k * self.samples_per_step / self.sample_rate_hz
+
+    def onset(self, start_k: float, severity: float, evidence: dict[str, float | str],
+              block_end_index: int) -> SeparationEvent:
+        """A new event, still going (end_s None), known from the end of this block on."""
+        self._last_id += 1
+        ev = SeparationEvent(
+            start_s=self.time_of_step(start_k), end_s=None, severity=float(severity),
+            evidence=evidence, detected_at_sample=block_end_index, event_id=self._last_id,
+            start_sample=int(start_k * self.samples_per_step))
+        self.open_event = ev
+        return ev
+
+    def complete(self, start_k: float, end_k: float, severity: float,
+                 evidence: dict[str, float | str], block_end_index: int) -> SeparationEvent:
+        """The open event's completed version (a new id if none was open)."""
+        opened = self.open_event
+        if opened is None:
+            self._last_id += 1
+        ev = SeparationEvent(
+            start_s=self.time_of_step(start_k), end_s=self.time_of_step(end_k),
+            severity=float(severity), evidence=evidence,
+            detected_at_sample=opened.detected_at_sample if opened else block_end_index,
+            event_id=opened.event_id if opened else self._last_id,
+            start_sample=int(start_k * self.samples_per_step),
+            end_sample=int(end_k * self.samples_per_step))
+        self.open_event = None
+        self.events.append(ev)
+        return ev
+
+    def close_open(self, end_k: float, severity: float) -> list[SeparationEvent]:
+        """At the end of the stream: complete the open event, if any ("closed_by" says so)."""
+        ev = self.open_event
+        if ev is None:
+            return []
+        done = SeparationEvent(
+            start_s=ev.start_s, end_s=self.time_of_step(end_k), severity=float(max(severity, 0.0)),
+            evidence={**ev.evidence, "closed_by": "end of stream"},
+            detected_at_sample=ev.detected_at_sample, event_id=ev.event_id,
+            start_sample=ev.start_sample, end_sample=int(end_k * self.samples_per_step))
+        self.open_event = None
+        self.events.append(done)
+        return [done]
+
