@@ -25,7 +25,9 @@ import pytest
 
 from drivers.config import EndpointsConfig, RigConfig
 from drivers.daq_twin import TwinDaq
+from drivers.errors import StreamError
 from drivers.interfaces import AiBlock
+from drivers.myrio import service as service_module
 from drivers.myrio.emulator import EmulatedFpga, FifoTimeoutError, emulated_nifpga, loopback_plant
 from drivers.myrio.fpga import FpgaDaq, MyRioConfig
 from drivers.myrio.service import DaqService
@@ -94,10 +96,26 @@ class Gated:
 
 
 @pytest.fixture
-def rig() -> Iterator[Gated]:
+def rig(monkeypatch: pytest.MonkeyPatch) -> Iterator[Gated]:
+    # These tests gate the FPGA's clock and FIFO by hand; the service's stall report (no AI
+    # data for STALL_S while playing) is not what they test, and on a loaded machine a turn of
+    # the service thread can come late. test_a_fifo_that_delivers_nothing_is_reported_stalled
+    # tests the report itself.
+    monkeypatch.setattr(service_module, "STALL_S", 30.0)
     g = Gated()
     yield g
     g.stop()
+
+
+def test_a_fifo_that_delivers_nothing_is_reported_stalled(rig: Gated,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(service_module, "STALL_S", 0.2)
+    c = rig.client
+    rig.fpga.read_gate = 0  # the FIFO never hands over a scan
+    c.load_waveform(np.full(4000, 1.0))
+    c.start()
+    with pytest.raises(StreamError, match="no AI data from the FPGA for 0.2 s"):
+        c.read_block(timeout_s=5.0)
 
 
 def _rest(client: TwinDaq) -> list[AiBlock]:
