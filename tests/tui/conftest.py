@@ -11,11 +11,14 @@ from typing import Any
 
 import pytest
 from pydantic import BaseModel
+from textual.content import Content
 from textual.pilot import Pilot
+from textual.widgets import Static
 
 from app.protocols import Square, Staircase, Triangle
 from app.tui.app import ConsoleApp
 from app.tui.backend import ConsoleBackend
+from app.tui.form import ProtocolForm
 
 from .fakes import FakeEngine, FakeSession
 
@@ -49,6 +52,28 @@ async def wait_for(pilot: Pilot[Any], cond: Callable[[], bool], timeout_s: float
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         await pilot.pause(0.05)
+
+
+def text_of(app: ConsoleApp, selector: str) -> str:
+    """The plain text a Static shows (markup removed)."""
+    return Content.from_markup(str(app.query_one(selector, Static).content)).plain
+
+
+async def choose(app: ConsoleApp, pilot: Pilot[Any], kind: str, **values: str) -> ProtocolForm:
+    """Pick a protocol in the run tab, wait for its form, and type the given field values."""
+    app.query_one("#protocol-select").value = kind  # type: ignore[attr-defined]
+
+    def ready() -> bool:
+        f = app.form()
+        return (f is not None and f.kind == kind and f.is_mounted
+                and all(f.query(f"#in-{spec.name}") for spec in f.specs))
+
+    await wait_for(pilot, ready, what=f"the {kind} form")
+    form = app.form()
+    assert form is not None
+    for name, text in values.items():
+        form.set_value(name, text)
+    return form
 
 
 def run_async(fn: Callable[..., Awaitable[None]]) -> Callable[..., None]:

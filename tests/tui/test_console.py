@@ -5,36 +5,16 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import pytest
-from textual.content import Content
-from textual.widgets import Input, Static
+from textual.widgets import Input
 
 from app.tui.app import ConsoleApp
-from app.tui.form import ProtocolForm
 from app.tui.screens import HelpScreen
 
+from .conftest import choose as _choose
 from .conftest import run_async, wait_for
+from .conftest import text_of as _text
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def _text(app: ConsoleApp, selector: str) -> str:
-    """The plain text a Static shows (markup removed)."""
-    return Content.from_markup(str(app.query_one(selector, Static).content)).plain
-
-
-async def _choose(app: ConsoleApp, pilot: object, kind: str, **values: str) -> ProtocolForm:
-    app.query_one("#protocol-select").value = kind  # type: ignore[attr-defined]
-    def ready() -> bool:
-        f = app.form()
-        return (f is not None and f.kind == kind and f.is_mounted
-                and all(f.query(f"#in-{spec.name}") for spec in f.specs))
-
-    await wait_for(pilot, ready, what=f"the {kind} form")  # type: ignore[arg-type]
-    form = app.form()
-    assert form is not None
-    for name, text in values.items():
-        form.set_value(name, text)
-    return form
 
 
 @run_async
