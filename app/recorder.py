@@ -21,8 +21,10 @@ Layout (NeXus-style classes; docs/data-format.md is the reference):
     /entry/events/<kind>        NXcollection  start_s, end_s, severity, kind, detail (resizable)
     /entry/analysis             NXcollection  results_json (uint8[]); after finish also one
                                           dataset per numeric result
-    /entry/sim                  NXcollection  (simulated rig only) contact (bool per row),
-                                          true_preload_n, truth_json (uint8[])
+    /entry/sim                  NXcollection  (simulated rig only) contact (int8 per row:
+                                          1 contact, 0 separated, -1 unknown),
+                                          contact_unknown_samples (int64), true_preload_n,
+                                          truth_json (uint8[]); @contact_unknown_samples at finish
 
 SWMR rules this writer follows (verified with h5py 3.16 / HDF5 2.0, see tests/app/test_recorder.py):
 - The file is made with libver="latest"; every group, dataset and attribute is created before
@@ -38,15 +40,36 @@ SWMR rules this writer follows (verified with h5py 3.16 / HDF5 2.0, see tests/ap
 - A writer killed at any moment leaves a file that opens with `swmr=True` (a plain "r" open is
   refused because the consistency flags are still set; `h5clear -s FILE` clears them) and holds
   every row up to the last flush, with status "incomplete".
+
+Write failures (full disk, file-size limit, quota, I/O error): the first OSError/RuntimeError
+from an h5py write, resize or flush raises RecordWriteError once. The recorder then detaches
+HDF5 from the file (the file descriptor is pointed at /dev/null, so nothing HDF5 still holds in
+its caches can reach the file) and closes the handle once; it never calls h5py on that file
+again. The file keeps what the last successful flush wrote and reads "incomplete". Without the
+detach, HDF5 2.0 retries the failed writes whenever an object is closed (each failure printed as
+an "Exception ignored" traceback from h5py's dealloc) and, once the file's last object is
+closed, crashes in H5F__dest -> H5D_flush_all (a segmentation fault, rc 139, at the latest at
+interpreter exit).
+
+Memory: besides h5py's chunk cache, the writer holds only its row buffer (MAX_BUFFER_ROWS rows,
+preallocated: 8 B per row per channel plus sample_index, 1 B for the sim contact; 8.3 MB with the
+three required channels) and a table of at most MAX_SEGMENTS contiguous index runs (for late
+ground truth). A block larger than the buffer is written in pieces.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno as errno_mod
 import json
+import logging
 import math
+import os
 import re
+import shutil
 import time
-from collections.abc import Callable
+from bisect import bisect_right
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -56,6 +79,8 @@ from typing import Any
 import h5py
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = "1.0"
 FINAL_STATUSES = ("complete", "aborted")
@@ -71,7 +96,15 @@ STATUS_BYTES = 16
 CHUNK_ROWS = 65536
 #: Write (and flush) once this many rows are buffered even if flush_interval_s has not passed.
 MAX_BUFFER_ROWS = 262144
+#: /entry/sim/contact values: in contact, separated, not known (truth missing or not yet there).
+CONTACT_IN = 1
+CONTACT_SEPARATED = 0
+CONTACT_UNKNOWN = -1
+#: The writer remembers this many contiguous runs of sample indices (one more per gap) to place
+#: late ground truth (append_contact); truth for older runs is dropped (its rows stay unknown).
+MAX_SEGMENTS = 4096
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_ERRNO_RE = re.compile(r"errno = (\d+)")
 
 
 class RecorderError(RuntimeError):
@@ -82,9 +115,132 @@ class RecordUnreadable(RecorderError, OSError):
     """read_run could not open the file as a run record (also an OSError, like h5py's)."""
 
 
+class RecordWriteError(RecorderError):
+    """The record could not be written (full disk, file-size limit, quota, I/O error).
+
+    path: the record. errno: the OS error number when HDF5 reported one (errno.ENOSPC, EFBIG,
+    EDQUOT, EIO, ...), else None. reason: e.g. "no space left on device". kept_samples: rows
+    known flushed, the record is kept up to there. during: what the writer was doing.
+    status_written: whether /entry/live/status holds the final status (only a failure while the
+    final attributes are set, after the status was flushed). str(): one line.
+    """
+
+    def __init__(self, path: Path, errno: int | None, reason: str, kept_samples: int,
+                 during: str, status_written: bool = False, status: str = "incomplete") -> None:
+        self.path = Path(path)
+        self.errno = errno
+        self.reason = reason
+        self.kept_samples = int(kept_samples)
+        self.during = during
+        self.status_written = status_written
+        self.status = status
+        super().__init__(self._line())
+
+    def _line(self) -> str:
+        code = f" [{errno_mod.errorcode.get(self.errno, self.errno)}]" if self.errno else ""
+        if self.status_written:
+            left = (f"/entry/live/status says {self.status!r} but the final attributes "
+                    "were not written")
+        else:
+            left = "status left 'incomplete'"
+        return (f"{self.path}: cannot write the run record: {self.reason}{code} while "
+                f"{self.during}; the record is kept up to row {self.kept_samples} "
+                f"({self.kept_samples} samples flushed), {left}")
+
+    def __str__(self) -> str:
+        return self._line()
+
+    def __reduce__(self) -> tuple[Any, ...]:  # picklable with its fields (e.g. across processes)
+        return (type(self), (self.path, self.errno, self.reason, self.kept_samples, self.during,
+                             self.status_written, self.status))
+
+
+@dataclass(frozen=True)
+class FinishResult:
+    """What finish() could write. status: the status the file reads (complete, aborted, or
+    incomplete when the record could not be finished); status_written: False after a write
+    error before the final status was flushed; samples: rows in the file."""
+
+    status: str
+    status_written: bool
+    samples: int
+    write_error: RecordWriteError | None = None
+
+
+def _os_errno(exc: BaseException) -> int | None:
+    """The OS errno behind an h5py error: HDF5 puts "errno = N" in its message."""
+    m = _ERRNO_RE.search(str(exc))
+    if m:
+        return int(m.group(1))
+    e = getattr(exc, "errno", None)
+    return e if isinstance(e, int) and e > 0 else None
+
+
+def _reason(exc: BaseException, code: int | None) -> str:
+    if code:
+        text = os.strerror(code)
+        return text[:1].lower() + text[1:]
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return first[:200]
+
+
+def _detach_and_close(f: h5py.File | None, fd: int | None, ident: tuple[int, int] | None) -> None:
+    """Give up an HDF5 file after a write error without touching the file again.
+
+    HDF5 still holds dirty metadata and chunks it could not write; every later close retries
+    them and, failing, HDF5 2.0 crashes when the file's last object is closed. So the file
+    descriptor is first pointed at /dev/null (checked to be still the record's, by device and
+    inode), then the handle is closed once; whatever HDF5 writes on the way goes nowhere.
+    """
+    if fd is not None and ident is not None:
+        try:
+            st = os.fstat(fd)
+            if (st.st_dev, st.st_ino) == ident:
+                null = os.open(os.devnull, os.O_RDWR)
+                try:
+                    os.dup2(null, fd)
+                finally:
+                    os.close(null)
+            else:
+                fd = None
+        except OSError as exc:
+            log.warning("could not detach the record's file descriptor %s: %s", fd, exc)
+            fd = None
+    if f is None:
+        return
+    if fd is None:
+        # Not detached: closing would retry the failed writes (and can crash HDF5). Leave the
+        # handle to the library; it is not used again.
+        log.warning("record file left open after a write error (not detached)")
+        _ABANDONED.append(f)
+        return
+    try:
+        f.close()
+    except Exception as exc:  # the file is given up; nothing more to do
+        log.warning("closing the record after a write error: %s", exc)
+
+
+#: Files that could not be detached after a write error: kept referenced so that no dealloc
+#: retries their writes (HDF5 still closes them at exit).
+_ABANDONED: list[h5py.File] = []
+
+
+def _vfd_ident(f: h5py.File) -> tuple[int | None, tuple[int, int] | None]:
+    """The file descriptor HDF5 writes through (sec2 driver) and its (device, inode)."""
+    try:
+        if f.driver != "sec2":
+            return None, None
+        fd = int(f.id.get_vfd_handle())
+        st = os.fstat(fd)
+        return fd, (st.st_dev, st.st_ino)
+    except (OSError, RuntimeError, TypeError, ValueError):
+        return None, None
+
+
 #: read_run retries this long while the writer holds the file's lock (it does so only while it
 #: lays the file down, before SWMR starts, and while it sets the final attributes), s.
 LOCK_WAIT_S = 2.0
+
 
 
 def jsonable(value: Any) -> Any:
@@ -192,7 +348,9 @@ def _validation_message(exc: ValidationError) -> str:
 
 
 def _resizable(group: h5py.Group, name: str, dtype: Any, chunk: int, **attrs: Any) -> h5py.Dataset:
-    ds = group.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(chunk,), dtype=dtype)
+    fill = attrs.pop("fillvalue", None)
+    ds = group.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(chunk,), dtype=dtype,
+                              fillvalue=fill)
     for k, v in attrs.items():
         ds.attrs[k] = v
     return ds
@@ -216,6 +374,58 @@ def _read_bytes(ds: h5py.Dataset) -> str:
     return bytes(np.asarray(ds[()], dtype=np.uint8)).decode("utf-8")
 
 
+def _contact_int8(value: Any, n: int | None, what: str) -> np.ndarray:
+    """Ground-truth contact as int8 (1 contact, 0 separated, -1 unknown).
+
+    Accepts a bool array (every value known), an integer array of -1/0/1, or a scalar of
+    either kind for the whole block (n rows; e.g. CONTACT_UNKNOWN when the truth comes later).
+    """
+    a = np.asarray(value)
+    if a.ndim == 0:
+        if n is None:
+            raise ValueError(f"{what}: contact must be a 1-D array")
+        a = np.full(n, a.item(), dtype=a.dtype)
+    if a.dtype == np.bool_:
+        out = a.astype(np.int8)
+    elif np.issubdtype(a.dtype, np.integer):
+        if a.size and (int(a.min()) < CONTACT_UNKNOWN or int(a.max()) > CONTACT_IN):
+            raise ValueError(f"{what}: contact values must be 1 (contact), 0 (separated) or -1 "
+                             f"(unknown); got values in [{int(a.min())}, {int(a.max())}]")
+        out = a.astype(np.int8)
+    else:
+        raise ValueError(f"{what}: contact must be bool or int8 (1 contact, 0 separated, "
+                         f"-1 unknown); got dtype {a.dtype}")
+    if out.ndim != 1 or (n is not None and out.shape != (n,)):
+        raise ValueError(f"{what}: contact has shape {out.shape}, expected ({n if n is not None else 'n'},)")
+    return out
+
+
+#: finish() sets the final attributes only with at least this much room (plus 4x the analysis
+#: JSON) on the disk and under the file-size limit; they take a few kB.
+FINAL_HEADROOM_BYTES = 1 << 20
+
+
+def _space_short(path: Path, need: int) -> tuple[int, str] | None:
+    """(errno, reason) when the file system or RLIMIT_FSIZE leaves less than need bytes."""
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        free = None
+    if free is not None and free < need:
+        return errno_mod.ENOSPC, (f"no space left on device (only {_size_text(free)} free, "
+                                  "not enough to set the final attributes)")
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if soft != resource.RLIM_INFINITY and path.stat().st_size + need > soft:
+            return errno_mod.EFBIG, ("file too large (the file-size limit leaves no room "
+                                     "to set the final attributes)")
+    except (ImportError, OSError, ValueError):
+        pass
+    return None
+
+
 class RunRecorder:
     """Record one run into one HDF5 file (SWMR: a viewer may read it while it is written).
 
@@ -229,6 +439,11 @@ class RunRecorder:
     metadata: see RunMetadata. sim: True on the simulated rig (adds /entry/sim). flush_interval_s:
     the longest time buffered rows wait before they are written and flushed, 0.001–1 s.
     clock: monotonic clock in s (injectable for tests).
+
+    A write failure (full disk, file-size limit, quota, I/O) raises RecordWriteError once; the
+    file is then given up (see the module docstring): append, append_contact, add_event, flush
+    and poll do nothing, finish() and close() raise nothing and report through FinishResult
+    and `write_error`; the file reads "incomplete" with the rows flushed before the failure.
     """
 
     def __init__(
@@ -255,17 +470,31 @@ class RunRecorder:
         self.path = Path(path)
         self._clock = clock
         self._file: h5py.File | None = None
+        self._fd: int | None = None
+        self._fd_ident: tuple[int, int] | None = None
+        self._ds: dict[str, h5py.Dataset] = {}  # every dataset the writer writes, opened once
         self._finished = False
         self._status = "incomplete"
+        self._status_written = False
+        self._write_error: RecordWriteError | None = None
+        self._closing = False
         self._t0 = 0.0
         self._last_flush = 0.0
         self._next_index = 0
         self._rows_written = 0
+        self._unknown_written = 0  # rows on disk whose contact is -1
+        self._contact_dirty = False  # late truth written into flushed rows since the last flush
         # Rows wait in preallocated arrays (one copy per block) until they are written.
         self._buf = {name: np.empty(MAX_BUFFER_ROWS, dtype=np.float64)
                      for name in ("sample_index", *self.settings.channels)}
-        self._buf_contact = np.empty(MAX_BUFFER_ROWS if sim else 0, dtype=np.bool_)
+        self._buf_contact = np.empty(MAX_BUFFER_ROWS if sim else 0, dtype=np.int8)
         self._buffered_rows = 0
+        # Contiguous runs of sample indices: first sample index, first row, rows (for the
+        # late truth of append_contact). One more per gap; at most MAX_SEGMENTS kept.
+        self._seg_first: list[int] = []
+        self._seg_row: list[int] = []
+        self._seg_len: list[int] = []
+        self.late_truth_dropped = 0  # samples of late truth too old to place (rows stay -1)
         self.flush_count = 0
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -283,7 +512,11 @@ class RunRecorder:
         if self._finished:
             return
         if exc is not None:
-            self.finish("aborted", abort_reason=repr(exc))
+            try:
+                self.finish("aborted", abort_reason=repr(exc))
+            except RecordWriteError as err:
+                # the exception that left the block goes on; the write failure is logged
+                log.error("%s", err)
         else:
             self.finish("complete")
 
@@ -297,8 +530,19 @@ class RunRecorder:
 
     @property
     def status(self) -> str:
-        """incomplete until finish(), then complete or aborted."""
+        """incomplete until finish(), then complete or aborted (incomplete after a write error
+        before the final status was flushed)."""
         return self._status
+
+    @property
+    def status_written(self) -> bool:
+        """True once the final status is in the file (/entry/live/status)."""
+        return self._status_written
+
+    @property
+    def write_error(self) -> RecordWriteError | None:
+        """The write failure that made the recorder give up the file, or None."""
+        return self._write_error
 
     @property
     def samples_flushed(self) -> int:
@@ -306,30 +550,66 @@ class RunRecorder:
         return self._rows_written
 
     @property
+    def contact_unknown_samples(self) -> int:
+        """Rows (flushed or buffered) whose ground-truth contact is unknown (-1)."""
+        if not self.settings.sim:
+            return 0
+        m = self._buffered_rows
+        return self._unknown_written + int(np.count_nonzero(self._buf_contact[:m] == CONTACT_UNKNOWN))
+
+    @property
     def next_sample_index(self) -> int:
         return self._next_index
 
     def open(self) -> None:
         """Create the file, lay down every group, dataset and attribute, then enter SWMR mode."""
-        if self._file is not None:
+        if self._file is not None or self._write_error is not None:
             return
         if self._finished:
             raise RecorderError(f"{self.path}: the run was already finished")
         if self.path.exists():
             raise RecorderError(f"{self.path}: file exists; refusing to overwrite a run record")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         s, m = self.settings, self.metadata
-        f = h5py.File(self.path, "w", libver="latest")
+        f: h5py.File | None = None
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            f = h5py.File(self.path, "w", libver="latest")
+            self._fd, self._fd_ident = _vfd_ident(f)
             self._layout(f, s, m)
             f.flush()
             f.swmr_mode = True
+            self._ds = self._handles(f)
+        except (OSError, RuntimeError) as exc:
+            if isinstance(exc, RecorderError):
+                raise
+            self._file = f
+            raise self._fail(exc, "creating the file") from exc
         except BaseException:
-            f.close()
+            if f is not None:
+                f.close()
             raise
         self._file = f
         self._t0 = self._clock()
         self._last_flush = self._t0
+
+    def _handles(self, f: h5py.File) -> dict[str, h5py.Dataset]:
+        """Open every dataset the writer writes, once. No h5py object is made (and freed) per
+        write: freeing one makes HDF5 write, and a failure there could not be caught."""
+        h: dict[str, h5py.Dataset] = {}
+        data = f["entry/data"]
+        for name in ("sample_index", "time_s", *self.settings.channels):
+            h[f"data/{name}"] = data[name]
+        for name in ("status", "samples_written", "last_flush_s", "final_json"):
+            h[f"live/{name}"] = f["entry/live"][name]
+        h["analysis/results_json"] = f["entry/analysis/results_json"]
+        for kind in EVENT_KINDS:
+            g = f["entry/events"][kind]
+            for name in ("start_s", "end_s", "severity", "kind", "detail"):
+                h[f"events/{kind}/{name}"] = g[name]
+        if self.settings.sim:
+            for name in ("contact", "contact_unknown_samples", "true_preload_n", "truth_json"):
+                h[f"sim/{name}"] = f["entry/sim"][name]
+        return h
 
     def _layout(self, f: h5py.File, s: RecorderSettings, m: RunMetadata) -> None:
         f.attrs["default"] = "entry"
@@ -418,7 +698,12 @@ class RunRecorder:
             sim = entry.create_group("sim")
             sim.attrs["NX_class"] = "NXcollection"
             sim.attrs["note"] = "ground truth from the simulated rig; no production path reads it"
-            _resizable(sim, "contact", np.bool_, CHUNK_ROWS, long_name="true PZT-stage contact")
+            sim.attrs["contact_unknown_samples"] = np.int64(0)
+            _resizable(sim, "contact", np.int8, CHUNK_ROWS, fillvalue=np.int8(CONTACT_UNKNOWN),
+                       long_name="true PZT-stage contact",
+                       values="1 in contact, 0 separated, -1 unknown (ground truth missing)")
+            sim.create_dataset("contact_unknown_samples", data=np.int64(0))
+            sim["contact_unknown_samples"].attrs["units"] = "1"
             sim.create_dataset("true_preload_n", data=np.float64(np.nan)).attrs["units"] = "N"
             _resizable(sim, "truth_json", np.uint8, 1024)
 
@@ -430,16 +715,49 @@ class RunRecorder:
         assert self._file is not None
         return self._file
 
+    # -- write failures -----------------------------------------------------------------------
+
+    def _fail(self, exc: BaseException, during: str) -> RecordWriteError:
+        """Record the first write failure and give the file up (never touched again)."""
+        code = _os_errno(exc)
+        err = RecordWriteError(self.path, code, _reason(exc, code), self._rows_written, during)
+        self._write_error = err
+        f, fd, ident = self._file, self._fd, self._fd_ident
+        self._file, self._fd, self._fd_ident, self._ds = None, None, None, {}
+        self._buffered_rows = 0
+        # a close that failed is not tried again (HDF5's state after it is not known)
+        _detach_and_close(None if self._closing else f, fd, ident)
+        if self._closing:
+            _ABANDONED.append(f)  # not freed before exit: a dealloc would close it again
+        self._closing = False
+        log.debug("%s", err)  # raised to the caller, who reports it
+        return err
+
+    @contextlib.contextmanager
+    def _writing(self, during: str) -> Iterator[None]:
+        """Turn the first h5py write failure into RecordWriteError (and give the file up)."""
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            if isinstance(exc, RecorderError):
+                raise
+            raise self._fail(exc, during) from exc
+
     # -- writing ------------------------------------------------------------------------------
 
     def append(self, first_sample_index: int, columns: dict[str, np.ndarray],
-               sim_contact: np.ndarray | None = None) -> None:
+               sim_contact: np.ndarray | bool | int | None = None) -> None:
         """Buffer a block of rows; write and flush when the buffer is due.
 
         first_sample_index: DAQ index of the block's first row; must not go back (an overlap is
         refused); a jump forward is recorded as a "gap" event. columns: every channel, 1-D,
-        equal lengths. sim_contact: bool per row, required on the simulated rig.
+        equal lengths. sim_contact (required on the simulated rig): the true contact per row,
+        a bool array, or int8 with 1 contact / 0 separated / -1 unknown, or a scalar for the
+        whole block (CONTACT_UNKNOWN when the truth comes later through append_contact).
+        Does nothing after a write error (the first one raised RecordWriteError).
         """
+        if self._write_error is not None:
+            return
         self._require_open("append")
         s = self.settings
         if set(columns) != set(s.channels):
@@ -453,10 +771,9 @@ class RunRecorder:
         contact: np.ndarray | None = None
         if s.sim:
             if sim_contact is None:
-                raise ValueError("append: sim_contact is required on the simulated rig")
-            contact = np.asarray(sim_contact, dtype=np.bool_)
-            if contact.shape != (n,):
-                raise ValueError(f"append: sim_contact has shape {contact.shape}, expected ({n},)")
+                raise ValueError("append: sim_contact is required on the simulated rig "
+                                 "(CONTACT_UNKNOWN if the truth comes later)")
+            contact = _contact_int8(sim_contact, n, "append: sim_contact")
         elif sim_contact is not None:
             raise ValueError("append: sim_contact given but the recorder is not on the simulated rig")
         first = int(first_sample_index)
@@ -468,6 +785,8 @@ class RunRecorder:
             rate = s.sample_rate_hz
             self.add_event("gap", self._next_index / rate, first / rate, float(lost),
                            f"{lost} samples missing before index {first}")
+        if n:
+            self._add_segment(first, n)
         pos = 0
         while pos < n:  # a block larger than the buffer is written in pieces
             if self._buffered_rows == MAX_BUFFER_ROWS:
@@ -484,11 +803,82 @@ class RunRecorder:
         self._next_index = first + n
         self._maybe_flush()
 
+    def _add_segment(self, first: int, n: int) -> None:
+        row = self._rows_written + self._buffered_rows
+        if self._seg_first and self._seg_first[-1] + self._seg_len[-1] == first:
+            self._seg_len[-1] += n
+            return
+        self._seg_first.append(first)
+        self._seg_row.append(row)
+        self._seg_len.append(n)
+        if len(self._seg_first) > MAX_SEGMENTS:
+            del self._seg_first[0], self._seg_row[0], self._seg_len[0]
+
+    def append_contact(self, first_sample_index: int, contact: np.ndarray) -> None:
+        """Record ground-truth contact that arrived after its block's channel data.
+
+        first_sample_index: the DAQ index of contact[0]. contact: bool, or int8 with 1 contact /
+        0 separated / -1 unknown. Rows are matched by sample index; a -1 leaves what the row
+        holds. Samples the record has no row for (a gap) are ignored; samples not recorded yet
+        are refused (the truth follows its block). Rows already flushed are rewritten in place
+        (allowed under SWMR: an existing dataset of a fixed-size type). Only on the simulated rig.
+        Does nothing after a write error.
+        """
+        if self._write_error is not None:
+            return
+        self._require_open("append_contact")
+        if not self.settings.sim:
+            raise ValueError("append_contact: the recorder is not on the simulated rig")
+        c = _contact_int8(contact, None, "append_contact")
+        first = int(first_sample_index)
+        end = first + c.shape[0]
+        if first < 0:
+            raise ValueError(f"append_contact: first_sample_index {first} is negative")
+        if end > self._next_index:
+            raise ValueError(f"append_contact: samples {first}..{end - 1} reach past the last "
+                             f"recorded sample {self._next_index - 1}; the truth follows its block")
+        if not c.shape[0]:
+            return
+        if not self._seg_first or first < self._seg_first[0]:
+            oldest = self._seg_first[0] if self._seg_first else end
+            self.late_truth_dropped += min(end, oldest) - first
+        k = max(0, bisect_right(self._seg_first, first) - 1)
+        while k < len(self._seg_first) and self._seg_first[k] < end:
+            s0, r0, ln = self._seg_first[k], self._seg_row[k], self._seg_len[k]
+            lo, hi = max(first, s0), min(end, s0 + ln)
+            if lo < hi:
+                self._put_contact(r0 + (lo - s0), c[lo - first:hi - first])
+            k += 1
+        self._maybe_flush()
+
+    def _put_contact(self, row: int, values: np.ndarray) -> None:
+        """Merge known values into rows row.. (flushed rows on disk, the rest in the buffer)."""
+        end = row + values.shape[0]
+        split = min(max(row, self._rows_written), end)
+        if row < split:  # on disk
+            ds = self._ds["sim/contact"]
+            new = values[:split - row]
+            with self._writing("writing late ground truth"):
+                old = np.asarray(ds[row:split], dtype=np.int8)
+                merged = np.where(new == CONTACT_UNKNOWN, old, new).astype(np.int8)
+                ds[row:split] = merged
+            self._unknown_written += int(np.count_nonzero(merged == CONTACT_UNKNOWN)) \
+                - int(np.count_nonzero(old == CONTACT_UNKNOWN))
+            self._contact_dirty = True
+        if split < end:  # still buffered
+            b0, b1 = split - self._rows_written, end - self._rows_written
+            new = values[split - row:]
+            old = self._buf_contact[b0:b1]
+            self._buf_contact[b0:b1] = np.where(new == CONTACT_UNKNOWN, old, new)
+
     def poll(self) -> None:
         """Flush buffered rows if flush_interval_s has passed (call while no blocks arrive,
         e.g. during a pause, so nothing waits in memory longer than the interval)."""
+        if self._write_error is not None:
+            return
         self._require_open("poll")
-        if self._buffered_rows and self._clock() - self._last_flush >= self.settings.flush_interval_s:
+        if (self._buffered_rows or self._contact_dirty) and \
+                self._clock() - self._last_flush >= self.settings.flush_interval_s:
             self.flush()
 
     def _maybe_flush(self) -> None:
@@ -497,26 +887,51 @@ class RunRecorder:
             self.flush()
 
     def flush(self) -> None:
-        """Write every buffered row and flush the file (readers and crashes see it after this)."""
+        """Write every buffered row and flush the file (readers and crashes see it after this).
+
+        Raises RecordWriteError on the first write failure; does nothing after one.
+        """
+        if self._write_error is not None:
+            return
         f = self._require_open("flush")
-        s = self.settings
-        data = f["entry/data"]
+        with self._writing("writing rows"):
+            self._write_buffer(f)
+
+    def _write_buffer(self, f: h5py.File) -> None:
+        s, h = self.settings, self._ds
         m = self._buffered_rows
+        r0 = self._rows_written
+        total = r0 + m
+        unknown = self._unknown_written
         if m:
-            idx = self._buf["sample_index"][:m].astype(np.int64)
-            _append_rows(data["sample_index"], idx)
-            # time_s = sample_index / f_s: the DAQ sample clock is the only clock.
-            _append_rows(data["time_s"], self._buf["sample_index"][:m] / s.sample_rate_hz)
-            for name in s.channels:
-                _append_rows(data[name], self._buf[name][:m])
+            idx = self._buf["sample_index"][:m]
+            for name, values in (("sample_index", idx.astype(np.int64)),
+                                 # time_s = sample_index / f_s: the DAQ sample clock is the only clock.
+                                 ("time_s", idx / s.sample_rate_hz),
+                                 *((c, self._buf[c][:m]) for c in s.channels)):
+                ds = h[f"data/{name}"]
+                ds.resize((total,))
+                ds[r0:total] = values
             if s.sim:
-                _append_rows(f["entry/sim/contact"], self._buf_contact[:m])
-            self._rows_written += m
-            self._buffered_rows = 0
+                cont = self._buf_contact[:m]
+                ds = h["sim/contact"]
+                ds.resize((total,))
+                ds[r0:total] = cont
+                unknown += int(np.count_nonzero(cont == CONTACT_UNKNOWN))
+            # The rows first, then (second flush) the count that says they are there: a flush
+            # that fails part-way (full disk) never leaves samples_written ahead of its rows.
+            f.flush()
         now = self._clock()
-        f["entry/live/samples_written"][()] = np.int64(self._rows_written)
-        f["entry/live/last_flush_s"][()] = np.float64(now - self._t0)
+        h["live/samples_written"][()] = np.int64(total)
+        h["live/last_flush_s"][()] = np.float64(now - self._t0)
+        if s.sim:
+            h["sim/contact_unknown_samples"][()] = np.int64(unknown)
         f.flush()
+        # only now is it on disk
+        self._rows_written = total
+        self._unknown_written = unknown
+        self._buffered_rows = 0
+        self._contact_dirty = False
         self._last_flush = now
         self.flush_count += 1
 
@@ -526,9 +941,11 @@ class RunRecorder:
 
         kind: separation, fault, gap, operator, or any other word (stored under "other").
         Refused when end_s < start_s or a time is not finite. A detail longer than 256 UTF-8
-        bytes is cut and marked "[cut]".
+        bytes is cut and marked "[cut]". Does nothing after a write error.
         """
-        f = self._require_open("add_event")
+        if self._write_error is not None:
+            return
+        self._require_open("add_event")
         if not _NAME_RE.match(kind) or len(kind.encode()) > KIND_BYTES:
             raise ValueError(f"add_event: kind {kind!r} must be an identifier of <= {KIND_BYTES} bytes")
         for name, v in (("start_s", start_s), ("end_s", end_s), ("severity", severity)):
@@ -539,63 +956,129 @@ class RunRecorder:
         raw = detail.encode("utf-8")
         if len(raw) > DETAIL_BYTES:
             raw = raw[: DETAIL_BYTES - 5] + b"[cut]"
-        g = f["entry/events"][kind if kind in EVENT_KINDS else "other"]
-        _append_rows(g["start_s"], np.array([start_s], dtype=np.float64))
-        _append_rows(g["end_s"], np.array([end_s], dtype=np.float64))
-        _append_rows(g["severity"], np.array([severity], dtype=np.float64))
-        _append_rows(g["kind"], np.array([kind.encode()], dtype=f"S{KIND_BYTES}"))
-        _append_rows(g["detail"], np.array([raw], dtype=f"S{DETAIL_BYTES}"))
+        g = f"events/{kind if kind in EVENT_KINDS else 'other'}/"
+        h = self._ds
+        with self._writing("adding an event"):
+            _append_rows(h[g + "start_s"], np.array([start_s], dtype=np.float64))
+            _append_rows(h[g + "end_s"], np.array([end_s], dtype=np.float64))
+            _append_rows(h[g + "severity"], np.array([severity], dtype=np.float64))
+            _append_rows(h[g + "kind"], np.array([kind.encode()], dtype=f"S{KIND_BYTES}"))
+            _append_rows(h[g + "detail"], np.array([raw], dtype=f"S{DETAIL_BYTES}"))
+
+    def _given_up(self) -> FinishResult:
+        assert self._write_error is not None
+        err = self._write_error
+        self._finished = True
+        self._status = err.status if err.status_written else "incomplete"
+        return FinishResult(self._status, err.status_written, err.kept_samples, err)
 
     def finish(self, status: str, abort_reason: str = "", analysis: dict[str, Any] | None = None,
-               sim_truth: dict[str, Any] | None = None) -> None:
+               sim_truth: dict[str, Any] | None = None) -> FinishResult:
         """Write the rest, the final status, analysis and ground truth; close the file.
 
         status: "complete" or "aborted". abort_reason: why it stopped (aborted runs).
         analysis: JSON-able results (numpy values allowed). sim_truth: ground truth of the
         simulated rig, e.g. {"true_preload_n": 10.0}.
+
+        Returns what was written. A write failure here raises RecordWriteError (once); after
+        an earlier one nothing is written and nothing raised: the result says status
+        "incomplete", status_written False, and carries the error.
         """
         if status not in FINAL_STATUSES:
             raise ValueError(f"finish: status {status!r} is not one of {FINAL_STATUSES}")
-        f = self._require_open("finish")
+        if self._write_error is not None:
+            return self._given_up()
         analysis_json = _dumps(analysis or {}, "analysis")
         truth_json = _dumps(sim_truth or {}, "sim_truth")
-        self.flush()
-        end_time = _utc_now_iso()
-        final = {"status": status, "abort_reason": abort_reason, "end_time": end_time}
-        _write_bytes(f["entry/analysis/results_json"], analysis_json)
-        if self.settings.sim:
-            _write_bytes(f["entry/sim/truth_json"], truth_json)
-            truth = sim_truth or {}
-            true_preload = truth.get("true_preload_n", truth.get("preload_n"))
-            if true_preload is not None:
-                f["entry/sim/true_preload_n"][()] = np.float64(true_preload)
-        _write_bytes(f["entry/live/final_json"], _dumps(final, "final status"))
-        f["entry/live/status"][()] = np.bytes_(status.encode())
-        f.flush()
-        f.close()
-        self._file = None
+        try:
+            f = self._require_open("finish")
+            with self._writing("finishing the record"):
+                self._write_buffer(f)
+                end_time = _utc_now_iso()
+                final = {"status": status, "abort_reason": abort_reason, "end_time": end_time}
+                h = self._ds
+                _write_bytes(h["analysis/results_json"], analysis_json)
+                if self.settings.sim:
+                    _write_bytes(h["sim/truth_json"], truth_json)
+                    truth = sim_truth or {}
+                    true_preload = truth.get("true_preload_n", truth.get("preload_n"))
+                    if true_preload is not None:
+                        h["sim/true_preload_n"][()] = np.float64(true_preload)
+                _write_bytes(h["live/final_json"], _dumps(final, "final status"))
+                h["live/status"][()] = np.bytes_(status.encode())
+                f.flush()
+                self._close_file(f)
+        except RecordWriteError:
+            self._given_up()
+            raise
         self._finished = True
         self._status = status
-        # Out of SWMR: now attributes and new datasets are safe to write.
+        self._status_written = True
+        self._final_attributes(status, end_time, abort_reason, analysis_json)
+        return FinishResult(status, True, self._rows_written)
+
+    def _final_attributes(self, status: str, end_time: str, abort_reason: str,
+                          analysis_json: str) -> None:
+        """Out of SWMR: now attributes and new datasets are safe to write.
+
+        The r+ open marks the file "open for write" at once; a failure from there on (the file
+        given up) would leave that mark, which neither a plain nor an SWMR reader accepts
+        (`h5clear -s` clears it). So when the disk (or the file-size limit) has not even
+        FINAL_HEADROOM_BYTES to spare, the attributes are not tried: the record reads its
+        status from /entry/live, as for a writer that stopped between the two phases.
+        """
+        short = _space_short(self.path, FINAL_HEADROOM_BYTES + 4 * len(analysis_json))
+        if short is not None:
+            self._write_error = RecordWriteError(
+                self.path, short[0], short[1], self._rows_written, "setting the final attributes",
+                status_written=True, status=status)
+            raise self._write_error
+        g: h5py.File | None = None
+        fd: int | None = None
+        ident: tuple[int, int] | None = None
         try:
-            with h5py.File(self.path, "r+", libver="latest") as g:
-                entry = g["entry"]
-                entry.attrs["status"] = status
-                entry.attrs["end_time"] = end_time
-                entry.attrs["abort_reason"] = abort_reason
-                entry.attrs["samples"] = np.int64(self._rows_written)
-                _write_analysis_datasets(entry["analysis"], json.loads(analysis_json))
-        except OSError as exc:
-            raise RecorderError(
-                f"{self.path}: the run is recorded and /entry/live/status says {status!r}, but "
-                f"the final attributes could not be written: {exc}") from exc
+            g = h5py.File(self.path, "r+", libver="latest")
+            fd, ident = _vfd_ident(g)
+            entry = g["entry"]
+            entry.attrs["status"] = status
+            entry.attrs["end_time"] = end_time
+            entry.attrs["abort_reason"] = abort_reason
+            entry.attrs["samples"] = np.int64(self._rows_written)
+            if self.settings.sim:
+                entry["sim"].attrs["contact_unknown_samples"] = np.int64(self._unknown_written)
+            _write_analysis_datasets(entry["analysis"], json.loads(analysis_json))
+            g.flush()
+            g.close()
+        except (OSError, RuntimeError) as exc:
+            if isinstance(exc, RecorderError):
+                raise
+            if g is not None:
+                _detach_and_close(g, fd, ident)
+            code = _os_errno(exc)
+            err = RecordWriteError(self.path, code, _reason(exc, code), self._rows_written,
+                                   "setting the final attributes", status_written=True,
+                                   status=status)
+            self._write_error = err
+            raise err from exc
 
     def close(self) -> None:
-        """Flush and close without finishing: the record stays "incomplete"."""
-        if self._file is not None:
-            self.flush()
-            self._file.close()
-            self._file = None
+        """Flush and close without finishing: the record stays "incomplete".
+
+        A write failure in the flush raises RecordWriteError (once); after an earlier one this
+        does nothing (the file was already given up).
+        """
+        if self._file is None:
+            return
+        f = self._file
+        with self._writing("closing the record"):
+            self._write_buffer(f)
+            self._close_file(f)
+
+    def _close_file(self, f: h5py.File) -> None:
+        self._closing = True  # a failure in close() is not followed by a second close
+        f.close()
+        self._closing = False
+        self._file, self._fd, self._fd_ident, self._ds = None, None, None, {}
 
 
 def _write_analysis_datasets(group: h5py.Group, results: dict[str, Any], depth: int = 0) -> None:
@@ -643,7 +1126,12 @@ def _unit_from_name(name: str) -> str:
 
 @dataclass
 class RunData:
-    """A run record as read back."""
+    """A run record as read back.
+
+    sim (simulated rig only): "contact" int8 per row (1 contact, 0 separated, -1 unknown; a
+    record written before int8 was bool and reads as 1/0), "contact_known" bool per row,
+    "contact_unknown_samples" int, "true_preload_n", "truth".
+    """
 
     path: Path
     status: str
@@ -665,6 +1153,34 @@ class RunData:
     @property
     def protocol_kind(self) -> str:
         return str(self.metadata.get("protocol_kind") or self.attrs.get("protocol_kind", ""))
+
+    @property
+    def contact(self) -> np.ndarray | None:
+        """Ground-truth contact per row, int8: 1 contact, 0 separated, -1 unknown (sim only)."""
+        return None if self.sim is None else self.sim["contact"]
+
+    @property
+    def contact_known(self) -> np.ndarray | None:
+        """True where the ground-truth contact is known (sim only)."""
+        return None if self.sim is None else self.sim["contact_known"]
+
+
+def contact_known(contact: np.ndarray) -> np.ndarray:
+    """Mask of the rows whose contact is known, for int8 (-1 unknown) or bool contact arrays."""
+    c = np.asarray(contact)
+    return np.ones(c.shape, dtype=bool) if c.dtype == np.bool_ else c != CONTACT_UNKNOWN
+
+
+def _contact_as_read(ds: h5py.Dataset, n: int) -> np.ndarray:
+    """contact rows [:n] as int8; bool records (before -1 existed) read as 1/0; rows the writer
+    had not written yet read as -1."""
+    raw = np.asarray(ds[:n])
+    out = np.full(n, CONTACT_UNKNOWN, dtype=np.int8)
+    if raw.dtype == np.bool_ or raw.dtype.kind == "b":
+        out[:raw.shape[0]] = raw.astype(np.int8)
+    else:
+        out[:raw.shape[0]] = np.clip(raw.astype(np.int64), CONTACT_UNKNOWN, CONTACT_IN)
+    return out
 
 
 def _attr_value(v: Any) -> Any:
@@ -688,7 +1204,9 @@ def read_run(path: Path | str, lock_wait_s: float = LOCK_WAIT_S) -> RunData:
     While the writer holds the file's lock (laying it down, or setting the final attributes),
     the open is retried for up to lock_wait_s; RecordUnreadable (an OSError) if it still fails.
 
-    Rows are read up to the shortest channel (a live writer may be between two resizes).
+    Rows are read up to the shortest channel (a live writer may be between two resizes) and
+    never past /entry/live/samples_written (the rows known flushed). A file HDF5 cannot read
+    (e.g. left by a writer that hit a full disk before its first flush) raises RecordUnreadable.
     The status is the /entry attribute once the writer finished; while /entry/live says a final
     status the attributes do not (the writer died between its two phases), the live one is used.
     """
@@ -703,65 +1221,164 @@ def read_run(path: Path | str, lock_wait_s: float = LOCK_WAIT_S) -> RunData:
             if "unable to lock file" in str(exc) and time.monotonic() < deadline:
                 time.sleep(0.02)
                 continue
-            raise RecordUnreadable(f"{path}: cannot open as a run record: {exc}") from exc
-    with f:
-        missing = [g for g in ("entry", "entry/live", "entry/data", "entry/events",
-                               "entry/analysis", "entry/metadata_json") if g not in f]
-        if missing:
-            raise RecordUnreadable(f"{path}: not a stagelab run record (no {', '.join(missing)})")
-        entry = f["entry"]
-        attrs = {k: _attr_value(v) for k, v in entry.attrs.items()}
-        live_g = entry["live"]
-        for name in ("status", "samples_written", "final_json"):
-            live_g[name].refresh()
-        live_status = live_g["status"][()].decode("utf-8").rstrip("\x00")
-        final_text = _read_bytes(live_g["final_json"])
-        final = json.loads(final_text) if final_text else {}
-        status = str(attrs.get("status", "incomplete"))
-        if status == "incomplete" and live_status in FINAL_STATUSES:
-            status = live_status
-            attrs["abort_reason"] = final.get("abort_reason", "")
-            attrs["end_time"] = final.get("end_time", "")
-        dg = entry["data"]
-        names = list(dg.keys())
-        for name in names:
-            dg[name].refresh()
-        n = min(dg[name].shape[0] for name in names) if names else 0
-        data = {name: np.asarray(dg[name][:n]) for name in names}
-        units = {name: _attr_value(dg[name].attrs.get("units", "")) for name in names}
-        events: list[dict[str, Any]] = []
-        for kind in entry["events"]:
-            g = entry["events"][kind]
-            for name in g:
-                g[name].refresh()
-            m = min(g[name].shape[0] for name in g)
-            for i in range(m):
-                events.append({
-                    "kind": g["kind"][i].decode("utf-8"),
-                    "start_s": float(g["start_s"][i]),
-                    "end_s": float(g["end_s"][i]),
-                    "severity": float(g["severity"][i]),
-                    "detail": g["detail"][i].decode("utf-8", errors="replace"),
-                })
-        events.sort(key=lambda e: (e["start_s"], e["kind"]))
-        ag = entry["analysis"]
-        ag["results_json"].refresh()
-        analysis_text = _read_bytes(ag["results_json"])
-        analysis = json.loads(analysis_text) if analysis_text else {}
-        metadata = json.loads(_read_str(entry["metadata_json"]))
-        sim: dict[str, Any] | None = None
-        if "sim" in entry:
-            sg = entry["sim"]
-            for name in ("contact", "true_preload_n", "truth_json"):
-                sg[name].refresh()
-            truth_text = _read_bytes(sg["truth_json"])
-            sim = {
-                "contact": np.asarray(sg["contact"][:n], dtype=bool),
-                "true_preload_n": float(sg["true_preload_n"][()]),
-                "truth": json.loads(truth_text) if truth_text else {},
-            }
-        return RunData(
-            path=path, status=status, protocol=str(attrs.get("protocol", "")), attrs=attrs,
-            data=data, units=units, events=events, analysis=analysis, metadata=metadata, sim=sim,
-            live=status == "incomplete", final=final,
-        )
+            hint = ""
+            if "already open for write" in str(exc) or "not already open for SWMR" in str(exc):
+                hint = (" (a writer that stopped while setting the final attributes leaves the "
+                        "consistency flags set; `h5clear -s FILE` clears them)")
+            raise RecordUnreadable(f"{path}: cannot open as a run record: {exc}{hint}") from exc
+    try:
+        with f:
+            return _read_open(f, path)
+    except RecordUnreadable:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError) as exc:
+        raise RecordUnreadable(f"{path}: cannot read as a run record: "
+                               f"{type(exc).__name__}: {exc}") from exc
+
+
+def _read_open(f: h5py.File, path: Path) -> RunData:
+    missing = [g for g in ("entry", "entry/live", "entry/data", "entry/events",
+                           "entry/analysis", "entry/metadata_json") if g not in f]
+    if missing:
+        raise RecordUnreadable(f"{path}: not a stagelab run record (no {', '.join(missing)})")
+    entry = f["entry"]
+    attrs = {k: _attr_value(v) for k, v in entry.attrs.items()}
+    live_g = entry["live"]
+    for name in ("status", "samples_written", "final_json"):
+        live_g[name].refresh()
+    live_status = live_g["status"][()].decode("utf-8").rstrip("\x00")
+    final_text = _read_bytes(live_g["final_json"])
+    final = json.loads(final_text) if final_text else {}
+    status = str(attrs.get("status", "incomplete"))
+    if status == "incomplete" and live_status in FINAL_STATUSES:
+        status = live_status
+        attrs["abort_reason"] = final.get("abort_reason", "")
+        attrs["end_time"] = final.get("end_time", "")
+    dg = entry["data"]
+    names = list(dg.keys())
+    for name in names:
+        dg[name].refresh()
+    n = min(dg[name].shape[0] for name in names) if names else 0
+    # Rows past /entry/live/samples_written were resized but not (known to be) flushed: a
+    # writer that hit a full disk leaves them as fill values. Never read them.
+    n = min(n, int(live_g["samples_written"][()]))
+    data = {name: np.asarray(dg[name][:n]) for name in names}
+    units = {name: _attr_value(dg[name].attrs.get("units", "")) for name in names}
+    events: list[dict[str, Any]] = []
+    for kind in entry["events"]:
+        g = entry["events"][kind]
+        for name in g:
+            g[name].refresh()
+        m = min(g[name].shape[0] for name in g)
+        cols = {name: g[name][:m] for name in ("kind", "start_s", "end_s", "severity", "detail")}
+        for i in range(m):
+            kind_i = cols["kind"][i].decode("utf-8")
+            if not kind_i:
+                # a row resized but never written (fill value): a writer that failed or died
+                # before the flush that would have carried it; every real event has a kind
+                continue
+            events.append({
+                "kind": kind_i,
+                "start_s": float(cols["start_s"][i]),
+                "end_s": float(cols["end_s"][i]),
+                "severity": float(cols["severity"][i]),
+                "detail": cols["detail"][i].decode("utf-8", errors="replace"),
+            })
+    events.sort(key=lambda e: (e["start_s"], e["kind"]))
+    ag = entry["analysis"]
+    ag["results_json"].refresh()
+    analysis_text = _read_bytes(ag["results_json"])
+    analysis = json.loads(analysis_text) if analysis_text else {}
+    metadata = json.loads(_read_str(entry["metadata_json"]))
+    sim: dict[str, Any] | None = None
+    if "sim" in entry:
+        sg = entry["sim"]
+        for name in ("contact", "true_preload_n", "truth_json"):
+            sg[name].refresh()
+        truth_text = _read_bytes(sg["truth_json"])
+        contact = _contact_as_read(sg["contact"], n)
+        known = contact != CONTACT_UNKNOWN
+        sim = {
+            "contact": contact,
+            "contact_known": known,
+            "contact_unknown_samples": int(n - np.count_nonzero(known)),
+            "true_preload_n": float(sg["true_preload_n"][()]),
+            "truth": json.loads(truth_text) if truth_text else {},
+        }
+    return RunData(
+        path=path, status=status, protocol=str(attrs.get("protocol", "")), attrs=attrs,
+        data=data, units=units, events=events, analysis=analysis, metadata=metadata, sim=sim,
+        live=status == "incomplete", final=final,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Disk space before a run
+# ----------------------------------------------------------------------------------------------
+
+#: Bytes of a record besides its per-row datasets: the layout (groups, attributes, configs and
+#: metadata JSON, SWMR chunk indices), the first chunk of every events table (256 rows of
+#: 312 B per kind: 400 KiB if every kind has an event), the analysis and truth JSON and the
+#: per-key analysis datasets. Measured on h5py 3.16 / HDF5 2.0: 80 kB with 20 kB of configs (they
+#: are stored twice: config/ and metadata_json), 490 kB with an event of every kind; the number
+#: of flushes does not change it. Taken as 1 MiB (tests/app/test_recorder_truth.py pins it).
+RECORD_FIXED_BYTES = 1 << 20
+
+
+def record_row_bytes(channels: Mapping[str, str], sim: bool) -> int:
+    """Bytes per row: sample_index (int64), time_s and every channel (float64), contact (int8)."""
+    return 8 + 8 + 8 * len(channels) + (1 if sim else 0)
+
+
+def expected_record_bytes(n_samples: int, channels: Mapping[str, str], sim: bool) -> int:
+    """About how large the record of an n_samples run will be, bytes.
+
+    Per-row datasets are chunked (CHUNK_ROWS rows) and a chunk takes its whole size on disk once
+    written, so the rows are rounded up to whole chunks: with the three required channels and
+    the sim contact that is 41 B per row, 2.69 MB per 65 536 rows; plus RECORD_FIXED_BYTES.
+    channels: name -> unit, as given to RunRecorder (at least the required three).
+    """
+    if n_samples < 0:
+        raise ValueError(f"expected_record_bytes: n_samples of {n_samples} is negative")
+    chunks = -(-int(n_samples) // CHUNK_ROWS)
+    return chunks * CHUNK_ROWS * record_row_bytes(channels, sim) + RECORD_FIXED_BYTES
+
+
+@dataclass(frozen=True)
+class FreeSpace:
+    """check_free_space's answer: needed_bytes (with the margin), free_bytes where the record
+    goes, ok (needed <= free) and a one-line message naming both sizes."""
+
+    needed_bytes: int
+    free_bytes: int
+    ok: bool
+    message: str
+
+
+def _size_text(n: float) -> str:
+    """Decimal units, as df -H and file managers: 2.9 GB, 350 MB, 12 kB."""
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if abs(n) >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+def check_free_space(out_dir: Path | str, n_samples: int, channels: Mapping[str, str], sim: bool,
+                     margin: float = 1.1) -> FreeSpace:
+    """Whether the file system of out_dir has room for the record of an n_samples run.
+
+    out_dir need not exist: the free space is that of its nearest existing parent (where it
+    will be made). needed_bytes = expected_record_bytes(...) x margin.
+    """
+    if margin < 1.0:
+        raise ValueError(f"check_free_space: margin of {margin} is below 1")
+    needed = int(math.ceil(expected_record_bytes(n_samples, channels, sim) * margin))
+    where = Path(out_dir).absolute()
+    probe = where
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = int(shutil.disk_usage(probe).free)
+    ok = needed <= free
+    message = (f"record needs about {_size_text(needed)}, --out {out_dir} has "
+               f"{_size_text(free)} free" + ("" if ok else ": not enough space for the run"))
+    return FreeSpace(needed, free, ok, message)

@@ -25,7 +25,7 @@ from matplotlib.figure import Figure
 
 from app.analysis import analyze, meta_for_run
 from app.paper_targets import MODAL_TARGETS, SOURCE, STATIC_TARGETS
-from app.recorder import RecorderError, RunData, read_run
+from app.recorder import RecorderError, RunData, contact_known, read_run
 
 #: Plot at most this many points per trace (a stride through the data; the analysis uses all).
 MAX_PLOT_POINTS = 20_000
@@ -161,11 +161,19 @@ def plot_traces(run: RunData, path: Path) -> Path:
         ax_d.axvspan(e["start_s"], max(e["end_s"], e["start_s"] + 1e-4), color="C3", alpha=0.25,
                      label="separation (detected)" if i == 0 else None)
     if run.sim is not None and run.sim["contact"].size:
-        lost = ~run.sim["contact"][::k]
+        # int8 truth: 1 contact, 0 separated, -1 unknown (bool in older records). Only a known
+        # 0 is drawn as a separation; unknown truth is marked as such, never as either.
+        contact = np.asarray(run.sim["contact"])[::k]
+        known = contact_known(contact)
+        lost = known & (contact == 0)
+        unknown = ~known
+        y0 = float(np.nanmin(d["displacement_um"])) if d["displacement_um"].size else 0.0
         if lost.any():
-            y0 = float(np.nanmin(d["displacement_um"])) if d["displacement_um"].size else 0.0
             ax_d.plot(t[lost], np.full(int(lost.sum()), y0), "|", color="k", ms=6,
                       label="no contact (sim ground truth)")
+        if unknown.any():
+            ax_d.plot(t[unknown], np.full(int(unknown.sum()), y0), "|", color="0.6", ms=4,
+                      label="ground truth unknown")
     ax_d.set_xlabel("time (s)")
     ax_d.set_ylabel("displacement (µm)")
     ax_d.legend(loc="upper right", fontsize=8)
@@ -255,6 +263,10 @@ def _run_markdown(r: RunReport, run: RunData) -> str:
              f"- software: {run.attrs.get('software_version', '')}"]
     if run.sim is not None:
         lines.append(f"- simulated rig; true preload {_fmt(run.sim.get('true_preload_n'))} N")
+        unknown = int(run.sim.get("contact_unknown_samples", 0))
+        if unknown:
+            lines.append(f"- ground-truth contact unknown for {unknown} of "
+                         f"{run.data['time_s'].size} samples (not counted either way)")
     lines += ["", "| result | value |", "|---|---|"]
     for k, v in r.key_results().items():
         lines.append(f"| {k} | {_fmt(v)} |")

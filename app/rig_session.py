@@ -49,7 +49,10 @@ class SimControl(Protocol):
 class TruthSource(Protocol):
     """Ground truth of the simulated rig, by waveform sample index (evaluation only)."""
 
-    def contact(self, first_sample_index: int, n: int) -> np.ndarray | None: ...
+    def contact(self, first_sample_index: int, n: int, wait_s: float = 0.0) -> np.ndarray:
+        """True contact per sample: int8, 1 in contact, 0 separated, -1 unknown."""
+        ...
+
     def true_preload_n(self) -> float | None: ...
     def close(self) -> None: ...
 
@@ -196,6 +199,8 @@ class RigSession:
         self.last_preload: PreloadEstimate | None = None
         self._offset_mm: float | None = None
         self.embedded: Any = None  # the embedded simulated rig, when this session started one
+        #: an emergency stop latched on this session (app.run.supervisor): its reason, or None
+        self.estop_latched: str | None = None
         self._lock = threading.Lock()
         daq_cfg = rig_config.daq
         self.ao_channel = daq_cfg.amplifier_ao_channel
@@ -291,15 +296,6 @@ class RigSession:
             truth.update({f"{k}_at_end": v for k, v in changed.items()})
             truth["scenario_changed_during_run"] = True
         return truth
-
-    def truth_contact(self, first_sample_index: int, n: int) -> np.ndarray:
-        """True contact per sample of a block; missing truth is recorded as False (see log)."""
-        if self.truth is not None:
-            c = self.truth.contact(first_sample_index, n)
-            if c is not None:
-                return np.asarray(c, dtype=bool)
-        log.debug("no ground truth for samples %d..%d", first_sample_index, first_sample_index + n)
-        return np.zeros(n, dtype=bool)
 
     def stage_summary(self) -> dict[str, Any]:
         return {"stage_params": str(self.stage_params_path) if self.stage_params_path else ""}
@@ -477,22 +473,26 @@ class SimTruth:
     """Ground truth from sim control's PUB topic, buffered by waveform sample index.
 
     The rig publishes a block's truth before it sends the block itself, so when the engine asks
-    for the contact of a block it has just read, the truth is there or arrives within
-    `timeout_s`. Missing truth (a subscriber that fell behind) is counted, never invented.
+    for the contact of a block it has just read, the truth is usually queued already. Reading it
+    never blocks acquisition: `contact(..., wait_s=0)` takes what is queued and marks the rest
+    unknown (-1); the sim truth sink asks again with later blocks. Missing truth is counted,
+    never invented.
     """
 
-    def __init__(self, sim_control: Any, timeout_s: float = 1.0) -> None:
+    def __init__(self, sim_control: Any) -> None:
         self.ctl = sim_control
-        self.timeout_s = timeout_s
         self._blocks: list[Any] = []
         self._last_preload_n: float | None = None
         self.missing_samples = 0
 
-    def contact(self, first_sample_index: int, n: int) -> np.ndarray | None:
-        out = np.zeros(n, dtype=bool)
-        have = np.zeros(n, dtype=bool)
+    def contact(self, first_sample_index: int, n: int, wait_s: float = 0.0) -> np.ndarray:
+        """True contact of samples [first, first + n): int8, 1 contact, 0 separated, -1 unknown.
+
+        wait_s: how long to wait for truth not yet queued (0: never wait).
+        """
+        out = np.full(n, -1, dtype=np.int8)
         end = first_sample_index + n
-        deadline = _monotonic() + self.timeout_s
+        deadline = _monotonic() + wait_s
         while True:
             keep = []
             for b in self._blocks:
@@ -504,21 +504,20 @@ class SimTruth:
                 if lo < hi:
                     out[lo - first_sample_index:hi - first_sample_index] = \
                         b.contact[lo - b.first_sample_index:hi - b.first_sample_index]
-                    have[lo - first_sample_index:hi - first_sample_index] = True
             self._blocks = keep
-            if have.all():
+            if (out >= 0).all():
                 return out
             left = deadline - _monotonic()
-            blk = self.ctl.read_truth(timeout_s=max(0.0, left)) if left > 0 else None
+            blk = self.ctl.read_truth(timeout_s=max(0.0, left))
             if blk is None:
-                self.missing_samples += int(n - have.sum())
-                log.warning("ground truth missing for %d samples from index %d",
-                            n - int(have.sum()), first_sample_index)
+                missing = int(np.count_nonzero(out < 0))
+                self.missing_samples += missing
+                log.debug("ground truth not (yet) there for %d samples from index %d",
+                          missing, first_sample_index)
                 return out
             self._last_preload_n = float(blk.true_preload_n)
             if blk.playing and blk.first_sample_index >= 0:
-                if blk.first_sample_index < first_sample_index and \
-                        blk.first_sample_index + blk.n_samples <= first_sample_index:
+                if blk.first_sample_index + blk.n_samples <= first_sample_index:
                     continue
                 self._blocks.append(blk)
 

@@ -9,11 +9,15 @@ and every reply is one line ending in CR:
     `*[  24.8]`    OK with a value                  (a query)
     `!TRIPPED`     error, with a code               (refused; never retried)
 
-Thorlabs' commands used here: `id?`, `vlimit?`, `xvoltage?`, `xmin?`, `xmax?`.
+Thorlabs' commands used here: `id?`, `vlimit?`, `xvoltage?`, `xvoltage=0`, `xmin?`, `xmax?`.
 Ours (same framing): `enable?`, `enable=0|1`, `trip?`, `tripreason?`, `reset`, `gain?`,
 `ilimit?`. With `extensions = false` in the config (a genuine Thorlabs unit) only Thorlabs'
-commands are sent; enable/trip are then not reported by the device and `disable()` refuses
-rather than pretending (the output must be switched off at the front panel).
+commands are sent. Such a unit has no output switch on its link, so `disable()` (the amplifier
+layer of an emergency stop) commands its set voltage to 0 V (`xvoltage=0`) and reads the output
+back (`xvoltage?`): it returns only when the output reads 0 V, and raises DeviceFault code
+`not_zeroed` otherwise (the unit adds its external input, the DAQ's AO, to the set voltage).
+Never a silent success: `state()` says what the driver can know (`enabled_known`,
+`tripped_known` false; `can_disable` false) and `last_disable` what the last disable() did.
 
 The same class talks to the real amplifier (`url = "/dev/ttyUSB0"`) and to its twin served over a
 ZeroMQ STREAM socket (`url = "socket://127.0.0.1:PORT"`).
@@ -22,6 +26,7 @@ ZeroMQ STREAM socket (`url = "socket://127.0.0.1:PORT"`).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -30,6 +35,10 @@ from pydantic_core import PydanticCustomError
 from drivers.errors import DeviceError, DeviceFault, LimitError, ProtocolError, check_range
 from drivers.interfaces import AmplifierState
 from drivers.serial_link import PortFactory, SerialDevice, SerialLink, printable
+
+#: After `xvoltage=0` a Thorlabs unit's output must read back within this of 0 V (it reports
+#: 0.1 V steps): otherwise disable() raises DeviceFault "not_zeroed".
+ZERO_READBACK_V = 0.5
 
 #: Standard baud rates accepted for both serial devices.
 BAUD_RATES = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200, 230400)
@@ -121,6 +130,22 @@ class AmplifierConfig(BaseModel):
         return self.current_limit_a / (math.pi * peak_to_peak_v * self.pzt_capacitance_f)
 
 
+@dataclass
+class SerialAmplifierState(AmplifierState):
+    """AmplifierState plus what the driver can and cannot know (defaults: a device with
+    stagelab's extensions, which reports everything and switches its output off).
+
+    enabled_known / tripped_known: the device reported `enabled` / `tripped` (a Thorlabs unit
+    does not: the driver then reports enabled = True, a live output being the safe assumption,
+    and tripped = False). can_disable: disable() switches the output stage off; when False it
+    only commands the output to 0 V (the output stays live and follows its external input).
+    """
+
+    enabled_known: bool = True
+    tripped_known: bool = True
+    can_disable: bool = True
+
+
 # ----------------------------------------------------------------------------------------------
 # Reply parsing (the dialect's framing)
 # ----------------------------------------------------------------------------------------------
@@ -205,6 +230,14 @@ class SerialAmplifier(SerialDevice):
             port_factory=port_factory,
         )
         self.identity = ""
+        #: what the last disable() did ("" before any): "output stage off (enable=0)" or
+        #: "set voltage 0 V (xvoltage=0), output reads 0.0 V", or why it did not
+        self.last_disable = ""
+
+    @property
+    def can_disable(self) -> bool:
+        """Whether disable() switches the output stage off (False: it can only command 0 V)."""
+        return self.config.extensions
 
     # -- lifecycle (connect/close/context manager: SerialDevice)
     def _check(self) -> None:
@@ -234,21 +267,22 @@ class SerialAmplifier(SerialDevice):
                 )
 
     # -- Amplifier protocol
-    def state(self) -> AmplifierState:
+    def state(self) -> SerialAmplifierState:
         """Query settings and live state (one exchange per field)."""
         output_v = self._float("xvoltage?")
         low_v = self._float("xmin?")
         high_v = self._float("xmax?")
         if not self.config.extensions:
-            return AmplifierState(
+            return SerialAmplifierState(
                 gain_v_per_v=self.config.gain_v_per_v, output_low_v=low_v, output_high_v=high_v,
                 current_limit_a=self.config.current_limit_a, enabled=True, tripped=False,
-                output_v=output_v,
+                output_v=output_v, enabled_known=False, tripped_known=False, can_disable=False,
                 detail="Thorlabs command set only: gain and current limit from config, "
-                       "enable/trip not reported by the device",
+                       "enable/trip not reported by the device (enabled assumed, the output "
+                       "cannot be switched off over the link: disable() sets 0 V)",
             )
         tripped = self._flag("trip?")
-        return AmplifierState(
+        return SerialAmplifierState(
             gain_v_per_v=self._float("gain?"), output_low_v=low_v, output_high_v=high_v,
             current_limit_a=self._float("ilimit?"), enabled=self._flag("enable?"),
             tripped=tripped, output_v=output_v,
@@ -256,14 +290,39 @@ class SerialAmplifier(SerialDevice):
         )
 
     def enable(self) -> None:
-        """Switch the output stage on (DeviceFault 'tripped' while tripped)."""
+        """Switch the output stage on (DeviceFault 'tripped' while tripped; DeviceError
+        'unsupported' with the Thorlabs command set, whose output is on while powered)."""
         self._require_extensions("enable")
         self._ok("enable=1")
 
     def disable(self) -> None:
-        """Switch the output stage off (the output falls to 0 V)."""
-        self._require_extensions("disable")
-        self._ok("enable=0")
+        """Switch the output stage off (the output falls to 0 V); never a silent no-op.
+
+        With the Thorlabs command set only (extensions = false) there is no output switch on
+        the link: the set voltage is commanded to 0 V (`xvoltage=0`) and the output read back
+        (`xvoltage?`). It returns only when the output reads within ZERO_READBACK_V of 0 V;
+        otherwise DeviceFault code "not_zeroed" (a Thorlabs unit adds its external input, the
+        DAQ's AO, to the set voltage: ramp the AO to 0 V). `last_disable` says what was done;
+        the state's can_disable is False for such a unit.
+        """
+        if self.config.extensions:
+            self.last_disable = "disable failed (enable=0 not acknowledged)"
+            self._ok("enable=0")
+            self.last_disable = "output stage off (enable=0)"
+            return
+        self.last_disable = "disable failed (xvoltage=0 not acknowledged)"
+        self._ok("xvoltage=0")
+        self.last_disable = "set voltage 0 V (xvoltage=0), output not read back"
+        output_v = self._float("xvoltage?")
+        self.last_disable = f"set voltage 0 V (xvoltage=0), output reads {output_v:.1f} V"
+        if abs(output_v) > ZERO_READBACK_V:
+            raise DeviceFault(
+                self.name, "disable",
+                f"output still reads {output_v:.1f} V after xvoltage=0: this unit cannot be "
+                "switched off over its link and adds its external input (the DAQ's AO) to the "
+                "set voltage; ramp the AO to 0 V or switch it off at the front panel",
+                code="not_zeroed",
+            )
 
     def reset_trip(self) -> None:
         """Clear a trip; the output stays disabled until enable()."""

@@ -150,14 +150,30 @@ class DaqConfig(_Section):
     ao_aggregate_max_sps: float = Field(default=345_000.0, gt=0.0, le=345_000.0,
                                         description="AO aggregate rate limit, samples/s")
     amplifier_ao_channel: str = Field(default="ao0", description="the AO channel wired to the amplifier input")
-    max_waveform_samples: int = Field(default=20_000_000, ge=1000, le=200_000_000,
-                                      description="largest AO waveform held by the DAQ, samples")
+    max_queued_samples: int = Field(
+        default=20_000_000, ge=1000, le=200_000_000,
+        description="AO samples per channel the DAQ holds loaded but not yet played (its "
+                    "waveform queue), samples; a streamed waveform of any length fits, played "
+                    "chunks are dropped (docs/myrio-fpga.md: the memory this takes on the myRIO)")
     ai: dict[str, AiChannelConfig] = Field(default_factory=lambda: {
         "ai_sensor": AiChannelConfig(connector="C", pin=0, source="sensor"),
         "ai_monitor": AiChannelConfig(connector="A", pin=0, source="amplifier_monitor"),
     })
     ao: dict[str, AoChannelConfig] = Field(default_factory=lambda: {
         "ao0": AoChannelConfig(connector="A", pin=0)})
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_queue_name(cls, data: Any) -> Any:
+        """`max_waveform_samples` (the old name, once a cap on the whole waveform) is still taken
+        as `max_queued_samples`; both at once is refused."""
+        if isinstance(data, Mapping) and "max_waveform_samples" in data:
+            data = dict(data)
+            if "max_queued_samples" in data:
+                raise ValueError("max_waveform_samples is the old name of max_queued_samples: "
+                                 "give only max_queued_samples")
+            data["max_queued_samples"] = data.pop("max_waveform_samples")
+        return data
 
     @model_validator(mode="after")
     def _pins(self) -> DaqConfig:

@@ -10,13 +10,16 @@ touches the request socket.
 
 from __future__ import annotations
 
+import enum
 import itertools
+import logging
+import math
 import secrets
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import zmq
@@ -42,6 +45,18 @@ UPLOAD_CHUNK_SAMPLES = 262_144
 CREDIT_WINDOW_BLOCKS = 16
 #: Request timeout once the heartbeat has declared the link lost (fail fast, still recover).
 LOST_LINK_TIMEOUT_S = 0.5
+#: Shortest ramp to 0 V when a session closes with the output driven, s (TwinDaq.close()).
+CLOSE_RAMP_S = 0.05
+
+log = logging.getLogger(__name__)
+
+
+class _Lease(enum.Enum):
+    TIMEOUT = "the lease timeout"
+
+
+#: ``TwinDaq.watch_progress()``'s default: the rig's lease timeout (its hello's lease_timeout_s).
+LEASE_TIMEOUT: Final = _Lease.TIMEOUT
 
 
 @dataclass(frozen=True)
@@ -122,6 +137,14 @@ class TwinLink:
         self.heartbeat_max_rtt_s = 0.0
         self.controller = False
         self.link_lost = False
+        #: why the heartbeat thread ended other than by stop_heartbeat() ("" while it runs or
+        #: was stopped): the link is then lost for good until open() (reconnect)
+        self.heartbeat_error = ""
+        #: progress watch (watch_progress): heartbeats are sent only while progress() was
+        #: called within this many seconds; None = free-running. Heartbeats withheld so far.
+        self.progress_timeout_s: float | None = None
+        self.last_progress = 0.0
+        self.heartbeats_withheld = 0
 
     def socket(self) -> zmq.Socket[Any]:
         s = self._ctx.socket(zmq.DEALER)
@@ -136,6 +159,9 @@ class TwinLink:
         """Connect and say hello; return the hello result (device, pace, controller, ...)."""
         if self._sock is None:
             self._sock = self.socket()
+        if self._hb_thread is not None and not self._hb_thread.is_alive():
+            self._hb_thread = None  # ended on an error: start_heartbeat() starts a new one
+        self.heartbeat_error = ""
         self.link_lost = False
         self.hello = self.request(wire.Hello(id=0, client=self.client, want_control=want_control))
         self.controller = bool(self.hello.get("controller"))
@@ -144,6 +170,7 @@ class TwinLink:
     def close(self, release: bool = True) -> None:
         """Stop the heartbeat, release the lease (if asked) and close the socket."""
         self.stop_heartbeat()
+        self.progress_timeout_s = None
         if self._sock is not None:
             if release and not self.link_lost:
                 try:
@@ -158,22 +185,30 @@ class TwinLink:
         return self._sock is not None
 
     def request(self, msg: wire.Request, arrays: list[np.ndarray] | None = None,
-                timeout_s: float | None = None) -> dict[str, Any]:
-        """Send one request and return the ok result; raise the typed error of an error reply."""
-        return self.request_full(msg, arrays, timeout_s)[0]
+                timeout_s: float | None = None, *, as_holder: bool = True) -> dict[str, Any]:
+        """Send one request and return the ok result; raise the typed error of an error reply.
+
+        as_holder=False sends it without this session's token, so it does not renew the lease
+        (queries from any thread: only the heartbeat and the loop's own commands keep it).
+        """
+        return self.request_full(msg, arrays, timeout_s, as_holder=as_holder)[0]
 
     def request_full(self, msg: wire.Request, arrays: list[np.ndarray] | None = None,
-                     timeout_s: float | None = None) -> tuple[dict[str, Any], list[np.ndarray]]:
+                     timeout_s: float | None = None, *, as_holder: bool = True
+                     ) -> tuple[dict[str, Any], list[np.ndarray]]:
         name = wire.TYPE_OF[type(msg)]
         if self._sock is None:
             raise NotConnected(self.device, name)
+        if self.heartbeat_error:  # nothing renews the lease any more: the session is over
+            raise NotConnected(self.device, name, f"heartbeat stopped ({self.heartbeat_error}); "
+                               "the rig's watchdog ends the session: reconnect")
         arrs = arrays or []
         wait_s = self.timeout_s if timeout_s is None else timeout_s
         if self.link_lost:  # the heartbeat says the rig is gone: fail fast
             wait_s = min(wait_s, LOST_LINK_TIMEOUT_S)
         with self._lock:
             rid = next(self._ids)
-            upd: dict[str, Any] = {"id": rid, "session": self.session,
+            upd: dict[str, Any] = {"id": rid, "session": self.session if as_holder else "",
                                    "arrays": tuple(wire.array_meta(a) for a in arrs)}
             frames = wire.encode(msg.model_copy(update=upd), arrs)
             self._sock.send_multipart(frames, copy=len(frames) <= 2)
@@ -210,9 +245,10 @@ class TwinLink:
     # -- heartbeat
     def start_heartbeat(self, period_s: float, miss_limit: int = 3) -> None:
         """Heartbeat every period_s on a socket of its own; miss_limit misses → link_lost."""
-        if self._hb_thread is not None:
+        if self._hb_thread is not None and self._hb_thread.is_alive():
             return
         self._hb_stop.clear()
+        self.heartbeat_error = ""
         self.last_heartbeat_sent = 0.0
         self._hb_thread = threading.Thread(target=self._heartbeat, args=(period_s, miss_limit),
                                            name=f"{self.device}-heartbeat", daemon=True)
@@ -224,30 +260,79 @@ class TwinLink:
             self._hb_thread.join(5.0)
             self._hb_thread = None
 
+    @property
+    def heartbeat_alive(self) -> bool:
+        return self._hb_thread is not None and self._hb_thread.is_alive()
+
+    # -- lease renewal from the control loop's progress
+    def watch_progress(self, timeout_s: float | None) -> None:
+        """Renew the lease only while progress() is called (timeout_s > 0), or always (None).
+
+        While set, a heartbeat falls due but is sent only if progress() was called within the
+        last timeout_s (monotonic): a control loop that freezes stops calling it, the heartbeats
+        stop, and the rig's watchdog trips after its lease timeout although this process and
+        its heartbeat thread live. Counts as progress itself (the window starts now).
+        """
+        if timeout_s is not None and not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise LimitError(self.device, "watch_progress", f"timeout_s of {timeout_s!r} is not "
+                             "a positive number of seconds (None: free-running)")
+        self.last_progress = time.monotonic()
+        self.progress_timeout_s = timeout_s
+
+    def progress(self) -> None:
+        """The control loop made progress (call it once per block, or more often)."""
+        self.last_progress = time.monotonic()
+
+    def _progress_stale(self, now: float) -> bool:
+        limit = self.progress_timeout_s
+        return limit is not None and now - self.last_progress > limit
+
     def _heartbeat(self, period_s: float, miss_limit: int) -> None:
+        """The heartbeat thread: any end other than stop_heartbeat() marks the link lost.
+
+        An exception (a ZMQ error, a bug) is recorded in heartbeat_error and logged, and every
+        request then fails fast with NotConnected: nothing renews the lease any more, so the
+        rig's watchdog will end the session, and no caller must wait for that unawares.
+        """
+        try:
+            self._heartbeat_loop(period_s, miss_limit)
+        except Exception as exc:  # any end of the thread must be reported, whatever it was
+            self.heartbeat_error = f"{type(exc).__name__}: {exc}"
+            log.error("%s heartbeat thread ended: %s", self.device, self.heartbeat_error)
+        finally:
+            if not self._hb_stop.is_set():
+                if not self.heartbeat_error:
+                    self.heartbeat_error = "the heartbeat thread ended"
+                self.link_lost = True
+
+    def _heartbeat_loop(self, period_s: float, miss_limit: int) -> None:
         """Send a heartbeat every period_s, on a fixed schedule, until stop_heartbeat().
 
         Runs on its own daemon thread and socket, so a consumer that is busy, blocked or slow in
         a callback does not delay it. The schedule does not wait on replies: a heartbeat is due
         period_s after the previous one was due (a reply that comes late, or not at all, only
         counts as a miss), so the rig sees one every period_s plus this thread's wake-up jitter,
-        well inside its lease timeout (≥ 2 periods, configs' [watchdog]).
+        well inside its lease timeout (≥ 2 periods, configs' [watchdog]). Under watch_progress a
+        heartbeat whose loop made no progress within the window is withheld (not a miss).
         """
         s = self.socket()
         try:
             rid = 0
             due = time.monotonic() + period_s
             while not self._hb_stop.wait(max(0.0, due - time.monotonic())):
-                rid += 1
                 sent = time.monotonic()
+                due += period_s
+                if due <= sent:  # woke a whole period late: resume the schedule from now
+                    due = sent + period_s
+                if self._progress_stale(sent):
+                    self.heartbeats_withheld += 1  # the loop is stuck: let the lease lapse
+                    continue
+                rid += 1
                 if self.last_heartbeat_sent:
                     self.heartbeat_max_interval_s = max(self.heartbeat_max_interval_s,
                                                         sent - self.last_heartbeat_sent)
                 self.last_heartbeat_sent = sent
                 s.send_multipart(wire.encode(wire.Heartbeat(id=rid, session=self.session)))
-                due += period_s
-                if due <= sent:  # woke a whole period late: resume the schedule from now
-                    due = sent + period_s
                 got = False
                 # wait for this heartbeat's reply until the next one is due
                 while (left := due - time.monotonic()) > 0 and s.poll(int(left * 1000) + 1):
@@ -334,16 +419,27 @@ class TwinDaq:
         s.connect(f"tcp://{self.endpoints.host}:{self.endpoints.daq_stream_port}")
         self._stream = s
         self._grant(0)  # registers this socket as the stream's consumer
+        self.link.progress_timeout_s = None  # an idle session: the heartbeat runs free
         self.link.start_heartbeat(self.config.watchdog.heartbeat_period_s)
 
     def close(self) -> None:
-        """Stop a running waveform safely, release control and close the sockets."""
+        """Bring the output to 0 V, release control and close the sockets.
+
+        A waveform still playing, or an AO channel held away from 0 V (a waveform that ended
+        high, a write_ao_v), is safe-stopped first: ramped to 0 V within the slew and current
+        limits (close_ramp_s). Releasing the lease disarms the rig's watchdog, so a released
+        session must never leave the output driven (the rig ramps on release too, as a second
+        layer). With the link lost nothing is sent: the watchdog ramps the output.
+        """
         if self.link.connected and not self.link.link_lost:
             try:
-                if self.link.request(wire.DaqStatus(id=0), timeout_s=1.0)["running"]:
-                    self.safe_stop()
-            except DeviceError:
-                pass  # the rig is gone or refuses: its watchdog ramps the output anyway
+                st = self.link.request(wire.DaqStatus(id=0), timeout_s=1.0, as_holder=False)
+                ao_v = {str(k): float(v) for k, v in st["ao_v"].items()}
+                if st["running"] or self._driven(ao_v):
+                    self.safe_stop(ramp_s=self.close_ramp_s(ao_v))
+            except DeviceError as exc:
+                # the rig is gone or refuses: its watchdog ramps the output anyway
+                log.warning("%s: no safe stop at close: %s", self.name, exc)
         self.link.close()
         if self._stream is not None:
             self._stream.close(linger=0)
@@ -356,6 +452,50 @@ class TwinDaq:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _driven(self, ao_v: dict[str, float]) -> bool:
+        """Any AO channel away from 0 V by more than one converter step (the code nearest 0 V of
+        a ±10 V channel is half a step off)."""
+        for ch, v in ao_v.items():
+            try:
+                lsb = self.config.daq.ao_range(ch).lsb_v
+            except (KeyError, ValueError):
+                lsb = 0.0  # a channel this config does not know: any offset counts
+            if abs(v) > lsb:
+                return True
+        return False
+
+    def close_ramp_s(self, ao_v: dict[str, float]) -> float:
+        """Ramp time from these AO values to 0 V within the HAL's slew limit and the amplifier's
+        current limit into the stack (dV/dt ≤ I / C), at least CLOSE_RAMP_S, at most 10 s."""
+        amp = self.config.amplifier
+        gain = float(getattr(amp, "gain_v_per_v", 20.0))
+        current_a = min(self.config.hal.max_current_a, float(getattr(amp, "current_limit_a", 1e9)))
+        slew = min(self.config.hal.max_slew_v_per_s,
+                   current_a / float(getattr(amp, "pzt_capacitance_f", 1e-6)))
+        pzt_v = max((abs(v) * gain for v in ao_v.values()), default=0.0)
+        return min(10.0, max(CLOSE_RAMP_S, pzt_v / slew))
+
+    # ------------------------------------------------------------ progress (ProgressWatched) --
+    def watch_progress(self, timeout_s: float | None | _Lease = LEASE_TIMEOUT) -> None:
+        """While a run drives: keep the rig's lease alive only while the loop calls progress().
+
+        timeout_s: seconds without progress() after which heartbeats stop (the rig's watchdog
+        then trips after its own lease timeout: a frozen loop reaches 0 V within about
+        timeout_s + lease timeout + ramp); LEASE_TIMEOUT (the default) = the lease timeout the
+        rig's hello gave; None = free-running (an idle session, as after connect()).
+        Queries (status, read_ai_v, ranges) never renew the lease, from whichever thread, so
+        a console polling status cannot keep a frozen loop's lease alive.
+        """
+        if timeout_s is LEASE_TIMEOUT:
+            timeout_s = float(self.link.hello.get("lease_timeout_s",
+                                                  self.config.watchdog.timeout_s))
+        assert not isinstance(timeout_s, _Lease)
+        self.link.watch_progress(timeout_s)
+
+    def progress(self) -> None:
+        """The control loop made progress: the next heartbeat may go (see watch_progress)."""
+        self.link.progress()
+
     def abandon(self) -> None:
         """Drop the link without releasing control (tests: a client that crashed)."""
         self.link.close(release=False)
@@ -367,7 +507,8 @@ class TwinDaq:
     def _range(self, direction: str, channel: str) -> ChannelRange:
         key = (direction, channel)
         if key not in self._ranges:
-            r = self.link.request(wire.DaqRange(id=0, channel=channel, direction=direction))  # type: ignore[arg-type]
+            r = self.link.request(wire.DaqRange(id=0, channel=channel, direction=direction),  # type: ignore[arg-type]
+                                  as_holder=False)
             self._ranges[key] = ChannelRange(float(r["low_v"]), float(r["high_v"]), int(r["bits"]))
         return self._ranges[key]
 
@@ -385,8 +526,13 @@ class TwinDaq:
         self.acq = config
 
     # ------------------------------------------------------------ HAL limits ------------------
-    def _hal_check(self, request: str, ao_v: np.ndarray) -> None:
-        """PZT voltage = AO × gain must stay in [pzt_min_v, pzt_max_v]; slew ≤ max_slew_v_per_s."""
+    def _hal_check(self, request: str, ao_v: np.ndarray, prev: np.ndarray | None) -> None:
+        """PZT voltage = AO × gain must stay in [pzt_min_v, pzt_max_v]; slew ≤ max_slew_v_per_s.
+
+        prev: the AO sample played just before ao_v (the previous chunk's last), or None: the
+        slew across the junction needs only that one sample, so a long waveform is checked one
+        chunk at a time with bounded memory.
+        """
         hal: HalLimits = self.config.hal
         amp_col = (self.acq.ao_channels.index(self.config.daq.amplifier_ao_channel)
                    if self.config.daq.amplifier_ao_channel in self.acq.ao_channels else -1)
@@ -401,23 +547,25 @@ class TwinDaq:
             bad = lo if lo < hal.pzt_min_v else hi
             raise LimitError(self.name, request, f"PZT voltage of {bad:g} V (AO × {gain:g}) is not "
                              f"in range [{hal.pzt_min_v:g}, {hal.pzt_max_v:g}] V (hal limits)")
-        prev = self._last_ao_v
-        seq = pzt_v if prev is None else np.concatenate([[prev[amp_col] * gain], pzt_v])
-        if seq.shape[0] > 1:
-            slew = float(np.max(np.abs(np.diff(seq)))) * self.acq.sample_rate_hz
+        steps = np.abs(np.diff(pzt_v)) if pzt_v.shape[0] > 1 else np.empty(0)
+        if prev is not None:
+            steps = np.append(steps, abs(pzt_v[0] - float(prev[amp_col]) * gain))
+        if steps.shape[0]:
+            slew = float(np.max(steps)) * self.acq.sample_rate_hz
             if slew > hal.max_slew_v_per_s:
                 raise LimitError(self.name, request, f"PZT slew of {slew:.3g} V/s is not in range "
                                  f"[0, {hal.max_slew_v_per_s:.3g}] V/s (hal limits)")
 
     # ------------------------------------------------------------ single point ----------------
     def read_ai_v(self, channel: str) -> float:
-        return float(self.link.request(wire.DaqReadAi(id=0, channel=channel))["voltage_v"])
+        return float(self.link.request(wire.DaqReadAi(id=0, channel=channel),
+                                       as_holder=False)["voltage_v"])
 
     def write_ao_v(self, channel: str, voltage_v: float) -> None:
         if channel in self.acq.ao_channels:
             row = np.zeros((1, len(self.acq.ao_channels)))
             row[0, self.acq.ao_channels.index(channel)] = voltage_v
-            self._hal_check("write_ao", row)
+            self._hal_check("write_ao", row, self._last_ao_v)
         self.link.request(wire.DaqWriteAo(id=0, channel=channel, voltage_v=voltage_v))
 
     # ------------------------------------------------------------ waveform --------------------
@@ -428,25 +576,38 @@ class TwinDaq:
         DAQ then ends the stream there as "complete" rather than flagging an underflow. Only
         sent to a server that honours it (`load_marks_final`, from its hello); refused with
         another, which would flag the intended end as an underflow regardless.
+
+        Memory: the caller's array is read chunk by chunk (no whole-waveform copy, and the HAL
+        check's temporaries are one chunk's); the only state kept between loads is the last AO
+        sample (for the slew across the junction to the next chunk), so a client's memory does
+        not grow with the length of a run. The whole load is checked before anything is sent:
+        a refused waveform loads nothing.
         """
         if final and not self.load_marks_final:
             raise DeviceError(self.name, "load_waveform", "this DAQ server does not take a "
                               "final flag (no load_final in its hello)", code="not_available")
-        arr = np.ascontiguousarray(ao_v, dtype=np.float64)
-        if arr.ndim == 1:
-            arr = arr[:, None]
-        if arr.ndim != 2 or arr.shape[1] != len(self.acq.ao_channels):
+        src = np.asarray(ao_v)
+        if src.ndim == 1:
+            src = src[:, None]
+        if src.ndim != 2 or src.shape[1] != len(self.acq.ao_channels):
             raise LimitError(self.name, "load_waveform", f"waveform of shape {np.shape(ao_v)} does "
                              f"not match (n, {len(self.acq.ao_channels)} AO channels)")
+        n = int(src.shape[0])
+        if n == 0:
+            raise LimitError(self.name, "load_waveform", "the waveform holds no samples")
         if not append:
             self._last_ao_v = None
-        self._hal_check("load_waveform", arr)
-        for i in range(0, arr.shape[0], UPLOAD_CHUNK_SAMPLES):
-            chunk = np.ascontiguousarray(arr[i:i + UPLOAD_CHUNK_SAMPLES])
-            last = i + UPLOAD_CHUNK_SAMPLES >= arr.shape[0]
+        prev = self._last_ao_v
+        for i in range(0, n, UPLOAD_CHUNK_SAMPLES):  # check it all first, a chunk at a time
+            chunk = np.ascontiguousarray(src[i:i + UPLOAD_CHUNK_SAMPLES], dtype=np.float64)
+            self._hal_check("load_waveform", chunk, prev)
+            prev = chunk[-1].copy()
+        for i in range(0, n, UPLOAD_CHUNK_SAMPLES):
+            chunk = np.ascontiguousarray(src[i:i + UPLOAD_CHUNK_SAMPLES], dtype=np.float64)
+            last = i + UPLOAD_CHUNK_SAMPLES >= n
             self.link.request(wire.DaqLoadWaveform(id=0, append=append or i > 0,
                                                    final=final and last), [chunk])
-        self._last_ao_v = arr[-1].copy()
+            self._last_ao_v = chunk[-1].copy()
 
     def start(self, start_sample_index: int = 0) -> None:
         self._drain_stream()
@@ -539,7 +700,7 @@ class TwinDaq:
         self._last_ao_v = None
 
     def status(self) -> DaqStatus:
-        r = self.link.request(wire.DaqStatus(id=0))
+        r = self.link.request(wire.DaqStatus(id=0), as_holder=False)
         detail = "link lost" if self.link.link_lost else ""
         wd = r.get("watchdog", {})
         if wd.get("trips"):
@@ -552,4 +713,4 @@ class TwinDaq:
 
     def raw_status(self) -> dict[str, Any]:
         """The twin's full status reply (includes the watchdog record)."""
-        return self.link.request(wire.DaqStatus(id=0))
+        return self.link.request(wire.DaqStatus(id=0), as_holder=False)

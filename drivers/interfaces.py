@@ -122,10 +122,13 @@ class Daq(Protocol):
         """Single-point write of one AO channel, V (refused outside the channel range)."""
         ...
 
-    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
         """Upload (or, with append=True, stream more of) an AO waveform.
 
         ao_v: shape (n_samples,) for one AO channel or (n_samples, n_ao), volts at the AO pins.
+        final: this load is the last one (the end or a pause boundary): playback reaching its
+        end is the intended end, not an underflow. A DAQ that cannot tell the two apart accepts
+        the flag and ignores it (`load_marks_final` says which).
         """
         ...
 
@@ -149,6 +152,20 @@ class Daq(Protocol):
         ...
 
     def status(self) -> DaqStatus: ...
+
+
+@runtime_checkable
+class ProgressWatched(Protocol):
+    """A DAQ link whose lease is renewed only while the control loop makes progress.
+
+    watch_progress(timeout_s): from now on the link keeps the rig's lease alive only while
+    progress() was called within timeout_s (None: free-running, an idle session). A control loop
+    that freezes stops calling progress(), so the rig's watchdog ramps the output to 0 V even
+    though the process (and its heartbeat thread) lives.
+    """
+
+    def watch_progress(self, timeout_s: float | None) -> None: ...
+    def progress(self) -> None: ...
 
 
 # ----------------------------------------------------------------------------------------------

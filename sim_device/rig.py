@@ -17,6 +17,7 @@ short settle period after a single-point AO write (``SETTLE_S``).
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, TypeVar
@@ -28,6 +29,7 @@ from scipy.signal import lfilter
 from drivers.config import RigConfig
 from drivers.errors import DeviceError, LimitError, check_range
 from drivers.interfaces import AcquisitionConfig, ChannelRange
+from drivers.myrio.config import MAX_QUEUED_CHUNKS
 from drivers.wire import codes_to_volts, volts_to_codes
 
 #: Simulated settle time after a single-point AO write, s.
@@ -211,14 +213,29 @@ class WatchdogRecord:
 
 @dataclass
 class _Playback:
-    waveform_codes: list[np.ndarray] = field(default_factory=list)  # chunks (n, n_ao) uint16
-    total_samples: int = 0
+    """The waveform as a queue of chunks: AO codes ((n, n_ao) uint16, as loaded, never copied)
+    in a deque; `head` is the waveform index of the first queued sample, `total_samples` one
+    past the last. Chunks wholly played are dropped (the last one is kept until something is
+    appended, so a waveform loaded whole may be started again at any of its samples)."""
+
+    chunks: deque[np.ndarray] = field(default_factory=deque)
+    head: int = 0  # waveform index of chunks[0][0]
+    total_samples: int = 0  # one past the last waveform index loaded (since the last replace)
     playing: bool = False
     position: int = 0  # next waveform sample index to play
-    chunk: int = 0
-    chunk_offset: int = 0
     streamed: bool = False  # appended while playing: running out is then an underflow ...
     final: bool = False  # ... unless the client marked its last load final (wire: final)
+
+    @property
+    def queued(self) -> int:
+        """Samples held in the queue (loaded, not yet dropped)."""
+        return self.total_samples - self.head
+
+    def drop_played(self, keep_last: bool = True) -> None:
+        """Drop the chunks that end at or before the play position."""
+        while self.chunks and (len(self.chunks) > 1 or not keep_last) and \
+                self.head + self.chunks[0].shape[0] <= self.position:
+            self.head += int(self.chunks.popleft().shape[0])
 
 
 class SimRig:
@@ -367,11 +384,14 @@ class SimRig:
 
     # ------------------------------------------------------------ waveform --------------------
     def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> int:
-        """Check and quantise an AO waveform chunk (n,) or (n, n_ao); return total samples loaded.
+        """Check and quantise an AO waveform chunk (n,) or (n, n_ao); return total samples loaded
+        (one past the last waveform index, counted from the last non-append load).
 
-        Refused (nothing loaded) if any sample is outside its channel's range or non-finite.
-        Without append, replaces the waveform (idle only); with append, extends it (also while
-        playing: a streamed waveform).
+        Refused (nothing loaded) if any sample is outside its channel's range or non-finite, or
+        if the samples queued (loaded, not yet played) with this chunk would exceed
+        daq.max_queued_samples. Without append, replaces the waveform (idle only); with append,
+        extends it (also while playing: a streamed waveform, of any length: played chunks are
+        dropped, so only what is loaded ahead of playback counts).
         """
         arr = np.asarray(ao_v, dtype=np.float64)
         n_ao = len(self.acq.ao_channels)
@@ -383,9 +403,10 @@ class SimRig:
         if not append and self._play.playing:
             raise DeviceError(self.device, "load_waveform", "replacing the waveform is refused while it "
                               "plays (use append)", code="state")
+        if append:
+            self._play.drop_played(keep_last=False)  # what is played is gone before counting
+        self._check_budget(arr.shape[0], append)
         total = (self._play.total_samples if append else 0) + arr.shape[0]
-        check_range(self.device, "load_waveform", "total samples", total, 1,
-                    self.config.daq.max_waveform_samples)
         if not np.all(np.isfinite(arr)):
             bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
             raise LimitError(self.device, "load_waveform", f"sample {bad} is not finite")
@@ -403,10 +424,34 @@ class SimRig:
             self._play = _Playback()
         elif self._play.playing:
             self._play.streamed = True  # the client streams the waveform while it plays
-        self._play.waveform_codes.append(codes)
+        self._play.chunks.append(codes)
         self._play.total_samples = total
         self._play.final = False  # a new chunk: only mark_final() says it is the last
         return total
+
+    def _check_budget(self, n: int, append: bool) -> None:
+        """Refuse a chunk that would queue more than daq.max_queued_samples (or too many chunks)."""
+        budget = int(self.config.daq.max_queued_samples)
+        queued = self._play.queued if append else 0
+        if queued + n > budget:
+            raise LimitError(
+                self.device, "load_waveform",
+                f"{queued} samples queued (loaded, not yet played) + {n} in this load exceed the "
+                f"queue budget of {budget} samples (daq.max_queued_samples): stream a long "
+                "waveform a lead ahead of playback (load_waveform(append=True) while it plays; "
+                "the run engine keeps 0.25-0.5 s loaded), or raise daq.max_queued_samples")
+        chunks = len(self._play.chunks) if append else 0
+        if chunks + 1 > MAX_QUEUED_CHUNKS:
+            raise LimitError(self.device, "load_waveform",
+                             f"{chunks} chunks queued (loaded, not yet played) is the most the "
+                             f"queue holds ({MAX_QUEUED_CHUNKS}): append fewer, larger chunks")
+
+    def queue_state(self) -> dict[str, int]:
+        """The waveform queue: first and end waveform index held, samples and chunks, budget."""
+        p = self._play
+        return {"first_sample_index": p.head, "end_sample_index": p.total_samples,
+                "samples": p.queued, "chunks": len(p.chunks),
+                "budget_samples": int(self.config.daq.max_queued_samples)}
 
     def mark_final(self, final: bool) -> None:
         """Mark the waveform loaded so far as all the client means to load (wire: final).
@@ -416,45 +461,41 @@ class SimRig:
         self._play.final = bool(final)
 
     def start(self, start_sample_index: int = 0) -> None:
-        """Start playing the loaded waveform from start_sample_index."""
-        if self._play.playing:
+        """Start playing the loaded waveform from start_sample_index (a waveform index, which
+        must still be queued: samples played and dropped cannot be played again)."""
+        p = self._play
+        if p.playing:
             raise DeviceError(self.device, "start", "already playing", code="state")
-        check_range(self.device, "start", "start_sample_index", start_sample_index, 0,
-                    max(0, self._play.total_samples - 1))
-        if self._play.total_samples == 0:
+        if 0 <= start_sample_index < p.head:
+            raise LimitError(self.device, "start",
+                             f"start_sample_index {start_sample_index} was played and dropped "
+                             f"from the waveform queue, which holds samples {p.head}.."
+                             f"{p.total_samples - 1} (played chunks are not kept): load the "
+                             "waveform again (append=False) to play it from there")
+        check_range(self.device, "start", "start_sample_index", start_sample_index, p.head,
+                    max(p.head, p.total_samples - 1))
+        if p.total_samples == 0:
             raise DeviceError(self.device, "start", "no waveform loaded", code="state")
-        self._seek(start_sample_index)
+        p.position = int(start_sample_index)
         self._play.playing = True
         self.seq = 0
         self.underflow = False
         self.samples_played = 0
         self.samples_acquired = 0
 
-    def _seek(self, index: int) -> None:
-        p = self._play
-        p.position = index
-        rem = index
-        for k, c in enumerate(p.waveform_codes):
-            if rem < c.shape[0]:
-                p.chunk, p.chunk_offset = k, rem
-                return
-            rem -= c.shape[0]
-        p.chunk, p.chunk_offset = len(p.waveform_codes), 0
-
     def _take(self, n: int) -> np.ndarray:
-        """Next ≤ n waveform samples as codes (fewer at the end)."""
+        """Next ≤ n waveform samples from the play position, as codes (fewer at the end)."""
         p = self._play
         parts = []
-        need = n
-        while need > 0 and p.chunk < len(p.waveform_codes):
-            c = p.waveform_codes[p.chunk]
-            k = min(need, c.shape[0] - p.chunk_offset)
-            parts.append(c[p.chunk_offset:p.chunk_offset + k])
-            p.chunk_offset += k
-            need -= k
-            if p.chunk_offset >= c.shape[0]:
-                p.chunk += 1
-                p.chunk_offset = 0
+        stop = min(p.position + n, p.total_samples)
+        pos = p.head
+        for c in p.chunks:
+            k = int(c.shape[0])
+            if pos + k > p.position:
+                parts.append(c[max(p.position - pos, 0):min(stop - pos, k)])
+            pos += k
+            if pos >= stop:
+                break
         if not parts:
             return np.empty((0, len(self.acq.ao_channels)), dtype=np.uint16)
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
@@ -508,6 +549,7 @@ class SimRig:
         first = self._play.position
         blk = self._run(codes, streamed=True, first_sample_index=first)
         self._play.position += codes.shape[0]
+        self._play.drop_played()  # chunks played are dropped (memory stays bounded)
         self.samples_played += codes.shape[0]
         self.samples_acquired += codes.shape[0]
         if codes.shape[0]:

@@ -33,7 +33,7 @@ import time
 import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import zmq
@@ -48,10 +48,10 @@ from drivers.config import (
 )
 from drivers.errors import DeviceError
 from drivers.security import CurveServer
-from sim_device.rig import PlantFactory, RigBlock, SimRig
-from sim_device.twins.control import ControlTwin
-from sim_device.twins.daq import DaqTwin
-from sim_device.twins.sensor import SensorTwin
+
+if TYPE_CHECKING:  # imported when a server is built: scipy (through the rig) costs ~1 s, and
+    # `stagelab sim` must say at once when a port is taken (serve_forever binds first)
+    from sim_device.rig import PlantFactory, RigBlock, SimRig
 
 Pace = Literal["realtime", "fast"]
 Clock = Callable[[], float]
@@ -62,6 +62,106 @@ SERIAL_ENDPOINTS = ("amplifier", "torque")
 MAX_BURST = 64
 #: Blocks produced per loop turn at most (keeps requests answered while streaming).
 MAX_BLOCKS_PER_TURN = 16
+
+
+class BindError(ConfigError):
+    """An endpoint that cannot be bound (a port taken, an address not on this host).
+
+    ``address`` is the endpoint (``tcp://127.0.0.1:5550``), ``field`` the config field that set it
+    (``endpoints.daq_port``), ``reason`` libzmq's words (``Address already in use``).
+    """
+
+    def __init__(self, field: str, address: str, reason: str) -> None:
+        self.field = field
+        self.address = address
+        self.reason = reason
+        super().__init__(f"{field}: cannot bind {address}: {reason}")
+
+
+@dataclass
+class BoundSockets:
+    """Every socket of a rig, bound: by endpoint name, the endpoints bound and the security."""
+
+    socks: dict[str, zmq.Socket[Any]]
+    endpoints: EndpointsConfig
+    security: CurveServer
+
+    def close(self) -> None:
+        """Close every socket (linger 0) and stop the authenticator (idempotent)."""
+        for s in self.socks.values():
+            s.close(linger=0)
+        self.socks.clear()
+        self.security.stop()
+
+
+def bind_sockets(ctx: zmq.Context[Any], config: RigConfig, *,
+                 ports: Mapping[str, int] | None = None, random_ports: bool = False,
+                 serial: tuple[str, ...] = SERIAL_ENDPOINTS) -> BoundSockets:
+    """Create and bind every socket of the rig on ctx.
+
+    ports: explicit ports by endpoint name (else configs'); random_ports: OS-chosen loopback ports
+    for the endpoints not in ports. If any endpoint cannot be bound, every socket created so far
+    (the one that failed included) is closed with linger 0 and the authenticator stopped before
+    BindError is raised, so the caller can terminate ctx at once (an open socket would make
+    zmq_ctx_term() wait for ever). A non-loopback host without keys raises ConfigError.
+    """
+    explicit = dict(ports or {})
+    host = config.endpoints.host
+    security = CurveServer(ctx, config)  # refuses non-loopback without keys
+    socks: dict[str, zmq.Socket[Any]] = {}
+    bound: dict[str, int] = {}
+    cfg_ports = config.endpoints.ports()
+    kinds = {"daq": zmq.ROUTER, "daq_stream": zmq.ROUTER, "sensor": zmq.ROUTER,
+             "sim_control": zmq.ROUTER, "truth": zmq.XPUB}
+    serial_host = "127.0.0.1" if security.enabled else host
+    plan = [(n, k, host) for n, k in kinds.items()] + [(n, zmq.STREAM, serial_host) for n in serial]
+    try:
+        for name, kind, on_host in plan:
+            s = ctx.socket(kind)
+            socks[name] = s  # closed below whatever happens next
+            s.setsockopt(zmq.LINGER, 0)
+            s.setsockopt(zmq.MAXMSGSIZE, config.server.max_message_bytes)
+            if kind != zmq.STREAM:
+                security.secure(s)
+            if name == "daq_stream":
+                s.setsockopt(zmq.ROUTER_MANDATORY, 1)
+                s.setsockopt(zmq.SNDHWM, config.sim.fifo_blocks)
+            if name == "truth":
+                s.setsockopt(zmq.SNDHWM, 100_000)
+                s.setsockopt(zmq.XPUB_VERBOSE, 1)  # every (un)subscription, so they can be counted
+            bound[name] = _bind_one(s, on_host, name, explicit, cfg_ports, random_ports)
+    except BaseException:
+        for s in socks.values():
+            s.close(linger=0)
+        security.stop()
+        raise
+    for name in SERIAL_ENDPOINTS:
+        bound.setdefault(name, cfg_ports[name])
+    endpoints = EndpointsConfig(host=host, **{f"{k}_port": v for k, v in bound.items()})
+    return BoundSockets(socks, endpoints, security)
+
+
+def _zmq_reason(exc: zmq.ZMQError) -> str:
+    """libzmq's words for an error, without the address pyzmq appends to its message."""
+    return zmq.strerror(exc.errno) if exc.errno else str(exc)
+
+
+def _bind_one(s: zmq.Socket[Any], host: str, name: str, explicit: dict[str, int],
+              cfg_ports: dict[str, int], random_ports: bool) -> int:
+    if random_ports and name not in explicit:
+        try:
+            return int(s.bind_to_random_port(f"tcp://{host}", min_port=20000, max_port=60000,
+                                             max_tries=200))
+        except zmq.ZMQError as exc:
+            raise BindError(f"endpoints.{name}_port", f"tcp://{host}:*",
+                            _zmq_reason(exc) or "no free port") from None
+    port = explicit.get(name, cfg_ports[name])
+    address = f"tcp://{host}:{port}"
+    try:
+        s.bind(address)
+    except zmq.ZMQError as exc:
+        raise BindError(f"endpoints.{name}_port", address, _zmq_reason(exc)) from None
+    return port
 
 
 @dataclass
@@ -90,7 +190,13 @@ class RigServer:
     def __init__(self, config: RigConfig, pace: Pace | None = None, *,
                  ports: Mapping[str, int] | None = None, random_ports: bool = False,
                  plant_factory: PlantFactory | None = None, clock: Clock = time.monotonic,
-                 context: zmq.Context[Any] | None = None, warm_up: bool = True) -> None:
+                 context: zmq.Context[Any] | None = None, warm_up: bool = True,
+                 bound: BoundSockets | None = None) -> None:
+        from sim_device.rig import SimRig
+        from sim_device.twins.control import ControlTwin
+        from sim_device.twins.daq import DaqTwin
+        from sim_device.twins.sensor import SensorTwin
+
         self.config = config
         self.pace: Pace = pace or config.sim.pace
         self.clock = clock
@@ -113,6 +219,8 @@ class RigServer:
         self.requests_handled = 0
         self.errors_sent = 0
         self.replies_dropped = 0
+        #: times a controlling client released the DAQ lease with the output driven (ramped)
+        self.release_ramps = 0
         self.truth_subscribers = 0
         self._pending_end: RigBlock | None = None
         self._truth_seq = 0
@@ -121,6 +229,8 @@ class RigServer:
         self._security: CurveServer | None = None
         self._socks: dict[str, zmq.Socket[Any]] = {}
         self.endpoints: EndpointsConfig | None = None
+        if bound is not None:  # bound by the caller on this server's context (serve_forever)
+            self._take(bound)
         self._rt_t0: float | None = None
         self._rt_played0 = 0
         self._last_stream_hb = 0.0
@@ -149,49 +259,22 @@ class RigServer:
         return factory
 
     def bind(self) -> EndpointsConfig:
-        """Create and bind every socket; return the endpoints actually bound."""
-        cfg = self.config
-        host = cfg.endpoints.host
-        self._security = CurveServer(self._ctx, cfg)  # refuses non-loopback without keys
-        kinds = {"daq": zmq.ROUTER, "daq_stream": zmq.ROUTER, "sensor": zmq.ROUTER,
-                 "sim_control": zmq.ROUTER, "truth": zmq.XPUB}
-        ports = cfg.endpoints.ports()
-        bound: dict[str, int] = {}
-        for name, kind in kinds.items():
-            s = self._ctx.socket(kind)
-            s.setsockopt(zmq.LINGER, 0)
-            s.setsockopt(zmq.MAXMSGSIZE, cfg.server.max_message_bytes)
-            self._security.secure(s)
-            if name == "daq_stream":
-                s.setsockopt(zmq.ROUTER_MANDATORY, 1)
-                s.setsockopt(zmq.SNDHWM, cfg.sim.fifo_blocks)
-            if name == "truth":
-                s.setsockopt(zmq.SNDHWM, 100_000)
-                s.setsockopt(zmq.XPUB_VERBOSE, 1)  # every (un)subscription, so they can be counted
-            bound[name] = self._bind(s, host, name, ports)
-            self._socks[name] = s
-        serial_host = "127.0.0.1" if self._security.enabled else host
-        for name in self.serial:
-            s = self._ctx.socket(zmq.STREAM)
-            s.setsockopt(zmq.LINGER, 0)
-            s.setsockopt(zmq.MAXMSGSIZE, cfg.server.max_message_bytes)
-            bound[name] = self._bind(s, serial_host, name, ports)
-            self._socks[name] = s
-        for name in SERIAL_ENDPOINTS:
-            bound.setdefault(name, ports[name])
-        self.endpoints = EndpointsConfig(host=host, **{f"{k}_port": v for k, v in bound.items()})
+        """Create and bind every socket; return the endpoints actually bound.
+
+        BindError (a ConfigError) names the endpoint that could not be bound and why; the
+        sockets created before it are closed, so close() (and the context's term) cannot hang.
+        """
+        if self.endpoints is not None:
+            return self.endpoints
+        self._take(bind_sockets(self._ctx, self.config, ports=self._ports,
+                                random_ports=self._random, serial=tuple(self.serial)))
+        assert self.endpoints is not None
         return self.endpoints
 
-    def _bind(self, s: zmq.Socket[Any], host: str, name: str, ports: dict[str, int]) -> int:
-        if self._random and name not in self._ports:
-            return int(s.bind_to_random_port(f"tcp://{host}", min_port=20000, max_port=60000,
-                                             max_tries=200))
-        port = self._ports.get(name, ports[name])
-        try:
-            s.bind(f"tcp://{host}:{port}")
-        except zmq.ZMQError as exc:
-            raise ConfigError(f"endpoints.{name}_port: cannot bind tcp://{host}:{port}: {exc}") from None
-        return port
+    def _take(self, bound: BoundSockets) -> None:
+        self._socks = bound.socks
+        self._security = bound.security
+        self.endpoints = bound.endpoints
 
     # ------------------------------------------------------------ the loop --------------------
     def request_stop(self) -> None:
@@ -324,7 +407,10 @@ class RigServer:
             return {"controller": controller, "rig_sample_index": self.rig.rig_sample_index,
                     "running": self.rig.playing, "lease_timeout_s": lease.timeout_s}, []
         if isinstance(header, wire.Release):
+            held = bool(session) and lease.holder == session
             lease.release(session)
+            if held and name == "daq":
+                self._release_ramp()
             return {"controller": False}, []
         if mtype in twin.COMMANDS:
             if not lease.claim(session, now, self._looked_at):
@@ -522,6 +608,22 @@ class RigServer:
             if lease.holder and not lease.active(now):
                 lease.holder = ""
 
+    def _ao_driven(self) -> bool:
+        """Any AO channel away from 0 V by more than one converter step (the code nearest 0 V of
+        a ±10 V channel is half a step off)."""
+        rig = self.rig
+        return any(abs(v) > r.lsb_v for v, r in zip(rig.ao_v().values(), rig.ao_ranges,
+                                                     strict=True))
+
+    def _release_ramp(self) -> None:
+        """The controlling client released the DAQ lease: a released lease disarms the watchdog,
+        so it must never leave the output driven. A waveform still playing is stopped (end block
+        reason ``released``) and a driven AO ramped to 0 V over watchdog.ramp_s, as on a trip."""
+        if not (self.rig.playing or self._ao_driven()):
+            return
+        self.rig.safe_stop(self.config.watchdog.ramp_s, reason="released")
+        self.release_ramps += 1
+
     def _watchdog_trip(self, detected_after_s: float) -> None:
         """The controlling client went quiet: stop and ramp every AO channel to 0 V."""
         ramp_s = self.config.watchdog.ramp_s
@@ -564,33 +666,49 @@ class RigServer:
 
     # ------------------------------------------------------------ shutdown --------------------
     def close(self) -> None:
-        """Close every socket (linger 0) and the authenticator."""
+        """Close every socket (linger 0) and the authenticator, then the context if it is this
+        server's own (idempotent)."""
         for s in self._socks.values():
             s.close(linger=0)
         self._socks.clear()
         if self._security is not None:
             self._security.stop()
             self._security = None
-        if self._own_ctx:
+        if self._own_ctx and not self._ctx.closed:
             self._ctx.term()
 
 
 def serve_forever(config: RigConfig, pace: Pace | None = None, *,
                   ports: Mapping[str, int] | None = None, random_ports: bool = False,
                   on_ready: Callable[[EndpointsConfig], None] | None = None) -> int:
-    """Run the rig in this process until SIGINT/SIGTERM; return an exit code."""
-    server = RigServer(config, pace, ports=ports, random_ports=random_ports)
+    """Run the rig in this process until SIGINT/SIGTERM; return an exit code.
+
+    Binds every endpoint first, before the model is built (a second or two): a port that is
+    taken raises BindError at once, with every socket already made closed and the context
+    terminated, so the process can exit instead of hanging in zmq_ctx_term().
+    """
+    ctx: zmq.Context[Any] = zmq.Context()
+    server: RigServer | None = None
+    bound: BoundSockets | None = None
     try:
-        endpoints = server.bind()
-        previous = {sig: signal.signal(sig, lambda *_: server.request_stop())
+        bound = bind_sockets(ctx, config, ports=ports, random_ports=random_ports)
+        server = RigServer(config, pace, ports=ports, random_ports=random_ports, context=ctx,
+                           bound=bound)
+        srv = server
+        endpoints = srv.bind()
+        previous = {sig: signal.signal(sig, lambda *_: srv.request_stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         if on_ready is not None:
             on_ready(endpoints)
-        server.serve()
+        srv.serve()
         for sig, h in previous.items():
             signal.signal(sig, h)
     finally:
-        server.close()
+        if server is not None:
+            server.close()
+        elif bound is not None:
+            bound.close()
+        ctx.term()
     return 0
 
 

@@ -33,3 +33,11 @@ def repo_root() -> Path:
 @pytest.fixture
 def free_port() -> int:
     return free_tcp_port()
+
+
+@pytest.fixture(autouse=True)
+def _private_state_dir(tmp_path_factory: pytest.TempPathFactory,
+                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test gets its own state directory (the E-stop latch files live there), so a latch
+    one test sets never holds another test's rig, nor the user's."""
+    monkeypatch.setenv("STAGELAB_STATE_DIR", str(tmp_path_factory.mktemp("state")))

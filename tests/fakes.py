@@ -66,7 +66,7 @@ class FakeDaq:
         self.rig.write_ao_v(channel, voltage_v)
         self.rig.outbox.clear()
 
-    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
         self._need("load_waveform")
         self.rig.load_waveform(ao_v, append=append)
 

@@ -12,48 +12,27 @@ optional `events` (the run's recorded events, for separation counts), `offset_mm
 Every result is a JSON-able dict with the kind's named figures (max_displacement_um,
 hysteresis_pct, amplitudes_um, separation_events, fnf_hz, damping_ratio, ...). NaN means "could
 not be determined from this data" (printed as null in JSON).
+
+Streaming (app.analysis.stream; docs/experiments.md "Analysis"): `StreamingAnalysis(kind, meta)`
+is fed block by block (`feed(columns)`) and gives the same results at `result(late_meta)`
+without holding the run; `analyze_record(path)` reads a record back in chunks through it.
+`analyze` is the same code, fed the whole data at once.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from app.analysis.drive import analyze_drive
-from app.analysis.frequency import analyze_sine, analyze_sweep
 from app.analysis.prediction import model_prediction
-from app.analysis.staircase import analyze_staircase
-
-KINDS = ("staircase", "square", "triangle", "sine", "sweep")
-
-
-def _dispatch(kind: str) -> Callable[[dict[str, np.ndarray], dict[str, Any]], dict[str, Any]]:
-    if kind == "staircase":
-        return analyze_staircase
-    if kind in ("square", "triangle"):
-        return lambda d, m: analyze_drive(kind, d, m)
-    if kind == "sine":
-        return analyze_sine
-    if kind == "sweep":
-        return analyze_sweep
-    raise ValueError(f"analysis: protocol kind {kind!r} is not one of {', '.join(KINDS)}")
+from app.analysis.record import read_record_info, record_chunks
+from app.analysis.stream import KINDS, StreamingAnalysis, analyze_record, analyze_stream
 
 
 def analyze(protocol_kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
     """Analyse one run of the given protocol kind; add the model's prediction when possible."""
-    results = _dispatch(protocol_kind)(data, meta)
-    prediction = model_prediction(protocol_kind, meta)
-    if prediction is not None:
-        results["model"] = prediction
-        for key in ("max_displacement_um", "fnf_hz"):
-            measured, predicted = results.get(key), prediction.get(key)
-            if (isinstance(measured, float) and isinstance(predicted, float) and predicted
-                    and math.isfinite(measured)):
-                results[f"{key}_vs_model_pct"] = 100.0 * (measured - predicted) / predicted
-    return results
+    return analyze_stream(protocol_kind, data, meta)
 
 
 def meta_for_run(metadata: dict[str, Any], sample_rate_hz: float,
@@ -90,4 +69,5 @@ def meta_for_run(metadata: dict[str, Any], sample_rate_hz: float,
     return meta
 
 
-__all__ = ["KINDS", "analyze", "meta_for_run", "model_prediction"]
+__all__ = ["KINDS", "StreamingAnalysis", "analyze", "analyze_record", "meta_for_run",
+           "model_prediction", "read_record_info", "record_chunks"]

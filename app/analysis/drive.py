@@ -16,51 +16,66 @@
   and high levels; rise_fall_asymmetry = (fall − rise) / (fall + rise) (0 for a symmetric one).
   Triangle also gives mirror_asymmetry_pct: rms difference between the rise and the time-reversed
   fall, as % of the cycle's span.
+
+Streaming (DriveStream, driven by app.analysis.stream): each cycle is a window over the sample
+index (a triangle's ringing after its bottom vertex runs into the next cycle: a window of its
+own); when it closes, the cycle's figures and each edge's ringing summary (frequency, amplitude,
+per-period peaks, and the Schmitt hysteresis below which it counts as an oscillation) are kept
+and its rows dropped. The noise estimate is the exact MAD of the whole run's second difference
+(accumulate.SecondDifferenceMAD); the decisions that depend on it and on the median amplitude
+(which edges ring, which peaks stand above the noise) are taken at the end from those summaries.
+Held: one cycle's rows, a few numbers per cycle and per edge (plus the per-period peaks of
+each edge's ringing), the noise estimate's counts.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.analysis.accumulate import Collect, Grow, SecondDifferenceMAD
 from app.analysis.signals import (
-    IndexMap,
     crossing_time,
     damping_from_log_decrement,
-    displacement,
+    decrement_from_peaks,
     dominant_frequency,
-    log_decrement,
-    schmitt_swings,
-    voltage_channel,
+    period_peaks,
+    schmitt_threshold,
 )
+
+if TYPE_CHECKING:
+    from app.analysis.stream import StreamingAnalysis
 
 #: Ringing smaller than this fraction of the cycle amplitude is not reported.
 RINGING_MIN_FRACTION = 0.005
+#: An edge rings when its residual swings at least this often across ±half the threshold.
+RINGING_MIN_SWINGS = 3
 
 
-def count_separations(data: dict[str, np.ndarray], meta: dict[str, Any]) -> tuple[int | None, str]:
-    """Separation count from the recorded events, else from a boolean `separation` channel."""
+def count_separations(meta: dict[str, Any], channel_edges: int | None) -> tuple[int | None, str]:
+    """Separation count from the recorded events, else from a boolean `separation` channel
+    (channel_edges: its rising edges, the first sample counting if set; None without one)."""
     events = meta.get("events")
     if events is not None:
         return sum(1 for e in events if str(e.get("kind", "")) == "separation"), "events"
     detector_events = meta.get("detector_events")
     if detector_events is not None:  # the engine's in-memory detector output: all separations
         return len(detector_events), "detector"
-    sep = data.get("separation")
-    if sep is not None and np.asarray(sep).size:
-        s = np.asarray(sep).astype(bool)
-        return int(np.count_nonzero(s[1:] & ~s[:-1]) + int(s[0])), "data"
+    if channel_edges is not None:
+        return int(channel_edges), "data"
     return None, "none"
 
 
-def _cycles(meta: dict[str, Any], volts: np.ndarray, rate: float) -> tuple[list[int], int]:
-    """Cycle start sample indices and the period in samples (from meta, else from the drive)."""
-    starts = meta.get("cycle_starts")
-    period = meta.get("period_samples")
-    if starts and period:
-        return [int(s) for s in starts], int(period)
+def complete_drive_meta(meta: dict[str, Any], volts: np.ndarray) -> dict[str, Any]:
+    """meta with cycle starts and period found in the drive (volts: the analysed voltage
+    channel, whole) when the protocol's are not given."""
+    if float(meta.get("sample_rate_hz") or 0.0) <= 0:
+        raise ValueError("square/triangle analysis needs meta['sample_rate_hz'] > 0")
+    if meta.get("cycle_starts") and meta.get("period_samples"):
+        return meta
     # Fallback: upward crossings of the drive's mid level.
     mid = 0.5 * (float(np.min(volts)) + float(np.max(volts)))
     up = np.flatnonzero((volts[1:] >= mid) & (volts[:-1] < mid)) + 1
@@ -69,106 +84,86 @@ def _cycles(meta: dict[str, Any], volts: np.ndarray, rate: float) -> tuple[list[
                          "meta['period_samples']")
     period_est = int(round(float(np.median(np.diff(up)))))
     # A cycle starts half a rise before the mid crossing; the analysis windows are per period.
-    return [int(u) for u in up], period_est
+    return {**meta, "cycle_starts": [int(u) for u in up], "period_samples": period_est}
 
 
-def _ringing(disp: np.ndarray, edges: list[tuple[int, int]], rate: float, f_min_hz: float,
-             detrend: str, noise_rms: float, min_amp_um: float) -> dict[str, Any]:
-    """Ringing after each edge; an edge counts when its first-period amplitude exceeds
-    min_amp_um (above the noise, and a visible fraction of the drive's response)."""
-    freqs, deltas, amps = [], [], []
-    for a, b in edges:
-        seg = disp[a:b]
-        if seg.size < 16:
-            continue
-        if detrend == "mean":
-            tail = seg[int(0.7 * seg.size):]
-            resid = seg - float(np.mean(tail))
-        else:
-            t = np.arange(seg.size)
-            resid = seg - np.polyval(np.polyfit(t, seg, 1), t)
-        f_hz, _ = dominant_frequency(resid, rate, f_min_hz, 0.45 * rate)
-        if not math.isfinite(f_hz):
-            continue
-        delta, used = log_decrement(resid, f_hz, rate, noise_rms)
-        amp = 0.5 * float(np.ptp(resid[: max(2, int(rate / f_hz))]))
-        if amp <= min_amp_um:
-            continue  # no ringing above the noise floor
-        if schmitt_swings(resid[: int(3 * rate / f_hz)], 0.5 * min_amp_um) < 3:
-            continue  # a monotone settling, not an oscillation
-        freqs.append(f_hz)
-        amps.append(amp)
-        if used >= 3 and math.isfinite(delta):
-            deltas.append(delta)
-    if not freqs:
-        return {"ringing_hz": None, "ringing_log_decrement": None, "ringing_damping_ratio": None,
-                "ringing_amplitude_um": 0.0, "ringing_edges": 0}
-    delta_med = float(np.median(deltas)) if deltas else math.nan
-    return {
-        "ringing_hz": float(np.median(freqs)),
-        "ringing_log_decrement": delta_med,
-        "ringing_damping_ratio": damping_from_log_decrement(delta_med),
-        "ringing_amplitude_um": float(np.median(amps)),
-        "ringing_edges": len(freqs),
-    }
+class DriveStream:
+    """The square / triangle analysis over a stream (see the module docstring)."""
 
+    setup_keys = ("cycle_starts", "period_samples", "rise_starts", "fall_starts", "edge_samples",
+                  "peak_indices")
 
-def _noise_rms(disp: np.ndarray) -> float:
-    """Sample-to-sample noise estimate: the MAD of the second difference (σ·√6 for white)."""
-    if disp.size < 4:
-        return 0.0
-    d2 = np.diff(disp, 2)
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
-
-
-def analyze_drive(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
-    """Analyse a square or triangle run; see the module docstring for the definitions."""
-    if kind not in ("square", "triangle"):
-        raise ValueError(f"analyze_drive: kind {kind!r} is not square or triangle")
-    disp = displacement(data)
-    vname, volts = voltage_channel(data)
-    rate = float(meta.get("sample_rate_hz") or 0.0)
-    if rate <= 0:
-        raise ValueError("square/triangle analysis needs meta['sample_rate_hz'] > 0")
-    rows = IndexMap(data)
-    starts, period = _cycles(meta, volts, rate)
-    drive_hz = rate / period
-    noise = _noise_rms(disp)
-    amplitudes: list[float] = []
-    p2p: list[float] = []
-    rise_times: list[float] = []
-    fall_times: list[float] = []
-    mirror: list[float] = []
-    ring_edges: list[tuple[int, int]] = []
-    if kind == "square":
-        rise_starts = [int(x) for x in meta.get("rise_starts", starts)]
-        fall_starts = [int(x) for x in meta.get("fall_starts", [s + period // 2 for s in starts])]
-        edge = int(meta.get("edge_samples", 1))
-    else:
-        peaks = [int(x) for x in meta.get("peak_indices", [s + period // 2 for s in starts])]
-    for k, s in enumerate(starts):
-        a, b = rows(s), rows(s + period)
-        if b - a < period:  # the run stopped inside this cycle
-            break
-        cyc = disp[a:b]
-        p2p.append(float(np.ptp(cyc)))
-        t = np.arange(cyc.size) / rate
+    def __init__(self, core: StreamingAnalysis, meta: dict[str, Any], kind: str) -> None:
+        if kind not in ("square", "triangle"):
+            raise ValueError(f"analyze_drive: kind {kind!r} is not square or triangle")
+        self.kind = kind
+        rate = float(meta.get("sample_rate_hz") or 0.0)
+        if rate <= 0:
+            raise ValueError("square/triangle analysis needs meta['sample_rate_hz'] > 0")
+        starts, period = meta.get("cycle_starts"), meta.get("period_samples")
+        if not (starts and period):
+            raise ValueError(f"a streamed {kind} analysis needs meta['cycle_starts'] and "
+                             "meta['period_samples'] (the compiled protocol's); analyze() and "
+                             "analyze_record() find the cycles in the drive")
+        self.rate = rate
+        self.starts = [int(x) for x in starts]
+        self.period = period = int(period)
+        self.drive_hz = rate / period
+        # Ringing of interest lies well above the drive: at least 5 drive harmonics up.
+        self.f_min_hz = max(5.0 * self.drive_hz, 20.0)
+        self.noise = SecondDifferenceMAD()
         if kind == "square":
-            r0, f0 = rows(rise_starts[k]) - a, rows(fall_starts[k]) - a
+            self.rise_starts = [int(x) for x in meta.get("rise_starts", self.starts)]
+            self.fall_starts = [int(x) for x in meta.get("fall_starts",
+                                                          [s + period // 2 for s in self.starts])]
+            self.edge = int(meta.get("edge_samples", 1))
+        else:
+            self.peaks = [int(x) for x in meta.get("peak_indices",
+                                                    [s + period // 2 for s in self.starts])]
+        # per complete cycle
+        self._k, self._amp, self._p2p = Grow(np.int64), Grow(), Grow()
+        self._rise, self._fall, self._mirror = Grow(), Grow(), Grow()
+        self._has_rise, self._has_fall, self._has_mirror = Grow(bool), Grow(bool), Grow(bool)
+        self._first_incomplete = len(self.starts)
+        # per ringing edge: the cycle it belongs to, and what decides it at the end
+        self._ek, self._ef, self._eamp, self._eh = Grow(np.int64), Grow(), Grow(), Grow()
+        self._epk, self._epn = Grow(), Grow(np.int64)
+        cols = ("displacement_um",)
+        for k, s in enumerate(self.starts):
+            core.windows.add(s, s + period, Collect(cols, partial(self._cycle, k)))
+            if kind == "triangle" and k + 1 < len(self.starts):
+                # the ringing after the bottom vertex, up to the next cycle's top
+                core.windows.add(s + period, self.peaks[k + 1],
+                                 Collect(cols, partial(self._cross_edge, k)))
+
+    def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None:
+        self.noise.feed(cols["displacement_um"])
+
+    # -- per window ---------------------------------------------------------------------------
+
+    def _cycle(self, k: int, arrays: dict[str, np.ndarray], count: int, row0: int | None) -> None:
+        if count < self.period:  # the run stopped inside this cycle (or a gap)
+            self._first_incomplete = min(self._first_incomplete, k)
+            return
+        if k > self._first_incomplete:
+            return  # after an incomplete cycle: not analysed
+        rate, s = self.rate, self.starts[k]
+        cyc = arrays["displacement_um"]
+        p2p = float(np.ptp(cyc))
+        t = np.arange(cyc.size) / rate
+        mirror: float | None = None
+        if self.kind == "square":
+            r0, f0 = self.rise_starts[k] - s, self.fall_starts[k] - s
             high_tail = cyc[r0 + int(0.7 * (f0 - r0)):f0]
             low_tail = cyc[f0 + int(0.7 * (cyc.size - f0)):]
             lo, hi = float(np.mean(low_tail)), float(np.mean(high_tail))
-            amplitudes.append(hi - lo)
-            ring_edges.append((a + r0 + edge, a + f0))
-            ring_edges.append((a + f0 + edge, b))
+            self._edge(k, cyc[r0 + self.edge:f0])
+            self._edge(k, cyc[f0 + self.edge:])
             rise_seg, fall_seg = slice(r0, f0), slice(f0, cyc.size)
         else:
-            p = rows(peaks[k]) - a
+            p = self.peaks[k] - s
             lo, hi = float(np.min(cyc)), float(np.max(cyc))
-            amplitudes.append(hi - lo)
-            ring_edges.append((a + p + 1, b))
-            if k + 1 < len(starts):
-                ring_edges.append((b, min(rows(peaks[k + 1]), rows.n_rows)))
+            self._edge(k, cyc[p + 1:])
             rise_seg, fall_seg = slice(0, p + 1), slice(p + 1, cyc.size)
             rise_v = cyc[rise_seg]
             fall_v = cyc[fall_seg][::-1]
@@ -178,7 +173,9 @@ def analyze_drive(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) 
                 x = np.linspace(0.0, 1.0, m)
                 r_i = np.interp(x, np.linspace(0, 1, rise_v.size), rise_v)
                 f_i = np.interp(x, np.linspace(0, 1, fall_v.size), fall_v)
-                mirror.append(100.0 * float(np.sqrt(np.mean((r_i - f_i) ** 2))) / (hi - lo))
+                mirror = 100.0 * float(np.sqrt(np.mean((r_i - f_i) ** 2))) / (hi - lo)
+        rise_time: float | None = None
+        fall_time: float | None = None
         if hi > lo:
             span = hi - lo
             tr = cyc[rise_seg]
@@ -188,38 +185,116 @@ def analyze_drive(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) 
             f90 = crossing_time(t[fall_seg], tf, lo + 0.9 * span, rising=False)
             f10 = crossing_time(t[fall_seg], tf, lo + 0.1 * span, rising=False)
             if t10 is not None and t90 is not None:
-                rise_times.append(t90 - t10)
+                rise_time = t90 - t10
             if f90 is not None and f10 is not None:
-                fall_times.append(f10 - f90)
-    if not amplitudes:
-        raise ValueError(f"{kind} analysis: no complete drive cycle in the data")
-    n_sep, sep_source = count_separations(data, meta)
-    # Ringing of interest lies well above the drive: at least 5 drive harmonics up.
-    # Ringing must stand 4σ above the noise and above 0.5 % of the cycle amplitude.
-    min_amp_um = max(4.0 * noise, RINGING_MIN_FRACTION * float(np.median(amplitudes)))
-    ring = _ringing(disp, ring_edges, rate, max(5.0 * drive_hz, 20.0),
-                    "mean" if kind == "square" else "line", noise, min_amp_um)
-    rise_s = float(np.median(rise_times)) if rise_times else math.nan
-    fall_s = float(np.median(fall_times)) if fall_times else math.nan
-    asym = (fall_s - rise_s) / (fall_s + rise_s) if rise_times and fall_times else math.nan
-    out: dict[str, Any] = {
-        "kind": kind,
-        "voltage_channel": vname,
-        "drive_hz": drive_hz,
-        "cycles": len(amplitudes),
-        "amplitudes_um": amplitudes,
-        "peak_to_peak_um": p2p,
-        "mean_amplitude_um": float(np.mean(amplitudes)),
-        "amplitude_decay_pct": 100.0 * (amplitudes[0] - amplitudes[-1]) / amplitudes[0]
-        if amplitudes[0] > 0 else math.nan,
-        "separation_events": n_sep,
-        "separation_source": sep_source,
-        "rise_time_s": rise_s,
-        "fall_time_s": fall_s,
-        "rise_fall_asymmetry": asym,
-        "noise_rms_um": noise,
-        **ring,
-    }
-    if kind == "triangle":
-        out["mirror_asymmetry_pct"] = float(np.median(mirror)) if mirror else math.nan
-    return out
+                fall_time = f10 - f90
+        for g, v in ((self._k, k), (self._amp, hi - lo), (self._p2p, p2p)):
+            g.append(v)
+        for g, has, x in ((self._rise, self._has_rise, rise_time),
+                          (self._fall, self._has_fall, fall_time),
+                          (self._mirror, self._has_mirror, mirror)):
+            g.append(math.nan if x is None else x)
+            has.append(x is not None)
+
+    def _cross_edge(self, k: int, arrays: dict[str, np.ndarray], count: int,
+                    row0: int | None) -> None:
+        self._edge(k, arrays["displacement_um"])
+
+    def _edge(self, k: int, seg: np.ndarray) -> None:
+        """Ringing after one edge, as far as it does not depend on the noise and the threshold."""
+        if seg.size < 16:
+            return
+        if self.kind == "square":
+            tail = seg[int(0.7 * seg.size):]
+            resid = seg - float(np.mean(tail))
+        else:
+            t = np.arange(seg.size)
+            resid = seg - np.polyval(np.polyfit(t, seg, 1), t)
+        rate = self.rate
+        f_hz, _ = dominant_frequency(resid, rate, self.f_min_hz, 0.45 * rate)
+        if not math.isfinite(f_hz):
+            return
+        peaks = period_peaks(resid, f_hz, rate)
+        self._ek.append(k)
+        self._ef.append(f_hz)
+        self._eamp.append(0.5 * float(np.ptp(resid[: max(2, int(rate / f_hz))])))
+        self._eh.append(schmitt_threshold(resid[: int(3 * rate / f_hz)], RINGING_MIN_SWINGS))
+        self._epk.extend(peaks)
+        self._epn.append(peaks.size)
+
+    # -- the end ------------------------------------------------------------------------------
+
+    def _ringing(self, n_cycles: int, noise_rms: float, min_amp_um: float) -> dict[str, Any]:
+        """Ringing over the edges of the first n_cycles cycles; an edge counts when its
+        first-period amplitude exceeds min_amp_um (above the noise, and a visible fraction of
+        the drive's response) and it swings (an oscillation, not a monotone settling)."""
+        ek = self._ek.values
+        f, amp, h = self._ef.values, self._eamp.values, self._eh.values
+        offsets = np.concatenate([[0], np.cumsum(self._epn.values)])
+        peaks = self._epk.values
+        counted = (ek < n_cycles) & ~(amp <= min_amp_um) & (0.5 * min_amp_um < h)
+        freqs, amps, deltas = [], [], []
+        for e in np.flatnonzero(counted):
+            freqs.append(float(f[e]))
+            amps.append(float(amp[e]))
+            delta, used = decrement_from_peaks(peaks[offsets[e]:offsets[e + 1]], noise_rms)
+            if used >= 3 and math.isfinite(delta):
+                deltas.append(delta)
+        if not freqs:
+            return {"ringing_hz": None, "ringing_log_decrement": None,
+                    "ringing_damping_ratio": None, "ringing_amplitude_um": 0.0,
+                    "ringing_edges": 0}
+        delta_med = float(np.median(deltas)) if deltas else math.nan
+        return {
+            "ringing_hz": float(np.median(freqs)),
+            "ringing_log_decrement": delta_med,
+            "ringing_damping_ratio": damping_from_log_decrement(delta_med),
+            "ringing_amplitude_um": float(np.median(amps)),
+            "ringing_edges": len(freqs),
+        }
+
+    def finish(self, core: StreamingAnalysis, meta: dict[str, Any], vname: str,
+               reread: Any) -> dict[str, Any]:
+        kind = self.kind
+        n_cycles = self._first_incomplete
+        order = np.argsort(self._k.values, kind="stable")
+        keep = order[self._k.values[order] < n_cycles]
+        amplitudes = self._amp.values[keep].tolist()
+        if not amplitudes:
+            raise ValueError(f"{kind} analysis: no complete drive cycle in the data")
+        p2p = self._p2p.values[keep].tolist()
+        rise_times = self._rise.values[keep][self._has_rise.values[keep]].tolist()
+        fall_times = self._fall.values[keep][self._has_fall.values[keep]].tolist()
+        mirror = self._mirror.values[keep][self._has_mirror.values[keep]].tolist()
+        n_sep, sep_source = count_separations(meta, core.separation_edges)
+        mad = self.noise.median_abs_deviation(
+            None if reread is None else lambda: (b["displacement_um"] for b in reread()))
+        # Sample-to-sample noise: the MAD of the second difference (σ·√6 for white noise).
+        noise = float(1.4826 * mad / math.sqrt(6.0)) if self.noise.rows >= 4 else 0.0
+        # Ringing must stand 4σ above the noise and above 0.5 % of the cycle amplitude.
+        min_amp_um = max(4.0 * noise, RINGING_MIN_FRACTION * float(np.median(amplitudes)))
+        ring = self._ringing(n_cycles, noise, min_amp_um)
+        rise_s = float(np.median(rise_times)) if rise_times else math.nan
+        fall_s = float(np.median(fall_times)) if fall_times else math.nan
+        asym = (fall_s - rise_s) / (fall_s + rise_s) if rise_times and fall_times else math.nan
+        out: dict[str, Any] = {
+            "kind": kind,
+            "voltage_channel": vname,
+            "drive_hz": self.drive_hz,
+            "cycles": len(amplitudes),
+            "amplitudes_um": amplitudes,
+            "peak_to_peak_um": p2p,
+            "mean_amplitude_um": float(np.mean(amplitudes)),
+            "amplitude_decay_pct": 100.0 * (amplitudes[0] - amplitudes[-1]) / amplitudes[0]
+            if amplitudes[0] > 0 else math.nan,
+            "separation_events": n_sep,
+            "separation_source": sep_source,
+            "rise_time_s": rise_s,
+            "fall_time_s": fall_s,
+            "rise_fall_asymmetry": asym,
+            "noise_rms_um": noise,
+            **ring,
+        }
+        if kind == "triangle":
+            out["mirror_asymmetry_pct"] = float(np.median(mirror)) if mirror else math.nan
+        return out

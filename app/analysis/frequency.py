@@ -12,17 +12,31 @@ Frequency response H(f) = displacement / PZT voltage, µm/V:
   ζ = (f₂ − f₁) / (2·f_n), with f₁, f₂ where |H| = |H|max/√2 (linear interpolation).
   A single-mode fit, H(f) = A / (f_n² − f² + 2jζ·f_n·f) + C (complex least squares around the
   peak), gives fit_fnf_hz and fit_damping_ratio beside them.
+
+Streaming (SineStream, SweepStream, driven by app.analysis.stream): the lock-ins are normal
+equations accumulated block by block (signals.LockIn); the sine's fit runs over whole cycles
+up to the end of the run, so the sums are also kept at the last cycle boundaries; a stepped
+sweep's step is a window over the sample index with its own lock-ins; a chirp's Welch averages
+are accumulated segment by segment (accumulate.WelchAverager) for every nperseg the run's length
+may still choose. Held: a few sums, one Welch segment per channel, the averaged spectra.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import optimize
 
-from app.analysis.signals import IndexMap, displacement, lock_in, parabolic_peak, voltage_channel
+from app.analysis.accumulate import WelchAverager
+from app.analysis.signals import VOLTAGE_CHANNELS, LockIn, parabolic_peak
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Mapping
+
+    from app.analysis.stream import StreamingAnalysis
 
 #: The FNF is searched only where the coherence is at least this ...
 MIN_COHERENCE = 0.8
@@ -30,91 +44,251 @@ MIN_COHERENCE = 0.8
 #: where Welch segments see the drive only partly and the estimate is poor.
 CHIRP_EDGE_FRACTION = 0.05
 
-
-def analyze_sine(data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
-    """Amplitude, gain and phase of the response at the drive frequency (lock-in)."""
-    disp = displacement(data)
-    vname, volts = voltage_channel(data)
-    rate = float(meta.get("sample_rate_hz") or 0.0)
-    f_hz = float(meta.get("frequency_hz") or 0.0)
-    if rate <= 0 or f_hz <= 0:
-        raise ValueError("sine analysis needs meta['sample_rate_hz'] and meta['frequency_hz'] > 0")
-    rows = IndexMap(data)
-    starts = [int(s) for s in meta.get("cycle_starts", [])]
-    if len(starts) >= 4:
-        # Skip the first 20 % of the cycles (transient), keep whole cycles to the last recorded.
-        k0 = len(starts) // 5
-        a = rows(starts[k0])
-        period = rate / f_hz
-        n_whole = int((rows.n_rows - a) / period)
-        b = a + int(round(n_whole * period))
-    else:
-        a, b = 0, rows.n_rows
-    if b - a < 8:
-        raise ValueError("sine analysis: not enough recorded samples")
-    y_c, y_off, y_r2 = lock_in(disp[a:b], f_hz, rate, a)
-    x_c, x_off, _ = lock_in(volts[a:b], f_hz, rate, a)
-    h = y_c / x_c if abs(x_c) > 0 else complex(math.nan, math.nan)
-    return {
-        "kind": "sine",
-        "voltage_channel": vname,
-        "drive_hz": f_hz,
-        "amplitude_um": abs(y_c),
-        "voltage_amplitude_v": abs(x_c),
-        "mean_um": y_off,
-        "gain_um_per_v": abs(h),
-        "phase_deg": math.degrees(math.atan2(h.imag, h.real)),
-        "fit_r2": y_r2,
-    }
+_CHANNELS = ("displacement_um", *VOLTAGE_CHANNELS)
 
 
-def _frf_stepped(disp: np.ndarray, volts: np.ndarray, meta: dict[str, Any], rate: float,
-                 rows: IndexMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    freqs, hs, coh = [], [], []
-    for st in meta["steps"]:
-        a, b = rows(int(st.get("measure_start", st["start"]))), rows(int(st["end"]))
-        f = float(st["frequency_hz"])
-        if b - a < max(8, int(2 * rate / f)):
-            continue
-        y_c, _, r2 = lock_in(disp[a:b], f, rate, a)
-        x_c, _, _ = lock_in(volts[a:b], f, rate, a)
-        if abs(x_c) == 0:
-            continue
-        freqs.append(f)
-        hs.append(y_c / x_c)
-        coh.append(r2)
-    return np.asarray(freqs), np.asarray(hs, dtype=complex), np.asarray(coh)
+class SineStream:
+    """Amplitude, gain and phase of the response at the drive frequency (lock-in), streamed.
+
+    The fit skips the first 20 % of the cycles (transient) and keeps whole cycles up to the
+    last recorded row: its end depends on the run's length, so the sums are snapshotted at the
+    cycle boundaries the end may still fall on (the last one or two).
+    """
+
+    setup_keys = ("frequency_hz", "cycle_starts")
+
+    def __init__(self, core: StreamingAnalysis, meta: dict[str, Any]) -> None:
+        rate = float(meta.get("sample_rate_hz") or 0.0)
+        f_hz = float(meta.get("frequency_hz") or 0.0)
+        if rate <= 0 or f_hz <= 0:
+            raise ValueError("sine analysis needs meta['sample_rate_hz'] and "
+                             "meta['frequency_hz'] > 0")
+        self.rate, self.f_hz = rate, f_hz
+        self.period = rate / f_hz
+        starts = [int(s) for s in meta.get("cycle_starts", [])]
+        self.whole_cycles = len(starts) >= 4
+        # the fit's first row: the row of cycle k0's start (found as the rows arrive)
+        self.a_index = starts[len(starts) // 5] if self.whole_cycles else None
+        self.a: int | None = None if self.whole_cycles else 0
+        self.acc = {name: LockIn(f_hz, rate) for name in _CHANNELS}
+        #: rows since a -> the sums over them, at the cycle boundaries the end may fall on
+        self.snaps: dict[int, dict[str, LockIn]] = {0: {k: v.copy() for k, v in self.acc.items()}}
+
+    def _feed(self, cols: Mapping[str, np.ndarray], row0: int, lo: int, hi: int) -> None:
+        if hi > lo:
+            for name, acc in self.acc.items():
+                if name in cols:
+                    acc.feed(cols[name][lo:hi], row0 + lo)
+
+    def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None:
+        n = idx.size
+        if self.a is None:
+            assert self.a_index is not None
+            j = int(np.searchsorted(idx, self.a_index))
+            if j == n:
+                return
+            self.a = row0 + j
+        lo = max(0, self.a - row0)
+        if lo >= n:
+            return
+        if not self.whole_cycles:
+            self._feed(cols, row0, lo, n)
+            return
+        r_start, r_end = row0 + lo - self.a, row0 + n - self.a
+        # The fit ends at a + round(n_whole·period), n_whole = int((rows − a) / period): never
+        # earlier than r_end − period − 1 rows after a, so only boundaries from there count.
+        floor = r_end - self.period - 1
+        j = max(1, int((max(r_start, floor) - 1) / self.period))
+        cuts: list[int] = []
+        while True:
+            c = int(round(j * self.period))
+            if c > r_end:
+                break
+            if c > r_start and c >= floor and (not cuts or c > cuts[-1]):
+                cuts.append(c)
+            j += 1
+        at = lo
+        for c in cuts:
+            row = self.a + c - row0
+            self._feed(cols, row0, at, row)
+            at = row
+            self.snaps[c] = {k: v.copy() for k, v in self.acc.items()}
+        self._feed(cols, row0, at, n)
+        for c in [c for c in self.snaps if c < floor]:
+            del self.snaps[c]
+
+    def finish(self, core: StreamingAnalysis, meta: dict[str, Any], vname: str,
+               reread: Any) -> dict[str, Any]:
+        n_rows = core.rows
+        a = n_rows if self.a is None else self.a
+        if self.whole_cycles:
+            n_whole = int((n_rows - a) / self.period)
+            c = int(round(n_whole * self.period))
+            b = a + c
+        else:
+            b = n_rows
+        if b - a < 8:
+            raise ValueError("sine analysis: not enough recorded samples")
+        acc = self.snaps[b - a] if self.whole_cycles else self.acc
+        y_c, y_off, y_r2 = acc["displacement_um"].solve()
+        x_c, _, _ = acc[vname].solve()
+        h = y_c / x_c if abs(x_c) > 0 else complex(math.nan, math.nan)
+        return {
+            "kind": "sine",
+            "voltage_channel": vname,
+            "drive_hz": self.f_hz,
+            "amplitude_um": abs(y_c),
+            "voltage_amplitude_v": abs(x_c),
+            "mean_um": y_off,
+            "gain_um_per_v": abs(h),
+            "phase_deg": math.degrees(math.atan2(h.imag, h.real)),
+            "fit_r2": y_r2,
+        }
 
 
-def _frf_chirp(disp: np.ndarray, volts: np.ndarray, meta: dict[str, Any], rate: float,
-               rows: IndexMap, resolution_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    starts = [int(s) for s in meta.get("sweep_starts", [0])]
-    n_sweep = int(meta.get("sweep_samples") or rows.n_rows)
-    pieces_x, pieces_y = [], []
-    for s in starts:
-        a, b = rows(s), rows(s + n_sweep)
-        if b > a:
-            pieces_x.append(volts[a:b])
-            pieces_y.append(disp[a:b])
-    if not pieces_x:
-        raise ValueError("sweep analysis: no recorded sweep")
-    x = np.concatenate(pieces_x)
-    y = np.concatenate(pieces_y)
-    x = x - np.mean(x)
-    y = y - np.mean(y)
-    nperseg = 1 << int(round(math.log2(rate / resolution_hz)))
-    while nperseg > x.size // 2 and nperseg > 256:
-        nperseg //= 2
-    f, pxy = signal.csd(x, y, fs=rate, nperseg=nperseg, window="hann")
-    _, pxx = signal.welch(x, fs=rate, nperseg=nperseg, window="hann")
-    _, pyy = signal.welch(y, fs=rate, nperseg=nperseg, window="hann")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h1 = pxy / pxx  # H1 = P_xy / P_xx: unbiased by noise on the output
-        coh = np.abs(pxy) ** 2 / (pxx * pyy)
-    f_lo = float(meta.get("f_start_hz", f[1]))
-    f_hi = float(meta.get("f_stop_hz", f[-1]))
-    band = (f >= f_lo) & (f <= f_hi) & np.isfinite(h1)
-    return f[band], h1[band], np.nan_to_num(coh[band])
+class _LockInWindow:
+    """A window's rows into a lock-in per channel; on_close(lock-ins, rows) at its end."""
+
+    def __init__(self, frequency_hz: float, rate: float,
+                 on_close: Callable[[dict[str, LockIn], int], None]) -> None:
+        self.acc = {name: LockIn(frequency_hz, rate) for name in _CHANNELS}
+        self.count = 0
+        self.on_close = on_close
+
+    def take(self, cols: Mapping[str, np.ndarray], row0: int, lo: int, hi: int) -> None:
+        for name, acc in self.acc.items():
+            if name in cols:
+                acc.feed(cols[name][lo:hi], row0 + lo)
+        self.count += hi - lo
+
+    def detach(self) -> None: ...
+
+    def close(self) -> None:
+        self.on_close(self.acc, self.count)
+
+
+class _WelchWindow:
+    """A sweep's rows into the shared Welch averager."""
+
+    def __init__(self, owner: SweepStream) -> None:
+        self.owner = owner
+        self.count = 0
+
+    def take(self, cols: Mapping[str, np.ndarray], row0: int, lo: int, hi: int) -> None:
+        self.owner.welch_feed(cols, lo, hi)
+        self.count += hi - lo
+
+    def detach(self) -> None: ...
+
+    def close(self) -> None:
+        if self.count > 0:
+            self.owner.sweeps_recorded += 1
+
+
+class SweepStream:
+    """Frequency response of a chirp or stepped-sine sweep, its FNF and damping ratio."""
+
+    setup_keys = ("mode", "steps", "sweep_starts", "sweep_samples", "resolution_hz")
+
+    def __init__(self, core: StreamingAnalysis, meta: dict[str, Any]) -> None:
+        rate = float(meta.get("sample_rate_hz") or 0.0)
+        if rate <= 0:
+            raise ValueError("sweep analysis needs meta['sample_rate_hz'] > 0")
+        self.rate = rate
+        self.mode = str(meta.get("mode", "stepped" if meta.get("steps") else "chirp"))
+        if self.mode == "stepped":
+            if not meta.get("steps"):
+                raise ValueError("stepped sweep analysis needs meta['steps']")
+            self._points: dict[int, tuple[float, complex, float, dict[str, complex]]] = {}
+            for i, st in enumerate(meta["steps"]):
+                f = float(st["frequency_hz"])
+                core.windows.add(int(st.get("measure_start", st["start"])), int(st["end"]),
+                                 _LockInWindow(f, rate, partial(self._step, i, f)))
+            return
+        starts = [int(s) for s in meta.get("sweep_starts", [0])]
+        n_sweep = int(meta.get("sweep_samples") or 0) or None  # None: to the end of the run
+        for s0, s1 in zip(starts, starts[1:], strict=False):
+            if n_sweep is None or s0 + n_sweep > s1:
+                raise ValueError("sweep analysis: the sweeps (sweep_starts, sweep_samples) must "
+                                 "follow one another without overlapping")
+        resolution_hz = float(meta.get("resolution_hz", 1.0))
+        self.nperseg0 = 1 << int(round(math.log2(rate / resolution_hz)))
+        self.welch: WelchAverager | None = None
+        self.sweeps_recorded = 0
+        for s in starts:
+            core.windows.add(s, None if n_sweep is None else s + n_sweep, _WelchWindow(self))
+
+    def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None: ...
+
+    def _step(self, i: int, f: float, acc: dict[str, LockIn], count: int) -> None:
+        if count < max(8, int(2 * self.rate / f)):
+            return
+        y_c, _, r2 = acc["displacement_um"].solve()
+        self._points[i] = (f, y_c, r2, {name: a.solve()[0] for name, a in acc.items()
+                                        if name != "displacement_um" and a.n})
+
+    def welch_feed(self, cols: Mapping[str, np.ndarray], lo: int, hi: int) -> None:
+        if self.welch is None:
+            self.welch = WelchAverager(self.rate, [k for k in VOLTAGE_CHANNELS if k in cols],
+                                       self.nperseg0)
+        self.welch.feed({k: cols[k][lo:hi] for k in self.welch.names},
+                        cols["displacement_um"][lo:hi])
+
+    def _frf_stepped(self, vname: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        freqs, hs, coh = [], [], []
+        for i in sorted(self._points):
+            f, y_c, r2, x = self._points[i]
+            x_c = x[vname]
+            if abs(x_c) == 0:
+                continue
+            freqs.append(f)
+            hs.append(y_c / x_c)
+            coh.append(r2)
+        return np.asarray(freqs), np.asarray(hs, dtype=complex), np.asarray(coh)
+
+    def _frf_chirp(self, meta: dict[str, Any], vname: str
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self.sweeps_recorded or self.welch is None:
+            raise ValueError("sweep analysis: no recorded sweep")
+        f, pxy_all, pxx_all, pyy = self.welch.spectra()
+        pxy, pxx = pxy_all[vname], pxx_all[vname]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h1 = pxy / pxx  # H1 = P_xy / P_xx: unbiased by noise on the output
+            coh = np.abs(pxy) ** 2 / (pxx * pyy)
+        f_lo = float(meta.get("f_start_hz", f[1]))
+        f_hi = float(meta.get("f_stop_hz", f[-1]))
+        band = (f >= f_lo) & (f <= f_hi) & np.isfinite(h1)
+        return f[band], h1[band], np.nan_to_num(coh[band])
+
+    def finish(self, core: StreamingAnalysis, meta: dict[str, Any], vname: str,
+               reread: Any) -> dict[str, Any]:
+        mode = self.mode
+        if mode == "stepped":
+            f, h, coh = self._frf_stepped(vname)
+            method = "stepped-sine lock-in"
+        else:
+            f, h, coh = self._frf_chirp(meta, vname)
+            method = "H1 (Welch csd/psd)"
+        if f.size < 3:
+            raise ValueError("sweep analysis: fewer than 3 frequency points recorded")
+        search: tuple[float, float] | None = None
+        if mode != "stepped":
+            margin = CHIRP_EDGE_FRACTION * (float(f[-1]) - float(f[0]))
+            search = (float(f[0]) + margin, float(f[-1]) - margin)
+        return {
+            "kind": "sweep",
+            "mode": mode,
+            "method": method,
+            "voltage_channel": vname,
+            **frf_summary(f, h, coh, search),
+            "search_hz": list(search) if search else [float(f[0]), float(f[-1])],
+            "frf": {
+                "frequency_hz": f.tolist(),
+                "magnitude_um_per_v": np.abs(h).tolist(),
+                "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist(),
+                "coherence": coh.tolist(),
+            },
+        }
 
 
 def _half_power(f: np.ndarray, mag: np.ndarray, i_pk: int, peak: float) -> tuple[float, float]:
@@ -190,44 +364,3 @@ def frf_summary(f: np.ndarray, h: np.ndarray, coh: np.ndarray,
         "fit_damping_ratio": fit_zeta,
         "static_gain_um_per_v": float(mag[0]) if mag.size else math.nan,
     }
-
-
-def analyze_sweep(data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
-    """Frequency response of a chirp or stepped-sine sweep, its FNF and damping ratio."""
-    disp = displacement(data)
-    vname, volts = voltage_channel(data)
-    rate = float(meta.get("sample_rate_hz") or 0.0)
-    if rate <= 0:
-        raise ValueError("sweep analysis needs meta['sample_rate_hz'] > 0")
-    rows = IndexMap(data)
-    mode = str(meta.get("mode", "stepped" if meta.get("steps") else "chirp"))
-    if mode == "stepped":
-        if not meta.get("steps"):
-            raise ValueError("stepped sweep analysis needs meta['steps']")
-        f, h, coh = _frf_stepped(disp, volts, meta, rate, rows)
-        method = "stepped-sine lock-in"
-    else:
-        f, h, coh = _frf_chirp(disp, volts, meta, rate, rows,
-                               float(meta.get("resolution_hz", 1.0)))
-        method = "H1 (Welch csd/psd)"
-    if f.size < 3:
-        raise ValueError("sweep analysis: fewer than 3 frequency points recorded")
-    search: tuple[float, float] | None = None
-    if mode != "stepped":
-        margin = CHIRP_EDGE_FRACTION * (float(f[-1]) - float(f[0]))
-        search = (float(f[0]) + margin, float(f[-1]) - margin)
-    out: dict[str, Any] = {
-        "kind": "sweep",
-        "mode": mode,
-        "method": method,
-        "voltage_channel": vname,
-        **frf_summary(f, h, coh, search),
-        "search_hz": list(search) if search else [float(f[0]), float(f[-1])],
-        "frf": {
-            "frequency_hz": f.tolist(),
-            "magnitude_um_per_v": np.abs(h).tolist(),
-            "phase_deg": np.degrees(np.unwrap(np.angle(h))).tolist(),
-            "coherence": coh.tolist(),
-        },
-    }
-    return out

@@ -1,51 +1,128 @@
-"""Signal helpers shared by the analyses: index mapping, lock-in, peaks, decay, crossings."""
+"""Signal helpers shared by the analyses: voltage channel, lock-in, peaks, decay, crossings.
+
+The lock-in is an accumulator (`LockIn`: fed piece by piece, solved at the end) so the same code
+serves the in-memory and the streaming analysis; `lock_in()` is it fed once.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+#: The PZT voltage channels, in order of preference.
+VOLTAGE_CHANNELS = ("amplifier_v", "command_v")
 
-def voltage_channel(data: dict[str, np.ndarray]) -> tuple[str, np.ndarray]:
-    """The PZT voltage to analyse against: the amplifier monitor if it moves, else the command."""
-    for name in ("amplifier_v", "command_v"):
-        v = data.get(name)
-        if v is not None and v.size and float(np.ptp(v)) > 0.0:
-            return name, np.asarray(v, dtype=np.float64)
-    for name in ("amplifier_v", "command_v"):
-        if name in data:
-            return name, np.asarray(data[name], dtype=np.float64)
+
+def choose_voltage_channel(stats: Mapping[str, tuple[int, float]]) -> str:
+    """The PZT voltage to analyse against, from each present channel's (size, peak-to-peak):
+    the amplifier monitor if it moves, else the command, else whichever is there."""
+    for name in VOLTAGE_CHANNELS:
+        if name in stats:
+            size, ptp = stats[name]
+            if size and ptp > 0.0:
+                return name
+    for name in VOLTAGE_CHANNELS:
+        if name in stats:
+            return name
     raise ValueError("data has neither amplifier_v nor command_v")
 
 
-def displacement(data: dict[str, np.ndarray]) -> np.ndarray:
+def voltage_channel(data: Mapping[str, np.ndarray]) -> tuple[str, np.ndarray]:
+    """The PZT voltage to analyse against: the amplifier monitor if it moves, else the command."""
+    stats = {}
+    for name in VOLTAGE_CHANNELS:
+        if name in data:
+            v = np.asarray(data[name], dtype=np.float64)
+            stats[name] = (int(v.size), float(np.ptp(v)) if v.size else 0.0)
+    name = choose_voltage_channel(stats)
+    return name, np.asarray(data[name], dtype=np.float64)
+
+
+def displacement(data: Mapping[str, np.ndarray]) -> np.ndarray:
     if "displacement_um" not in data:
         raise ValueError(f"data has no displacement_um (channels: {sorted(data)})")
     return np.asarray(data["displacement_um"], dtype=np.float64)
 
 
-class IndexMap:
-    """Map protocol sample indices (from the start of the waveform) to row positions in data.
+class CompensatedSum:
+    """A vector of running sums with Neumaier compensation: adding many block sums (one per
+    streamed block) loses no more than one rounding, however long the run."""
 
-    The record's sample_index column says which DAQ sample each row is; a run that started at
-    index 0 with no gaps maps one to one.
+    def __init__(self, size: int) -> None:
+        self.s = np.zeros(size)
+        self.c = np.zeros(size)
+
+    def add(self, x: np.ndarray) -> None:
+        t = self.s + x
+        big = np.abs(self.s) >= np.abs(x)
+        self.c += np.where(big, (self.s - t) + x, (x - t) + self.s)
+        self.s = t
+
+    def value(self) -> np.ndarray:
+        return self.s + self.c
+
+    def copy(self) -> CompensatedSum:
+        out = CompensatedSum(0)
+        out.s, out.c = self.s.copy(), self.c.copy()
+        return out
+
+
+class LockIn:
+    """Least-squares fit y ≈ c + Re(Y·e^{jωt}), accumulated piece by piece (normal equations).
+
+    feed(y, start_index): samples y at sample indices start_index, start_index+1, ... (t =
+    index / rate). solve() -> (Y, offset, R²): Y the complex amplitude (|Y| the amplitude, arg Y
+    the phase of a cosine), R² (0–1) the fraction of the variance explained. y is taken about its
+    first value, so the sums keep their precision over a long run.
     """
 
-    def __init__(self, data: dict[str, np.ndarray]) -> None:
-        n = displacement(data).shape[0]
-        idx = data.get("sample_index")
-        self.n_rows = n
-        self._idx = None if idx is None else np.asarray(idx, dtype=np.int64)[:n]
-        self._identity = self._idx is None or (
-            n == 0 or (self._idx[0] == 0 and self._idx[-1] == n - 1))
+    # sums: Σcc, Σcs, Σc, Σss, Σs, n, Σyc, Σys, Σy, Σy² (y about y0)
+    def __init__(self, frequency_hz: float, sample_rate_hz: float) -> None:
+        self.w = 2.0 * math.pi * float(frequency_hz)
+        self.rate = float(sample_rate_hz)
+        self.y0: float | None = None
+        self.sums = CompensatedSum(10)
+        self.n = 0
 
-    def __call__(self, sample_index: int) -> int:
-        """Row position of sample_index (clamped to [0, n_rows])."""
-        if self._identity or self._idx is None:
-            return int(min(max(sample_index, 0), self.n_rows))
-        return int(np.searchsorted(self._idx, sample_index))
+    def feed(self, y: np.ndarray, start_index: int) -> None:
+        y = np.asarray(y, dtype=np.float64)
+        if y.size == 0:
+            return
+        if self.y0 is None:
+            self.y0 = float(y[0])
+        t = (np.arange(y.size) + int(start_index)) / self.rate
+        c, s = np.cos(self.w * t), np.sin(self.w * t)
+        yy = y - self.y0
+        self.sums.add(np.array([c @ c, c @ s, c.sum(), s @ s, s.sum(), float(y.size),
+                                yy @ c, yy @ s, yy.sum(), yy @ yy]))
+        self.n += int(y.size)
+
+    def copy(self) -> LockIn:
+        out = LockIn.__new__(LockIn)
+        out.w, out.rate, out.y0, out.n = self.w, self.rate, self.y0, self.n
+        out.sums = self.sums.copy()
+        return out
+
+    def solve(self) -> tuple[complex, float, float]:
+        if self.n == 0:
+            raise ValueError("lock-in: no samples")
+        cc, cs, c1, ss, s1, n, yc, ys, y1, yy = (float(v) for v in self.sums.value())
+        g = np.array([[cc, cs, c1], [cs, ss, s1], [c1, s1, n]])
+        r = np.array([yc, ys, y1])
+        coef, *_ = np.linalg.lstsq(g, r, rcond=None)
+        a, b, c = (float(x) for x in coef)
+        # residual r = y - fit: Σr² = Σy² − 2·coefᵀ(Bᵀy) + coefᵀ(BᵀB)coef
+        gc = g @ coef
+        rss = yy - 2.0 * float(coef @ r) + float(coef @ gc)
+        mean_res = (y1 - float(gc[2])) / n
+        var_res = max(0.0, rss / n - mean_res**2)
+        var = yy / n - (y1 / n) ** 2
+        r2 = 1.0 - var_res / var if var > 0 else 0.0
+        # a·cos + b·sin = Re((a − j·b)·e^{jωt})
+        return complex(a, -b), c + float(self.y0 or 0.0), max(0.0, min(1.0, r2))
 
 
 def lock_in(y: np.ndarray, frequency_hz: float, sample_rate_hz: float,
@@ -55,17 +132,9 @@ def lock_in(y: np.ndarray, frequency_hz: float, sample_rate_hz: float,
     Y is the complex amplitude (|Y| the amplitude, arg Y the phase of a cosine) at the drive
     frequency; the third value (R², 0–1) serves as the coherence of a stepped-sine point.
     """
-    y = np.asarray(y, dtype=np.float64)
-    t = (np.arange(y.size) + start_index) / sample_rate_hz
-    w = 2.0 * math.pi * frequency_hz
-    basis = np.column_stack([np.cos(w * t), np.sin(w * t), np.ones_like(t)])
-    coef, *_ = np.linalg.lstsq(basis, y, rcond=None)
-    a, b, c = (float(x) for x in coef)
-    # a·cos + b·sin = Re((a − j·b)·e^{jωt})
-    fit = basis @ coef
-    var = float(np.var(y))
-    r2 = 1.0 - float(np.var(y - fit)) / var if var > 0 else 0.0
-    return complex(a, -b), c, max(0.0, min(1.0, r2))
+    acc = LockIn(frequency_hz, sample_rate_hz)
+    acc.feed(y, start_index)
+    return acc.solve()
 
 
 def parabolic_peak(x: np.ndarray, y: np.ndarray, i: int) -> tuple[float, float]:
@@ -129,28 +198,47 @@ def dominant_frequency(y: np.ndarray, sample_rate_hz: float, f_min_hz: float,
 def schmitt_swings(y: np.ndarray, hysteresis: float) -> int:
     """Number of swings between y > +hysteresis and y < −hysteresis (a decaying exponential
     makes at most one, an oscillation two per period)."""
-    state = 0
-    swings = 0
-    for v in y:
-        if v > hysteresis and state <= 0:
-            swings += state != 0
-            state = 1
-        elif v < -hysteresis and state >= 0:
-            swings += state != 0
-            state = -1
-    return swings
+    y = np.asarray(y, dtype=np.float64)
+    if not hysteresis >= 0:
+        if math.isnan(hysteresis):
+            return 0
+        state = swings = 0  # a negative band: both tests can hold, keep the state machine
+        for v in y:
+            if v > hysteresis and state <= 0:
+                swings += state != 0
+                state = 1
+            elif v < -hysteresis and state >= 0:
+                swings += state != 0
+                state = -1
+        return swings
+    up = y > hysteresis
+    labels = up[up | (y < -hysteresis)]  # True above +h, False below −h
+    return int(np.count_nonzero(labels[1:] != labels[:-1]))
 
 
-def log_decrement(residual: np.ndarray, frequency_hz: float, sample_rate_hz: float,
-                  noise_rms: float) -> tuple[float, int]:
-    """Logarithmic decrement δ of a decaying oscillation from its per-period peak amplitudes.
+def schmitt_threshold(y: np.ndarray, swings: int) -> float:
+    """The hysteresis h* ≥ 0 such that, for every h ≥ 0, schmitt_swings(y, h) ≥ swings exactly
+    when h < h* (0 if no h ≥ 0 gives that many): the swing count only falls as h grows, and
+    changes only at the values |y|. Lets a caller decide later, once h is known."""
+    y = np.asarray(y, dtype=np.float64)
+    cand = np.unique(np.concatenate([[0.0], np.abs(y[~np.isnan(y)])]))
+    lo, hi = 0, cand.size - 1  # swings(cand[hi]) < swings: nothing exceeds max |y|
+    if schmitt_swings(y, float(cand[0])) < swings:
+        return 0.0
+    while hi - lo > 1:  # invariant: swings(cand[lo]) ≥ swings > swings(cand[hi])
+        mid = (lo + hi) // 2
+        if schmitt_swings(y, float(cand[mid])) >= swings:
+            lo = mid
+        else:
+            hi = mid
+    return float(cand[hi])
 
-    δ = ln(x_k / x_{k+1}) for successive peaks; here the slope of ln(peak_k) against k by least
-    squares, using only peaks above 4× the noise rms. Returns (δ, number of peaks used);
-    δ is NaN with fewer than 3 peaks.
-    """
+
+def period_peaks(residual: np.ndarray, frequency_hz: float, sample_rate_hz: float) -> np.ndarray:
+    """Half the peak-to-peak of each whole period of a decaying oscillation (robust to a small
+    residual offset): what log_decrement fits."""
     if not (frequency_hz > 0) or not math.isfinite(frequency_hz):
-        return math.nan, 0
+        return np.zeros(0)
     period = sample_rate_hz / frequency_hz
     peaks = []
     k = 0
@@ -158,10 +246,14 @@ def log_decrement(residual: np.ndarray, frequency_hz: float, sample_rate_hz: flo
         seg = residual[int(round(k * period)):int(round((k + 1) * period))]
         if seg.size == 0:
             break
-        # Half the peak-to-peak of one period: robust to a small residual offset.
         peaks.append(0.5 * float(np.ptp(seg)))
         k += 1
-    arr = np.asarray(peaks)
+    return np.asarray(peaks, dtype=np.float64)
+
+
+def decrement_from_peaks(peaks: np.ndarray, noise_rms: float) -> tuple[float, int]:
+    """log_decrement's fit on per-period peaks (see there)."""
+    arr = np.asarray(peaks, dtype=np.float64)
     floor = 4.0 * noise_rms
     good = np.flatnonzero(arr > floor)
     if good.size == 0:
@@ -175,6 +267,19 @@ def log_decrement(residual: np.ndarray, frequency_hz: float, sample_rate_hz: flo
         return math.nan, int(sel.size)
     slope = float(np.polyfit(sel, np.log(arr[sel]), 1)[0])
     return -slope, int(sel.size)
+
+
+def log_decrement(residual: np.ndarray, frequency_hz: float, sample_rate_hz: float,
+                  noise_rms: float) -> tuple[float, int]:
+    """Logarithmic decrement δ of a decaying oscillation from its per-period peak amplitudes.
+
+    δ = ln(x_k / x_{k+1}) for successive peaks; here the slope of ln(peak_k) against k by least
+    squares, using only peaks above 4× the noise rms. Returns (δ, number of peaks used);
+    δ is NaN with fewer than 3 peaks.
+    """
+    if not (frequency_hz > 0) or not math.isfinite(frequency_hz):
+        return math.nan, 0
+    return decrement_from_peaks(period_peaks(residual, frequency_hz, sample_rate_hz), noise_rms)
 
 
 def damping_from_log_decrement(delta: float) -> float:

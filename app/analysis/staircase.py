@@ -7,16 +7,26 @@ hold, after the step's ramp and the ringing that follows it): mean and standard 
 - hysteresis_pct: the largest |up − down| gap over the levels both curves hold, as % of span.
 - linearity_pct: the largest deviation of the up curve from its least-squares straight line,
   as % of span (gain_um_per_v is that line's slope).
+
+Streaming (StaircaseStream, driven by app.analysis.stream): each dwell is a window over the
+sample index that keeps only its last max(2, settled_fraction x dwell) rows while it is open;
+when it closes its settled mean and std are taken, the rows dropped. What is held: one dwell's
+settled part, and one small summary per dwell.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.analysis.signals import IndexMap, displacement, voltage_channel
+from app.analysis.accumulate import Collect
+from app.analysis.signals import VOLTAGE_CHANNELS
+
+if TYPE_CHECKING:
+    from app.analysis.stream import StreamingAnalysis
 
 SETTLED_FRACTION = 0.5
 MIN_DWELL_ROWS = 8
@@ -66,38 +76,85 @@ def _curve(points: list[dict[str, Any]]) -> dict[str, list[float]]:
     return out
 
 
-def analyze_staircase(data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
-    """Analyse a staircase run; see the module docstring for the definitions."""
-    disp = displacement(data)
-    vname, volts = voltage_channel(data)
-    rate = float(meta.get("sample_rate_hz") or 0.0)
+def _settled_fraction(meta: dict[str, Any]) -> float:
     settled_fraction = float(meta.get("settled_fraction", SETTLED_FRACTION))
     if not (0.05 <= settled_fraction <= 1.0):
         raise ValueError(f"settled_fraction of {settled_fraction:g} is not in range [0.05, 1]")
-    steps_meta = meta.get("steps")
-    source = "protocol"
-    if not steps_meta:
-        if rate <= 0:
-            raise ValueError("staircase analysis needs meta['steps'] or meta['sample_rate_hz']")
-        steps_meta = _steps_from_command(volts, rate)
-        source = "detected from the drive"
-    rows = IndexMap(data)
-    steps: list[dict[str, Any]] = []
-    for st in steps_meta:
-        a, b = rows(int(st.get("hold_start", st["start"]))), rows(int(st["end"]))
-        if b - a < 2:
-            continue  # not recorded (an aborted run)
-        s0 = b - max(2, int(round(settled_fraction * (b - a))))
-        seg = disp[s0:b]
-        steps.append({
-            "level_v": float(st["level_v"]),
-            "direction": str(st.get("direction", "up")),
-            "repeat": int(st.get("repeat", 0)),
-            "voltage_v": float(np.mean(volts[s0:b])),
+    return settled_fraction
+
+
+def complete_staircase_meta(meta: dict[str, Any], volts: np.ndarray) -> dict[str, Any]:
+    """meta with the dwells found in the drive (volts: the analysed voltage channel, whole) when
+    the protocol's step table is not given; the step source is marked."""
+    _settled_fraction(meta)
+    if meta.get("steps"):
+        return meta
+    rate = float(meta.get("sample_rate_hz") or 0.0)
+    if rate <= 0:
+        raise ValueError("staircase analysis needs meta['steps'] or meta['sample_rate_hz']")
+    steps = _steps_from_command(volts, rate)
+    if not steps:
+        raise ValueError("staircase analysis: no complete dwell in the data")
+    return {**meta, "steps": steps, "step_source": "detected from the drive"}
+
+
+class StaircaseStream:
+    """The staircase analysis over a stream (see the module docstring)."""
+
+    setup_keys = ("steps", "settled_fraction", "step_source")
+
+    def __init__(self, core: StreamingAnalysis, meta: dict[str, Any]) -> None:
+        self.settled_fraction = _settled_fraction(meta)
+        steps_meta = meta.get("steps")
+        if not steps_meta:
+            if float(meta.get("sample_rate_hz") or 0.0) <= 0:
+                raise ValueError("staircase analysis needs meta['steps'] or meta['sample_rate_hz']")
+            raise ValueError("a streamed staircase analysis needs meta['steps'] (the compiled "
+                             "protocol's); analyze() and analyze_record() find the dwells in "
+                             "the drive")
+        self.source = str(meta.get("step_source", "protocol"))
+        self._meta_steps = steps_meta
+        self._done: dict[int, dict[str, Any]] = {}
+        cols = ("displacement_um", *VOLTAGE_CHANNELS)
+        for i, st in enumerate(steps_meta):
+            a, b = int(st.get("hold_start", st["start"])), int(st["end"])
+            keep = max(2, int(round(self.settled_fraction * max(0, b - a))))
+            core.windows.add(a, b, Collect(cols, partial(self._dwell, i), keep_last=keep))
+
+    def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None: ...
+
+    def _dwell(self, i: int, arrays: dict[str, np.ndarray], count: int, row0: int | None) -> None:
+        if count < 2:
+            return  # not recorded (an aborted run)
+        k = max(2, int(round(self.settled_fraction * count)))
+        seg = arrays["displacement_um"][-k:]
+        self._done[i] = {
+            "voltage_v": {name: float(np.mean(arrays[name][-k:]))
+                          for name in VOLTAGE_CHANNELS if name in arrays},
             "mean_um": float(np.mean(seg)),
             "std_um": float(np.std(seg)),
             "settled_rows": int(seg.size),
-        })
+        }
+
+    def finish(self, core: StreamingAnalysis, meta: dict[str, Any], vname: str,
+               reread: Any) -> dict[str, Any]:
+        steps: list[dict[str, Any]] = []
+        for i in sorted(self._done):
+            st, d = self._meta_steps[i], self._done[i]
+            steps.append({
+                "level_v": float(st["level_v"]),
+                "direction": str(st.get("direction", "up")),
+                "repeat": int(st.get("repeat", 0)),
+                "voltage_v": d["voltage_v"][vname],
+                "mean_um": d["mean_um"],
+                "std_um": d["std_um"],
+                "settled_rows": d["settled_rows"],
+            })
+        return staircase_results(steps, vname, self.source)
+
+
+def staircase_results(steps: list[dict[str, Any]], vname: str, source: str) -> dict[str, Any]:
+    """The staircase figures from the per-dwell summaries (see the module docstring)."""
     if not steps:
         raise ValueError("staircase analysis: no complete dwell in the data")
     up_pts = [s for s in steps if s["direction"] == "up"]

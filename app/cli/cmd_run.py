@@ -8,8 +8,11 @@
 `--set hal.pzt_max_v=90`, `--set sim.seed=3`). On a terminal a progress bar goes to stderr;
 with --json exactly one JSON object goes to stdout:
 `{"runs": [{"file", "protocol", "status", "abort_reason", "results": {...}}]}`.
-`--dry-run` compiles and checks only (nothing moves, no rig is opened). Ctrl-C aborts the run (the output ramps to 0 V and the record says why); a second Ctrl-C is an
-emergency stop (amplifier disabled at once). Exit code 0 when every run completed, 1 otherwise.
+`--dry-run` compiles and checks only (nothing moves, no rig is opened). Ctrl-C (SIGINT) or
+SIGTERM aborts the run (the output ramps to 0 V, the amplifier is disabled and the record says
+why); a second one is an emergency stop (latched). A rig whose emergency stop is latched is
+refused until `--rearm` (the operator's explicit re-arm). A full disk stops the run with one
+line; the record is kept up to there. Exit code 0 when every run completed, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ def register(subparsers: Any) -> None:
                    metavar="SECTION.FIELD=VALUE", help="override a config value (repeatable)")
     p.add_argument("--out", default="runs", help="directory for the records (default runs/)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--rearm", action="store_true",
+                   help="re-arm a rig whose emergency stop is latched, then run (an explicit "
+                        "operator decision: check the rig first)")
     p.add_argument("--dry-run", action="store_true",
                    help="compile and check only (rig limits, criterion); open no rig, move "
                         "nothing; exit 1 if the checks refuse it")
@@ -120,7 +126,7 @@ class _ProgressBar:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.engine import RunEngine, RunRefused
+    from app.engine import RigLatched, RunEngine, RunRefused
     from app.rig_session import open_rig
     from drivers.config import ConfigError as RigConfigError
     from drivers.config import load_rig_config
@@ -151,20 +157,30 @@ def cmd_run(args: argparse.Namespace) -> int:
         # moves; errors refuse the run below
         for item in engine.check(exp.protocol).warnings:
             print(f"stagelab: warning: {item.message}", file=sys.stderr)
+        was_latched = engine.latched
+        if args.rearm and was_latched is not None:
+            engine.rearm()
+            print(f"stagelab: re-armed (was: {was_latched})", file=sys.stderr)
         try:
             handle = engine.start(exp.protocol, metadata={"experiment": str(args.experiment)})
-        except RunRefused as exc:
-            return fail(str(exc))
+        except (RunRefused, RigLatched) as exc:
+            return fail(str(exc), code=1)
         interrupts = {"n": 0}
 
-        def on_sigint(signum: int, frame: Any) -> None:
+        def on_signal(signum: int, frame: Any) -> None:
+            # From the main thread, at once: the worker ramps the output to 0 V and finishes
+            # the record; a second signal is an emergency stop (latched).
             interrupts["n"] += 1
+            name = signal.Signals(signum).name
             if interrupts["n"] == 1:
-                handle.abort("interrupted (SIGINT)")
+                handle.abort(f"interrupted ({name})")
             else:
-                engine.emergency_stop()
+                try:
+                    engine.emergency_stop(f"emergency stop ({name} twice)")
+                except DeviceError as exc:
+                    print(f"stagelab: emergency stop: {exc}", file=sys.stderr)
 
-        previous = signal.signal(signal.SIGINT, on_sigint)
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             while not handle.done:
                 bar.show(handle.progress())
@@ -173,7 +189,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                 except TimeoutError:
                     continue
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         result = handle.wait()
         bar.show(handle.progress(), force=True)
     finally:
@@ -181,6 +198,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.close()
     results = result if isinstance(result, list) else [result]
     runs = [r.as_dict() for r in results]
+    for r in results:
+        if r.record_status == "incomplete" or "no space left" in r.abort_reason:
+            # the one line a full disk (or an unwritable record) deserves, whatever the format
+            print(f"stagelab: error: {r.abort_reason}", file=sys.stderr)
     if args.json:
         print_json({"runs": runs})
     else:

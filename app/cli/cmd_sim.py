@@ -37,7 +37,7 @@ def endpoint_lines(ep: EndpointsConfig, curve: bool = False) -> dict[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     from app.cli.cmd_devices import port_base_overrides
-    from sim_device.server import serve_forever
+    from sim_device.server import BindError, serve_forever
 
     overrides = list(args.set)
     if args.port_base is not None:
@@ -57,5 +57,11 @@ def run(args: argparse.Namespace) -> int:
             sys.stdout.flush()
 
         return serve_forever(cfg, pace, on_ready=ready)
+    except BindError as exc:
+        # a port taken (another rig running?) or an address not on this host: one line, exit 1,
+        # within a fraction of a second (every endpoint is bound before the model is built)
+        print(f"stagelab sim: cannot bind {exc.address}: {exc.reason} ({exc.field})",
+              file=sys.stderr)
+        return 1
     except ConfigError as exc:
         return fail(str(exc))

@@ -12,8 +12,8 @@ amplifier gain to get the AO voltage.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 import numpy as np
@@ -22,8 +22,6 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 #: Sample-rate bounds for a compiled protocol, Hz. The myRIO's AO aggregate limit is 345 kS/s.
 SAMPLE_RATE_MIN_HZ = 1_000.0
 SAMPLE_RATE_MAX_HZ = 345_000.0
-#: A waveform longer than this many samples is refused (memory bound, about 0.8 GB of float64).
-MAX_SAMPLES = 100_000_000
 
 
 def _num(x: float) -> str:
@@ -77,50 +75,174 @@ class Segment:
     label: str
 
 
-@dataclass
-class CompiledProtocol:
-    """A protocol compiled to samples at one sample rate.
+#: Samples per piece of a function-defined stretch (a long sine) when it is scanned for its
+#: range or slew: bounds the memory of those scans, not the waveform's length.
+SCAN_CHUNK_SAMPLES = 1 << 20
 
-    pzt_v: the commanded PZT voltage per sample, V (shape (n,)).
-    segments: contiguous, in order, covering [0, n); pause/resume happens at their boundaries.
-    metadata: protocol-specific facts for analysis (step levels, cycle starts, frequencies ...);
-    sample indices in it count from the start of pzt_v.
+
+@dataclass(frozen=True)
+class FunctionPiece:
+    """A stretch of waveform defined by a function of its local sample index (never stored).
+
+    n: samples; fn(a, b) returns the values of local samples [a, b) as float64.
     """
 
-    kind: str
-    name: str
-    sample_rate_hz: float
-    pzt_v: np.ndarray
-    segments: list[Segment]
-    metadata: dict[str, Any] = field(default_factory=dict)
+    n: int
+    fn: Callable[[int, int], np.ndarray]
+
+    def values(self, a: int, b: int) -> np.ndarray:
+        out = np.asarray(self.fn(a, b), dtype=np.float64)
+        out[np.abs(out) < ZERO_SNAP_V] = 0.0
+        return out
+
+
+#: |V| below this is exactly 0 V: rounding in sin/ramps leaves values like -7e-15 V at 0 V levels,
+#: and a 0 V bound must not be crossed by arithmetic noise.
+ZERO_SNAP_V = 1e-9
+
+Piece = np.ndarray | FunctionPiece
+
+
+def _piece_len(piece: Piece) -> int:
+    return piece.n if isinstance(piece, FunctionPiece) else int(piece.shape[0])
+
+
+def _piece_values(piece: Piece, a: int, b: int) -> np.ndarray:
+    return piece.values(a, b) if isinstance(piece, FunctionPiece) else piece[a:b]
+
+
+class CompiledProtocol:
+    """A protocol compiled to samples at one sample rate, held as pieces (generated on demand).
+
+    A long run is mostly the same cycle over and over: the waveform is kept as a list of pieces
+    (arrays, often the same array repeated, or FunctionPieces) and `samples(start, end)` makes
+    just the stretch the engine is about to load, so memory does not grow with the run's length.
+
+    pzt_v: the whole commanded PZT voltage, V (materialised on first use: short runs, tests).
+    segments: contiguous, in order, covering [0, n); pause/resume happens at their boundaries.
+    metadata: protocol-specific facts for analysis (step levels, cycle starts, frequencies ...);
+    sample indices in it count from the start of the waveform.
+    """
+
+    def __init__(self, kind: str, name: str, sample_rate_hz: float,
+                 pzt_v: np.ndarray | None = None, segments: list[Segment] | None = None,
+                 metadata: dict[str, Any] | None = None, *,
+                 pieces: list[Piece] | None = None) -> None:
+        if pieces is None:
+            if pzt_v is None:
+                raise ValueError("a compiled protocol needs pzt_v or pieces")
+            pieces = [np.asarray(pzt_v, dtype=np.float64)]
+        self.kind = kind
+        self.name = name
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.pieces = list(pieces)
+        lengths = np.fromiter((_piece_len(p) for p in self.pieces), dtype=np.int64,
+                              count=len(self.pieces))
+        #: sample index of each piece's first sample, and the total at the end
+        self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        n = int(self._starts[-1])
+        self.segments = segments or [Segment(0, n, "hold")]
+        self._seg_starts = np.fromiter((g.start_index for g in self.segments), dtype=np.int64,
+                                       count=len(self.segments))
+        self.metadata = metadata if metadata is not None else {}
+        self._full: np.ndarray | None = None
+        self._range: tuple[float, float] | None = None
+        self._slew: float | None = None
 
     @property
     def n_samples(self) -> int:
-        return int(self.pzt_v.shape[0])
+        return int(self._starts[-1])
 
     @property
     def duration_s(self) -> float:
         return self.n_samples / self.sample_rate_hz
 
+    @property
+    def pzt_v(self) -> np.ndarray:
+        """The whole waveform as one array (memory ∝ length: the engine uses samples())."""
+        if self._full is None:
+            self._full = self.samples(0, self.n_samples)
+        return self._full
+
+    def samples(self, start: int, end: int) -> np.ndarray:
+        """The PZT voltage of samples [start, end), V (a new array)."""
+        start, end = max(0, int(start)), min(self.n_samples, int(end))
+        if end <= start:
+            return np.zeros(0)
+        if self._full is not None:
+            return self._full[start:end].copy()
+        k = int(np.searchsorted(self._starts, start, side="right")) - 1
+        parts = []
+        at = start
+        while at < end:
+            p0 = int(self._starts[k])
+            p1 = int(self._starts[k + 1])
+            b = min(end, p1)
+            parts.append(_piece_values(self.pieces[k], at - p0, b - p0))
+            at = b
+            k += 1
+        return np.concatenate(parts) if len(parts) > 1 else np.array(parts[0], dtype=np.float64)
+
+    def iter_chunks(self, chunk_samples: int = SCAN_CHUNK_SAMPLES
+                    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield (start, values) over the whole waveform, chunk_samples at a time."""
+        for a in range(0, self.n_samples, chunk_samples):
+            yield a, self.samples(a, a + chunk_samples)
+
+    def _scan(self) -> None:
+        """Range and largest step of the waveform, each distinct piece scanned once."""
+        lo, hi, step = np.inf, -np.inf, 0.0
+        seen: set[int] = set()
+        for p in self.pieces:
+            if id(p) in seen:
+                continue
+            seen.add(id(p))
+            n = _piece_len(p)
+            for a in range(0, n, SCAN_CHUNK_SAMPLES):
+                v = _piece_values(p, a, min(n, a + SCAN_CHUNK_SAMPLES + 1))
+                if v.size:
+                    lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+                    if v.size > 1:
+                        step = max(step, float(np.max(np.abs(np.diff(v)))))
+        # junctions between consecutive pieces (the lead-in's end to the first cycle, ...)
+        if len(self.pieces) > 1:
+            last = np.array([float(_piece_values(p, _piece_len(p) - 1, _piece_len(p))[0])
+                             for p in self.pieces[:-1]])
+            first = np.array([float(_piece_values(p, 0, 1)[0]) for p in self.pieces[1:]])
+            step = max(step, float(np.max(np.abs(first - last))))
+        if not np.isfinite(lo):
+            lo = hi = 0.0
+        self._range = (float(lo), float(hi))
+        self._slew = step
+
+    def voltage_range_v(self) -> tuple[float, float]:
+        """(lowest, highest) PZT voltage of the waveform, V."""
+        if self._range is None:
+            self._scan()
+        assert self._range is not None
+        return self._range
+
     def segment_at(self, sample_index: int) -> Segment:
         """Return the segment that holds sample_index (the last one past the end)."""
-        for seg in self.segments:
-            if seg.start_index <= sample_index < seg.end_index:
-                return seg
-        return self.segments[-1]
+        k = int(np.searchsorted(self._seg_starts, sample_index, side="right")) - 1
+        if k < 0:
+            return self.segments[0]
+        seg = self.segments[k]
+        return seg if sample_index < seg.end_index else self.segments[-1]
 
     def next_boundary(self, sample_index: int) -> int:
         """Return the first segment boundary >= sample_index (n_samples if none is left)."""
-        for seg in self.segments:
-            if seg.start_index >= sample_index:
-                return seg.start_index
-        return self.n_samples
+        k = int(np.searchsorted(self._seg_starts, sample_index, side="left"))
+        return int(self._seg_starts[k]) if k < len(self.segments) else self.n_samples
 
     def max_slew_v_per_s(self) -> float:
         """Largest |dV/dt| of the PZT voltage between consecutive samples, V/s."""
         if self.n_samples < 2:
             return 0.0
-        return float(np.max(np.abs(np.diff(self.pzt_v))) * self.sample_rate_hz)
+        if self._slew is None:
+            self._scan()
+        assert self._slew is not None
+        return self._slew * self.sample_rate_hz
 
 
 class SegmentBuilder:
@@ -131,9 +253,12 @@ class SegmentBuilder:
 
     def __init__(self, sample_rate_hz: float) -> None:
         self.sample_rate_hz = sample_rate_hz
-        self._pieces: list[np.ndarray] = []
+        self._pieces: list[Piece] = []
         self._segments: list[Segment] = []
         self._n = 0
+        #: id of a caller's array -> (that array, its zero-snapped copy): an array added many
+        #: times (a cycle) is copied once and the copy shared by reference
+        self._snapped: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def n(self) -> int:
@@ -141,20 +266,44 @@ class SegmentBuilder:
 
     @property
     def last_v(self) -> float:
-        return float(self._pieces[-1][-1]) if self._pieces else 0.0
+        if not self._pieces:
+            return 0.0
+        p = self._pieces[-1]
+        n = _piece_len(p)
+        return float(_piece_values(p, n - 1, n)[0])
 
     def samples(self, duration_s: float) -> int:
         """Number of samples in duration_s (at least one)."""
         return max(1, int(round(duration_s * self.sample_rate_hz)))
 
-    def add(self, values: np.ndarray, label: str, *, merge: bool = False) -> tuple[int, int]:
-        """Append values as a segment; merge=True extends the previous segment if labels match."""
-        values = np.asarray(values, dtype=np.float64)
-        if values.size == 0:
+    def _snap(self, values: np.ndarray) -> np.ndarray:
+        hit = self._snapped.get(id(values))
+        if hit is not None and hit[0] is values:
+            return hit[1]
+        arr = np.array(values, dtype=np.float64)  # a copy: the caller's array is left alone
+        arr[np.abs(arr) < ZERO_SNAP_V] = 0.0
+        self._snapped[id(values)] = (values, arr)
+        return arr
+
+    def add(self, values: np.ndarray | FunctionPiece, label: str, *,
+            merge: bool = False) -> tuple[int, int]:
+        """Append values (an array, or a FunctionPiece made on demand) as a segment.
+
+        merge=True extends the previous segment if labels match. The same array added again
+        is shared, not copied: a run of many identical cycles costs one cycle of memory.
+        """
+        piece: Piece
+        if isinstance(values, FunctionPiece):
+            piece = values
+        else:
+            values = np.asarray(values, dtype=np.float64)
+            piece = self._snap(values)
+        size = _piece_len(piece)
+        if size == 0:
             return self._n, self._n
         start = self._n
-        self._pieces.append(values)
-        self._n += int(values.size)
+        self._pieces.append(piece)
+        self._n += size
         if merge and self._segments and self._segments[-1].label == label:
             prev = self._segments[-1]
             self._segments[-1] = Segment(prev.start_index, self._n, label)
@@ -175,14 +324,7 @@ class SegmentBuilder:
         self.add(np.full(self.samples(duration_s), value_v), label, merge=merge)
 
     def build(self, kind: str, name: str, metadata: dict[str, Any]) -> CompiledProtocol:
-        if self._n > MAX_SAMPLES:
-            raise ValueError(
-                f"protocol {name!r} compiles to {self._n} samples, more than {MAX_SAMPLES}; "
-                "shorten it or lower the sample rate"
-            )
-        pzt_v = np.concatenate(self._pieces) if self._pieces else np.zeros(1)
-        # Rounding in sin/ramps leaves values like -7e-15 V at 0 V levels: make them exactly 0
-        # so a 0 V bound is not crossed by arithmetic noise.
-        pzt_v[np.abs(pzt_v) < 1e-9] = 0.0
-        segments = self._segments or [Segment(0, int(pzt_v.size), "hold")]
-        return CompiledProtocol(kind, name, self.sample_rate_hz, pzt_v, segments, metadata)
+        pieces: list[Piece] = list(self._pieces) if self._pieces else [np.zeros(1)]
+        segments = self._segments or [Segment(0, sum(_piece_len(p) for p in pieces), "hold")]
+        return CompiledProtocol(kind, name, self.sample_rate_hz, segments=segments,
+                                metadata=metadata, pieces=pieces)

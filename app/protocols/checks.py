@@ -24,8 +24,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import numpy as np
-
 from app.protocols.base import CompiledProtocol
 from app.protocols.campaign import Campaign
 from drivers.interfaces import PreloadEstimate
@@ -144,7 +142,7 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
     """Check an already compiled protocol (see `check`)."""
     model = model or CriterionModel()
     rep = CheckReport(protocol=compiled.name, duration_s=compiled.duration_s)
-    v_lo, v_hi = float(np.min(compiled.pzt_v)), float(np.max(compiled.pzt_v))
+    v_lo, v_hi = compiled.voltage_range_v()
 
     # Voltage at the PZT against the configured stack limits and the amplifier's output range.
     lo_lim = max(limits.pzt_min_v, limits.amplifier_out_low_v)

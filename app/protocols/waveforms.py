@@ -12,6 +12,7 @@ the PZT: a lead-in ramp to the first level and a return ramp at the end, both at
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -19,6 +20,7 @@ from pydantic import model_validator
 
 from app.protocols.base import (
     CompiledProtocol,
+    FunctionPiece,
     ProtocolModel,
     SampleRateHz,
     SegmentBuilder,
@@ -288,9 +290,16 @@ class Sine(_DriveProtocol):
         b.ramp_to(self.bias_v, LEAD_SLEW_V_PER_S, "lead-in")
         rate = b.sample_rate_hz
         n_total = int(round(self.cycles * rate / self.frequency_hz))
-        idx = np.arange(n_total)
-        # Phase from the sample index, so every cycle is the same function of time.
-        wave = self.bias_v + self.amplitude_v * np.sin(2 * np.pi * self.frequency_hz * idx / rate)
+        bias_v, amplitude_v, f_hz = self.bias_v, self.amplitude_v, self.frequency_hz
+
+        def stretch(offset: int) -> Callable[[int, int], np.ndarray]:
+            # Phase from the sample index, so every cycle is the same function of time; made on
+            # demand, so a sine of any length costs no memory.
+            def values(a: int, b: int) -> np.ndarray:
+                idx = np.arange(offset + a, offset + b)
+                return bias_v + amplitude_v * np.sin(2 * np.pi * f_hz * idx / rate)
+            return values
+
         # Segments of about 0.1 s (whole cycles), so pause/resume lands on a cycle start.
         per_seg = max(1, int(round(0.1 * self.frequency_hz)))
         origin = b.n
@@ -298,7 +307,8 @@ class Sine(_DriveProtocol):
         for k in range(0, self.cycles, per_seg):
             a = cycle_starts[k] - origin
             e = n_total if k + per_seg >= self.cycles else cycle_starts[k + per_seg] - origin
-            b.add(wave[a:e], f"cycles {k + 1}-{min(self.cycles, k + per_seg)}")
+            b.add(FunctionPiece(e - a, stretch(a)),
+                  f"cycles {k + 1}-{min(self.cycles, k + per_seg)}")
         return {
             "cycle_starts": cycle_starts,
             "bias_v": self.bias_v,

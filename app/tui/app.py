@@ -59,6 +59,7 @@ from app.tui.form import ProtocolForm
 from app.tui.live import LiveBuffer
 from app.tui.liveview import LiveView
 from app.tui.screens import HelpScreen, OperatorStepScreen
+from drivers.errors import DeviceError
 
 WidgetT = TypeVar("WidgetT", bound=Widget)
 
@@ -115,6 +116,7 @@ class ConsoleApp(App[int]):
     TITLE = "stagelab"
     BINDINGS = [
         Binding("f12,ctrl+e", "emergency_stop", "E-STOP", priority=True, show=True),
+        Binding("ctrl+r", "rearm", "Re-arm", show=True),
         Binding("f1,question_mark", "help", "Help"),
         Binding("f2", "check", "Check"),
         Binding("f5", "start", "Start"),
@@ -469,8 +471,11 @@ class ConsoleApp(App[int]):
         if self.run_active:
             self.notify("a run is already active", severity="warning")
             return
-        if self.estop_active:
-            self.estop_active = False
+        latched = self.backend.latched
+        if latched is not None:
+            self.notify(f"{latched} is latched: nothing starts until you re-arm (Ctrl+R)",
+                        title="E-STOP latched", severity="error")
+            return
         protocol = self.build_protocol()
         if protocol is None:
             return
@@ -654,12 +659,30 @@ class ConsoleApp(App[int]):
     def _estop_done(self, errors: list[str]) -> None:
         for err in errors:
             self.error(err, "E-STOP")
-        text = ("■ EMERGENCY STOP — output at 0 V, amplifier disabled" if not errors else
-                "■ EMERGENCY STOP — errors: check the rig!")
+        text = ("■ EMERGENCY STOP — output at 0 V, amplifier disabled — LATCHED: Ctrl+R to re-arm"
+                if not errors else "■ EMERGENCY STOP — errors: check the rig! (latched: Ctrl+R)")
         self._set_banner(text, "-estop")
         self.notify(text, title="emergency stop", severity="error" if errors else "warning")
         self.log_line(text, "b red")
         self._poll_tick()
+
+    def action_rearm(self) -> None:
+        """Re-arm after an emergency stop: the operator's explicit decision."""
+        if self.backend.latched is None:
+            self.notify("not latched: nothing to re-arm")
+            return
+        if self.run_active:
+            self.notify("a run is still stopping: wait for it", severity="warning")
+            return
+        try:
+            self.backend.rearm()
+        except (RuntimeError, DeviceError) as exc:
+            self.error(str(exc), "re-arm")
+            return
+        self.estop_active = False
+        self._set_banner("re-armed — the next run enables the amplifier", "-idle")
+        self.notify("re-armed", title="emergency stop")
+        self.log_line("re-armed by the operator", "b")
 
     def _set_banner(self, text: str, cls: str) -> None:
         banner = self._q("#sep-banner", Static)
@@ -745,6 +768,7 @@ class ConsoleApp(App[int]):
         yield from super().get_system_commands(screen)
         yield SystemCommand("EMERGENCY STOP", "Abort and drive the output to 0 V (F12)",
                             self.action_emergency_stop)
+        yield SystemCommand("Re-arm", "Re-arm after an emergency stop (Ctrl+R)", self.action_rearm)
         yield SystemCommand("Check protocol", "Pre-run checks (F2)", self.action_check)
         yield SystemCommand("Start run", "Check, then start (F5)", self.action_start)
         yield SystemCommand("Pause / resume run", "Between segments (F6)",

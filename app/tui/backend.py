@@ -302,8 +302,21 @@ class ConsoleBackend:
                               code="not_available")
         return getattr(ctl, method)(*args)
 
+    @property
+    def latched(self) -> str | None:
+        """Why an emergency stop holds the rig (None when armed)."""
+        latched = getattr(self.engine, "latched", None)
+        return latched if isinstance(latched, str) else None
+
+    def rearm(self) -> None:
+        """The operator's explicit re-arm after an emergency stop (RunEngine.rearm)."""
+        self.engine.rearm()
+
     def amplifier_call(self, method: str) -> None:
-        """enable / disable / reset_trip on the amplifier."""
+        """enable / disable / reset_trip on the amplifier (enable refused while latched)."""
+        if method == "enable" and self.latched is not None:
+            raise DeviceError("amplifier", method, f"{self.latched} is latched: re-arm first "
+                              "(Ctrl+R)", code="latched")
         amp = getattr(self.session, "amplifier", None)
         if amp is None:
             raise DeviceError("amplifier", method, "no amplifier in this session",

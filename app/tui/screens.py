@@ -15,11 +15,13 @@ HELP_TEXT = """\
 
 **EMERGENCY STOP: `F12` or `Ctrl+E`** — works on every screen, in every dialog, at every
 moment: the run is aborted and the output ramps to 0 V (`daq.safe_stop`); with no run, the DAQ
-is safe-stopped and the amplifier disabled.
+is safe-stopped and the amplifier disabled. The stop **latches**: nothing starts and the
+amplifier is not enabled until you re-arm with `Ctrl+R` (check the rig first).
 
 | key | action |
 |---|---|
-| `F12` / `Ctrl+E` | emergency stop |
+| `F12` / `Ctrl+E` | emergency stop (latched) |
+| `Ctrl+R` | re-arm after an emergency stop |
 | `F2` | pre-run checks of the protocol in the form |
 | `F5` | start (checks first; refused if a check fails) |
 | `F6` | pause / resume (between segments) |

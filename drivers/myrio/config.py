@@ -13,6 +13,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 #: myRIO-1900 FPGA top-level clock (40 MHz): the sample clock is this divided by SampleTicks.
 FPGA_CLOCK_HZ = 40_000_000
+#: Chunks a DAQ's waveform queue holds at most (FpgaDaq, the simulated rig): each is a numpy
+#: array (about 150 B of bookkeeping on top of its samples), so a client appending tiny chunks
+#: cannot exhaust memory below the sample budget (daq.max_queued_samples). Played chunks are
+#: dropped, so a stream appended a lead ahead of playback holds a handful.
+MAX_QUEUED_CHUNKS = 65_536
 
 
 class MyRioConfig(BaseModel):

@@ -93,7 +93,10 @@ class EmulatedFifo:
         self.started = True
 
     def stop(self) -> None:
+        # as NI's FIFO Stop: the data in the host memory and FPGA parts of the FIFO is deleted
+        # (a run stopped midway leaves no stale scans for the next start)
         self.started = False
+        self.buf.clear()
 
     def write(self, data: list[int], timeout_ms: int = 0) -> int:
         if len(self.buf) + len(data) > self.depth:

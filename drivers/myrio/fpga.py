@@ -20,12 +20,19 @@ is a known failure of the NI-RIO stack (nifpga-python issue 35). `nifpga` is imp
 is only in the `[hw]` extra — and a missing package is a clear DeviceError, not an ImportError
 at import time. No myRIO is available where this was written: the driver is tested against a fake
 Session that implements exactly the calls used here (tests/drivers/test_fpga_daq.py).
+
+The waveform is held as a queue of chunks (`CodeQueue`: the AO codes of each load, in a deque,
+and the absolute waveform index of the first one queued): an append never copies what is
+queued, played chunks are dropped, and what is queued is bounded by `daq.max_queued_samples`
+(the budget on samples loaded but not yet played, not on the waveform's length), so a run of
+any length plays in bounded memory (docs/myrio-fpga.md states the figure).
 """
 
 from __future__ import annotations
 
 import importlib
 import time
+from collections import deque
 from collections.abc import Callable
 from types import ModuleType
 from typing import Any
@@ -40,11 +47,89 @@ from drivers.interfaces import (
     ChannelRange,
     DaqStatus,
 )
-from drivers.myrio.config import FPGA_CLOCK_HZ, MyRioConfig, sample_ticks
+from drivers.myrio.config import FPGA_CLOCK_HZ, MAX_QUEUED_CHUNKS, MyRioConfig, sample_ticks
 from drivers.wire import codes_to_volts_2d, volts_to_codes
 
 # MyRioConfig and sample_ticks live in drivers/myrio/config.py (no drivers.config import there)
-__all__ = ["FPGA_CLOCK_HZ", "FpgaDaq", "MyRioConfig", "sample_ticks"]
+__all__ = ["FPGA_CLOCK_HZ", "CodeQueue", "FpgaDaq", "MyRioConfig", "sample_ticks"]
+
+
+class CodeQueue:
+    """A waveform as a queue of chunks: AO codes ((n, n_ao) uint16 arrays) in a deque, with the
+    absolute waveform index of the first scan queued (`head`) and one past the last (`end`).
+
+    Indices count from the last non-append load (`replace`). `append` adds a chunk without
+    copying what is queued; `drop_before(i)` drops the chunks wholly before index i (played),
+    keeping the last chunk unless asked (so a waveform loaded whole can be played again from
+    any of its samples until something is appended or it is replaced). The last scan of the
+    last chunk dropped is kept (one row: the value the DACs hold at a stop right there).
+    """
+
+    def __init__(self, n_ao: int) -> None:
+        self.n_ao = n_ao
+        self.chunks: deque[np.ndarray] = deque()
+        self.head = 0
+        self.end = 0
+        self._before_head: np.ndarray | None = None
+
+    @property
+    def samples(self) -> int:
+        """Scans held (from head to end)."""
+        return self.end - self.head
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.chunks)
+
+    def replace(self, codes: np.ndarray) -> None:
+        """A new waveform: the queue holds these codes, indexed from 0."""
+        self.chunks.clear()
+        self.head = self.end = 0
+        self._before_head = None
+        self.append(codes)
+
+    def append(self, codes: np.ndarray) -> None:
+        self.chunks.append(codes)
+        self.end += int(codes.shape[0])
+
+    def drop_before(self, index: int, keep_last: bool = True) -> int:
+        """Drop every chunk that ends at or before `index`; return the scans dropped."""
+        dropped = 0
+        while self.chunks and (len(self.chunks) > 1 or not keep_last) and \
+                self.head + self.chunks[0].shape[0] <= index:
+            chunk = self.chunks.popleft()
+            n = int(chunk.shape[0])
+            self.head += n
+            dropped += n
+            self._before_head = chunk[-1].copy()  # a copy: the chunk itself is freed
+        return dropped
+
+    def take(self, start: int, stop: int) -> np.ndarray:
+        """Scans [start, stop) clipped to the end (a view within one chunk, else a copy of
+        just those scans). IndexError for a start before the queue's head."""
+        if start < self.head:
+            raise IndexError(f"scan {start} is before the queue's head {self.head}")
+        stop = min(stop, self.end)
+        if stop <= start:
+            return np.zeros((0, self.n_ao), dtype=np.uint16)
+        parts = []
+        pos = self.head
+        for chunk in self.chunks:
+            n = int(chunk.shape[0])
+            if pos + n > start:
+                parts.append(chunk[max(start - pos, 0):min(stop - pos, n)])
+            pos += n
+            if pos >= stop:
+                break
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def row(self, index: int) -> np.ndarray | None:
+        """The codes of scan `index`: one queued, or the last one dropped; None when gone."""
+        if index == self.head - 1:
+            return self._before_head
+        if self.head <= index < self.end:
+            return self.take(index, index + 1)[0]
+        return None
 
 
 class FpgaDaq:
@@ -84,10 +169,12 @@ class FpgaDaq:
                                      ai_channels=tuple(myrio.ai_order))
         self._ao_ranges = [daq.ao_range(c) for c in myrio.ao_order]
         self._ai_ranges = [daq.ai_range(c) for c in myrio.ai_order]
-        self._pending = np.zeros((0, len(myrio.ao_order)), dtype=np.uint16)  # codes to send
-        #: every AO code loaded since the last non-append load, indexed by waveform sample: what
-        #: start(i) plays from i on, and what each block played
-        self._wave = self._pending
+        #: the AO codes loaded and not yet played, indexed by waveform sample since the last
+        #: non-append load: what start(i) plays from i on, and what each block played
+        self._q = CodeQueue(len(myrio.ao_order))
+        self._fed = 0       # waveform index of the next scan to write to AO_FIFO
+        self._run_end = 0   # waveform index where this run's ScanCount ends
+        self._keep_from = 0  # the first waveform index still needed (the AI read position)
         self._base_index = 0
         self._last_ao_v: np.ndarray | None = None
         self._scans_total = 0  # scans the FPGA is told to play in this run (ScanCount)
@@ -240,13 +327,21 @@ class FpgaDaq:
                                  f"PZT slew of {slew:.3g} V/s is not in range "
                                  f"[0, {self.hal.max_slew_v_per_s:.3g}] V/s")
 
-    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
         """Queue an AO waveform (volts at the pins) for the AO FIFO; refuse out-of-range samples.
 
         Shape (n,) for one AO channel or (n, n_ao). With append=True the samples follow the ones
         already queued (streaming a long waveform while it plays); ScanCount grows with them —
         unless the FPGA's clock has already stopped at ScanCount (the waveform ran dry before this
         chunk came): the run is over, and the samples stay loaded for a later start(i).
+
+        The chunk is queued as it is (nothing queued is copied) and chunks already played are
+        dropped first. What stays queued (loaded, not yet played) plus this load must fit the
+        budget `daq.max_queued_samples`; a load that would exceed it is refused (LimitError):
+        a long waveform is streamed a lead ahead of playback, never loaded whole.
+
+        `final` is accepted and ignored here (no `load_marks_final`): this driver does not name
+        how a run ended; the myRIO service, which does, honours the flag itself.
         """
         req = "load_waveform"
         arr = np.asarray(ao_v, dtype=np.float64)
@@ -266,24 +361,62 @@ class FpgaDaq:
                                  f"AO {self.myrio.ao_order[j]} voltage of {bad:g} V is not in "
                                  f"range [{rng.low_v:g}, {rng.high_v:g}] V")
         self._hal_check(req, arr, previous=self._last_ao_v if append else None)
-        total = (self._wave.shape[0] if append else 0) + arr.shape[0]
-        check_range(self.name, req, "waveform length", total, 1, self.daq.max_waveform_samples,
-                    "samples")
+        if not append and self._running:
+            raise DeviceError(self.name, req, "stop before loading a new waveform", code="state")
+        n = int(arr.shape[0])
+        if append:
+            # chunks played (AI read) are gone for good: drop them before counting
+            self._q.drop_before(self._keep_from, keep_last=False)
+        self._check_budget(req, n, append)
         codes = np.stack([volts_to_codes(arr[:, j], rng) for j, rng in
                           enumerate(self._ao_ranges)], axis=1)
         if append:
-            self._wave = np.concatenate([self._wave, codes])
+            self._q.append(codes)
             if self._running and self._clock_running(req):
-                self._pending = np.concatenate([self._pending, codes])
-                self._scans_total += codes.shape[0]
+                self._run_end += n
+                self._scans_total += n
                 self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
                 self._feed_ao()
         else:
-            if self._running:
-                raise DeviceError(self.name, req, "stop before loading a new waveform",
-                                  code="state")
-            self._wave = codes
+            self._q.replace(codes)
+            self._keep_from = 0
         self._last_ao_v = arr[-1].copy()
+
+    def _check_budget(self, request: str, n: int, append: bool) -> None:
+        """Refuse a load that would queue more than daq.max_queued_samples (or too many chunks)."""
+        budget = int(self.daq.max_queued_samples)
+        queued = self._q.samples if append else 0
+        if queued + n > budget:
+            raise LimitError(
+                self.name, request,
+                f"{queued} samples queued (loaded, not yet played) + {n} in this load exceed the "
+                f"queue budget of {budget} samples (daq.max_queued_samples): stream a long "
+                "waveform a lead ahead of playback (load_waveform(append=True) while it plays; "
+                "the run engine keeps 0.25-0.5 s loaded), or raise daq.max_queued_samples")
+        chunks = self._q.n_chunks if append else 0
+        if chunks + 1 > MAX_QUEUED_CHUNKS:
+            raise LimitError(self.name, request,
+                             f"{chunks} chunks queued (loaded, not yet played) is the most the "
+                             f"queue holds ({MAX_QUEUED_CHUNKS}): append fewer, larger chunks")
+
+    def queue_state(self) -> dict[str, int]:
+        """The waveform queue: first and end waveform index held, scans and chunks held, budget."""
+        return {"first_sample_index": self._q.head, "end_sample_index": self._q.end,
+                "samples": self._q.samples, "chunks": self._q.n_chunks,
+                "budget_samples": int(self.daq.max_queued_samples)}
+
+    def memory_budget_bytes(self, stream_blocks: int = 0) -> dict[str, int]:
+        """The most memory the waveform path takes on the device, bytes, by part.
+
+        queue: daq.max_queued_samples × n_ao × 2 B (u16 codes) + MAX_QUEUED_CHUNKS × ~150 B of
+        chunk bookkeeping; dma: the host-side DMA buffers, fifo_depth_scans × (n_ai + n_ao) × 2 B
+        (the AI ring and the AO FIFO); stream: `stream_blocks` blocks of block_samples ×
+        (n_ai + n_ao) × 2 B waiting in the service's send queue.
+        """
+        n_ai, n_ao = len(self.myrio.ai_order), len(self.myrio.ao_order)
+        return {"queue": int(self.daq.max_queued_samples) * n_ao * 2 + MAX_QUEUED_CHUNKS * 150,
+                "dma": self.myrio.fifo_depth_scans * (n_ai + n_ao) * 2,
+                "stream": stream_blocks * self.acq.block_samples * (n_ai + n_ao) * 2}
 
     def _clock_running(self, request: str) -> bool:
         """False once the FPGA's clock has stopped at ScanCount: this run can take no more."""
@@ -293,17 +426,25 @@ class FpgaDaq:
         """Prefill the AO FIFO and start the FPGA's sample clock (from that sample index of the
         waveform loaded: a resume plays on from where an earlier run stopped)."""
         req = "start"
-        loaded = int(self._wave.shape[0])
-        check_range(self.name, req, "start_sample_index", start_sample_index, 0,
-                    max(loaded - 1, 0))
-        if loaded == 0:
+        q = self._q
+        if 0 <= start_sample_index < q.head:
+            raise LimitError(self.name, req,
+                             f"start_sample_index {start_sample_index} was played and dropped "
+                             f"from the waveform queue, which holds samples {q.head}..{q.end - 1} "
+                             "(played chunks are not kept): load the waveform again "
+                             "(append=False) to play it from there")
+        check_range(self.name, req, "start_sample_index", start_sample_index, q.head,
+                    max(q.end - 1, q.head))
+        if q.end == 0:
             raise DeviceError(self.name, req, "no waveform loaded", code="state")
         if self._running:
             raise DeviceError(self.name, req, "already playing", code="state")
         s = self._s(req)
         skip = int(start_sample_index)
-        self._pending = self._wave[skip:]
-        self._scans_total = loaded - skip
+        self._fed = skip
+        self._run_end = q.end
+        self._keep_from = skip
+        self._scans_total = q.end - skip
         self._reg(req, self.myrio.reg_scan_count).write(self._scans_total)
         depth = self.myrio.fifo_depth_scans
         # configure() returns the actual host-side depth (may exceed the request)
@@ -333,7 +474,8 @@ class FpgaDaq:
         FPGA's counter); nifpga's write() also returns the empty elements left, which bounds it.
         """
         n_ao = len(self.myrio.ao_order)
-        if self._pending.shape[0] == 0:
+        pending = self._run_end - self._fed
+        if pending <= 0:
             return
         played = int(self._reg("feed_ao", self.myrio.reg_scans_played).read()) - self._played0
         in_flight = self._ao_written - played
@@ -341,12 +483,12 @@ class FpgaDaq:
                          - self._played_at_write)
         if room_scans <= 0:
             return
-        chunk = self._pending[:room_scans]
+        chunk = self._q.take(self._fed, self._fed + min(room_scans, pending))
         fifo = self._s("feed_ao").fifos[self.myrio.ao_fifo]
         self._ao_empty = int(fifo.write(chunk.reshape(-1).tolist(), timeout_ms=0))
         self._played_at_write = played
         self._ao_written += chunk.shape[0]
-        self._pending = self._pending[chunk.shape[0]:]
+        self._fed += int(chunk.shape[0])
 
     def read_block(self, timeout_s: float = 1.0) -> AiBlock | None:
         """The next AI block (block_samples scans, fewer at the end), None once all are read.
@@ -408,7 +550,8 @@ class FpgaDaq:
         underflow = bool(self._reg(req, self.myrio.reg_ao_underflow).read())
         n = int(codes.shape[0])
         # the FPGA plays the AO FIFO in order: this block's scans played these queued codes
-        ao_v = codes_to_volts_2d(self._wave[first:first + n], [r.low_v for r in self._ao_ranges],
+        ao_v = codes_to_volts_2d(self._q.take(first, first + n),
+                                 [r.low_v for r in self._ao_ranges],
                                  [r.lsb_v for r in self._ao_ranges])
         block = AiBlock(first_sample_index=first, seq=self._seq, data_v=data_v,
                         channels=tuple(self.myrio.ai_order), lost_samples=lost,
@@ -416,6 +559,9 @@ class FpgaDaq:
         self._seq += 1
         self._scans_read += n
         self._expect_index = first + n
+        # every scan before the read position is played and reported: drop those chunks
+        self._keep_from = self._expect_index
+        self._q.drop_before(self._keep_from)
         return block
 
     def _finish_fifos(self) -> None:
@@ -423,15 +569,21 @@ class FpgaDaq:
         s.fifos[self.myrio.ai_fifo].stop()
         s.fifos[self.myrio.ao_fifo].stop()
         self._running = False
-        end = self._base_index + self._scans_total
-        if self._last_ao_v is not None and end == self._wave.shape[0]:
+        end = self._run_end
+        if self._last_ao_v is not None and end == self._q.end:
             # the DACs hold the last scan played: the last one loaded
             for j, ch in enumerate(self.myrio.ao_order):
                 self._held_ao_v[ch] = float(self._last_ao_v[j])
-        elif 0 < end <= self._wave.shape[0]:
+        elif end > 0:
             # the run ended before samples loaded later (too late for it): the last one played
-            for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges, strict=True)):
-                self._held_ao_v[ch] = float(rng.low_v + int(self._wave[end - 1, j]) * rng.lsb_v)
+            self._hold_codes(self._q.row(end - 1))
+
+    def _hold_codes(self, codes: np.ndarray | None) -> None:
+        """Record the AO codes the DACs hold (None: not known any more, left as it was)."""
+        if codes is None:
+            return
+        for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges, strict=True)):
+            self._held_ao_v[ch] = float(rng.low_v + int(codes[j]) * rng.lsb_v)
 
     def stop(self) -> None:
         """Stop the sample clock; the AO holds the last value it played."""
@@ -443,11 +595,8 @@ class FpgaDaq:
             # the DACs hold the last scan played: ScansPlayed counts them (in FIFO order)
             played = int(self._reg(req, self.myrio.reg_scans_played).read()) - self._played0
             if 0 < played <= self._scans_total:
-                codes = self._wave[self._base_index + played - 1]
-                for j, (ch, rng) in enumerate(zip(self.myrio.ao_order, self._ao_ranges,
-                                                  strict=True)):
-                    self._held_ao_v[ch] = float(rng.low_v + int(codes[j]) * rng.lsb_v)
-        self._pending = self._pending[:0]
+                self._hold_codes(self._q.row(self._base_index + played - 1))
+        self._fed = self._run_end  # nothing more goes to the AO FIFO in this run
 
     def safe_stop(self, ramp_s: float = 0.05) -> None:
         """Stop, then ramp every AO channel linearly to 0 V within ramp_s (single-point steps).

@@ -29,9 +29,16 @@ built around the simulated rig), so this is a small loop of its own with the sam
   the FIFO delivers them; a block the consumer cannot take is dropped and counted, and the next
   block says `overflow` (the first_sample_index gap says how much). Scans the FPGA itself lost
   show the same way;
-- loopback unless [security] names CurveZMQ server keys and an allow-list of client keys.
+- loopback unless [security] names CurveZMQ server keys and an allow-list of client keys;
+- **bounded memory**: the service keeps no copy of the waveform (the AO codes of each block come
+  from the block's `ao_v`, the scans the backend says it played; only the waveform's end index
+  is counted here); `FpgaDaq` holds it as a queue of chunks, played chunks dropped, within
+  `daq.max_queued_samples` (the memory figure is printed at start, docs/myrio-fpga.md);
+- a port it cannot bind (taken): one line on stderr naming the endpoint and the reason, every
+  socket closed (linger 0) and the context terminated, exit status 2, no traceback.
 
-The backend is any `Daq`; on the myRIO it is `FpgaDaq`. Tests serve `FpgaDaq` over a fake nifpga
+The backend is any `Daq` whose blocks report the AO played (`AiBlock.ao_v`); on the myRIO it is
+`FpgaDaq`. Tests serve `FpgaDaq` over a fake nifpga
 Session (tests/drivers/test_myrio_service.py): no myRIO is here.
 """
 
@@ -108,7 +115,9 @@ class DaqService:
                                      block_samples=config.sim.block_samples)
         self.ports: dict[str, int] = {}
         self.stream_identity: bytes | None = None
-        self._wave_codes = np.zeros((0, len(self.acq.ao_channels)), dtype=np.uint16)
+        #: one past the last waveform index loaded since the last non-append load (the waveform
+        #: itself is the backend's queue; the service keeps no copy)
+        self._loaded_end = 0
         self._playing = False
         #: the waveform was extended while it played (a streamed waveform), and the client marked
         #: its last load final (wire: final): running out is then the intended end, "complete";
@@ -136,7 +145,20 @@ class DaqService:
 
     # ------------------------------------------------------------------ sockets
     def bind(self) -> dict[str, int]:
-        """Connect the backend, bind `daq` and `daq_stream`; return the bound ports."""
+        """Connect the backend, bind `daq` and `daq_stream`; return the bound ports.
+
+        On any failure (a port taken, keys missing, the backend refusing) everything made so far
+        is undone — every socket closed with linger 0, the authenticator stopped, the backend
+        closed, an owned context terminated — and the error is raised: nothing is left to hang
+        the process's exit.
+        """
+        try:
+            return self._bind()
+        except BaseException:
+            self._teardown()
+            raise
+
+    def _bind(self) -> dict[str, int]:
         cfg = self.config
         host = cfg.endpoints.host
         self._security = CurveServer(self._ctx, cfg)  # refuses non-loopback without keys
@@ -145,6 +167,7 @@ class DaqService:
         wanted = {"daq": cfg.endpoints.daq_port, "daq_stream": cfg.endpoints.daq_stream_port}
         for name, port in wanted.items():
             s = self._ctx.socket(zmq.ROUTER)
+            self._socks[name] = s  # held at once: closed on failure like the others
             s.setsockopt(zmq.LINGER, 0)
             s.setsockopt(zmq.MAXMSGSIZE, cfg.server.max_message_bytes)
             if name == "daq_stream":
@@ -159,10 +182,27 @@ class DaqService:
                     s.bind(f"tcp://{host}:{port}")
                 except zmq.ZMQError as exc:
                     raise ConfigError(f"endpoints.{name}_port: cannot bind tcp://{host}:{port}: "
-                                      f"{exc}") from None
+                                      f"{exc.strerror or exc}") from None
                 self.ports[name] = port
-            self._socks[name] = s
         return dict(self.ports)
+
+    def _teardown(self) -> None:
+        """Close every socket (linger 0), stop the authenticator, close the backend, terminate
+        an owned context. Safe to call on a half-made service and more than once."""
+        try:
+            for s in self._socks.values():
+                s.close(linger=0)
+            self._socks.clear()
+            if self._security is not None:
+                self._security.stop()
+                self._security = None
+            try:
+                self.daq.close()
+            except (DeviceError, RuntimeError, OSError):
+                pass  # undoing a failed bind: the first error is the one to report
+        finally:
+            if self._own_ctx and not self._ctx.closed:
+                self._ctx.term()
 
     def request_stop(self) -> None:
         """Ask the loop to return after its turn (thread- and signal-safe)."""
@@ -182,7 +222,7 @@ class DaqService:
             if self._security is not None:
                 self._security.stop()
                 self._security = None
-            if self._own_ctx:
+            if self._own_ctx and not self._ctx.closed:
                 self._ctx.term()
 
     # ------------------------------------------------------------------ loop
@@ -299,16 +339,15 @@ class DaqService:
             if len(arrays) != 1 or arrays[0].dtype != np.float64:
                 raise LimitError("daq", "load_waveform", "expected one <f8 array frame of volts")
             arr = arrays[0] if arrays[0].ndim == 2 else arrays[0][:, None]
-            daq.load_waveform(arr, append=h.append)
-            codes = self._codes(arr, [daq.ao_range(c) for c in self.acq.ao_channels])
-            self._wave_codes = np.concatenate([self._wave_codes, codes]) if h.append else codes
+            daq.load_waveform(arr, append=h.append)  # refused (raises): nothing counted
+            self._loaded_end = (self._loaded_end if h.append else 0) + int(arr.shape[0])
             if not h.append:
                 self._streamed = False
             elif self._playing:
                 self._streamed = True  # the client streams the waveform while it plays
             # a new chunk clears the mark unless it is itself the last one meant for now
             self._final = h.final
-            return {"total_samples": int(self._wave_codes.shape[0])}
+            return {"total_samples": self._loaded_end}
         if isinstance(h, wire.DaqStart):
             daq.start(h.start_sample_index)
             self._playing = True
@@ -319,7 +358,7 @@ class DaqService:
             self._stall_reported = False
             self._underflow = False
             self._last_data = self.clock()
-            return {"total_samples": int(self._wave_codes.shape[0]) - h.start_sample_index}
+            return {"total_samples": self._loaded_end - h.start_sample_index}
         if isinstance(h, wire.DaqStop):
             daq.stop()
             self._end_stream("stopped")
@@ -343,10 +382,27 @@ class DaqService:
                     "stream": {"blocks_sent": self.blocks_sent,
                                "blocks_dropped": self.blocks_dropped,
                                "samples_dropped": self.samples_dropped},
+                    "queue": self._queue_state(),
                     "lease": {"timeout_s": self.lease.timeout_s,
                               "max_gap_s": self.lease.max_gap_s,
                               "max_turn_s": self.max_turn_s}}
         raise wire.WireError(wire.E_UNKNOWN, f"{type(h).__name__} is not handled", h.id)
+
+    def _queue_state(self) -> dict[str, int]:
+        """The backend's waveform queue (FpgaDaq.queue_state), or just the end index loaded."""
+        state = getattr(self.daq, "queue_state", None)
+        return dict(state()) if callable(state) else {"end_sample_index": self._loaded_end}
+
+    def memory_line(self) -> str:
+        """The memory the waveform path may take on the device (FpgaDaq's budget), one line."""
+        budget = getattr(self.daq, "memory_budget_bytes", None)
+        if not callable(budget):
+            return "memory budget: not known for this backend"
+        parts = budget(stream_blocks=self.config.sim.fifo_blocks)
+        mib = {k: v / 2**20 for k, v in parts.items()}
+        return (f"memory budget {sum(mib.values()):.1f} MiB: waveform queue {mib['queue']:.1f} "
+                f"(daq.max_queued_samples = {self.config.daq.max_queued_samples} scans), DMA "
+                f"buffers {mib['dma']:.1f}, stream queue {mib['stream']:.1f}")
 
     def _config_result(self) -> dict[str, Any]:
         a = self.acq
@@ -410,7 +466,7 @@ class DaqService:
             # late; the DACs hold the last scan), reported, not hidden. Samples loaded but not
             # played (a chunk that came after the clock had stopped) say the same, mark or not.
             played_to = self._start_index + self.daq.status().samples_played
-            short = played_to < self._wave_codes.shape[0]
+            short = played_to < self._loaded_end
             if short or (self._streamed and not self._final):
                 self._underflow = True
                 self._end_stream("underflow")
@@ -428,7 +484,11 @@ class DaqService:
         if block is not None:
             first, n = block.first_sample_index, block.n_samples
             ai_codes = self._codes(block.data_v, ai_r)
-            ao_codes = np.ascontiguousarray(self._wave_codes[first:first + n])
+            if block.ao_v is None:
+                raise DeviceError("daq", "stream", f"the backend {type(self.daq).__name__} does "
+                                  "not report the AO it played (AiBlock.ao_v)", code="internal")
+            # the scans the backend played, back to their codes (exact: V = low + code · LSB)
+            ao_codes = self._codes(np.asarray(block.ao_v, dtype=np.float64), ao_r)
             overflow = block.overflow or self._pending_overflow
             underflow = block.underflow
         else:
@@ -534,15 +594,16 @@ def main(argv: list[str] | None = None) -> int:
         daq = FpgaDaq(myrio, config.daq, hal=config.hal, amplifier_gain_v_per_v=gain,
                       nifpga_module=module)
         service = DaqService(daq, config)
-        ports = service.bind()
-    except (ConfigError, DeviceError, ValueError) as exc:
-        print(f"myrio-service: error: {exc}", file=sys.stderr)
+        ports = service.bind()  # on failure it has closed what it made (no hang at exit)
+    except (ConfigError, DeviceError, ValueError, zmq.ZMQError, OSError) as exc:
+        print(f"myrio-service: error: {exc}", file=sys.stderr, flush=True)
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: service.request_stop())
     host = config.endpoints.host
     print(f"myrio-service: daq tcp://{host}:{ports['daq']}  "
           f"daq_stream tcp://{host}:{ports['daq_stream']}", flush=True)
+    print(f"myrio-service: {service.memory_line()}", flush=True)
     try:
         service.serve()
     finally:

@@ -7,8 +7,12 @@ bytes, CR included; it never raises on bad input: garbage gets an `!` error repl
 
 The twin holds the state a real box holds (enabled, tripped and why) and reports the output
 voltage the rig sets from the model after every block. The output voltage itself is computed by
-the model (gain, limits, slew into the PZT capacitance); `xvoltage=` is refused here because the
-rig's amplifier follows its analog input from the DAQ, as the real one does in external-input mode.
+the model (gain, limits, slew into the PZT capacitance). The rig's amplifier follows its analog
+input from the DAQ, as the real one does with its external input: a Thorlabs unit adds that input
+to its own set voltage, and the model's amplifier is such a unit with its set voltage at 0 V. So
+`xvoltage=0` (the driver's E-stop with the Thorlabs command set) is accepted and changes nothing
+(the output still follows the AO), and any other `xvoltage=` is refused (`!EXTERNAL_INPUT`): the
+model has no set voltage other than 0 V to add.
 """
 
 from __future__ import annotations
@@ -25,8 +29,8 @@ IDENTITY = "stagelab amplifier twin, MDT694B dialect, fw 1.0"
 class AmplifierTwin:
     """Device logic of the amplifier: state machine, dialect, error codes.
 
-    Thorlabs commands: id?, vlimit?, xvoltage?, xmin?, xmax? (and xvoltage=V, refused with
-    !EXTERNAL_INPUT). Extension (ours): enable?, enable=0|1, trip?, tripreason?, reset, gain?,
+    Thorlabs commands: id?, vlimit?, xvoltage?, xmin?, xmax?, xvoltage=0 (accepted; any other
+    xvoltage=V in range is refused with !EXTERNAL_INPUT). Extension (ours): enable?, enable=0|1, trip?, tripreason?, reset, gain?,
     ilimit?. Errors: !CMD_NOT_DEFINED, !BAD_ARGUMENT, !ARG_OUT_OF_RANGE, !TRIPPED,
     !EXTERNAL_INPUT.
     """
@@ -39,6 +43,8 @@ class AmplifierTwin:
         self.trip_reason: str = ""
         #: the amplifier's output voltage, V; the rig sets it after every block
         self.output_v: float = 0.0
+        #: `xvoltage=0` requests accepted (the driver's E-stop without extensions)
+        self.zero_setpoints = 0
         #: request lines handled and error replies sent (diagnostics)
         self.requests = 0
         self.errors = 0
@@ -123,6 +129,10 @@ class AmplifierTwin:
                 return "!BAD_ARGUMENT"
             if not (self.config.output_low_v <= value_v <= self.config.output_high_v):
                 return "!ARG_OUT_OF_RANGE"
+            if value_v == 0.0:
+                # the set voltage the model's amplifier has: the output keeps following the AO
+                self.zero_setpoints += 1
+                return "*"
             # The rig's amplifier follows the DAQ's analog output (external input mode).
             return "!EXTERNAL_INPUT"
         return "!CMD_NOT_DEFINED"

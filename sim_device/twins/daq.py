@@ -54,6 +54,8 @@ class DaqTwin:
             if arr.dtype != np.float64:
                 raise LimitError(self.device, "load_waveform", f"waveform dtype {arr.dtype.str} "
                                  "refused, send <f8 volts")
+            # total_samples: one past the last waveform index loaded (played chunks are
+            # dropped, so this is not what the rig holds: daq.status says that, `queue`)
             total = rig.load_waveform(arr, append=request.append)
             return {"total_samples": total}, []
         if isinstance(request, wire.DaqStart):
@@ -79,4 +81,6 @@ class DaqTwin:
         return {"running": rig.playing, "samples_played": rig.samples_played,
                 "samples_acquired": rig.samples_acquired, "underflow": rig.underflow,
                 "overflow": False, "ao_v": rig.ao_v(), "config": self._config_result(),
-                "watchdog": rig.state()["watchdog"]}
+                "watchdog": rig.state()["watchdog"],
+                # the waveform queue: samples loaded and not yet played, within the budget
+                "queue": rig.queue_state()}

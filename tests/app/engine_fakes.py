@@ -98,7 +98,7 @@ class FakeDaq:
     def write_ao_v(self, channel: str, voltage_v: float) -> None:
         self.held_ao_v = voltage_v
 
-    def load_waveform(self, ao_v: np.ndarray, append: bool = False) -> None:
+    def load_waveform(self, ao_v: np.ndarray, append: bool = False, final: bool = False) -> None:
         arr = np.asarray(ao_v, dtype=np.float64).reshape(-1)
         rng = self.ao_range("ao0")
         if arr.min() < rng.low_v or arr.max() > rng.high_v:
@@ -277,8 +277,8 @@ class FakeSimControl:
 class FakeTruth:
     """Contact ground truth: in contact everywhere (the fake stage never separates)."""
 
-    def contact(self, first_sample_index: int, n: int) -> np.ndarray:
-        return np.ones(n, dtype=bool)
+    def contact(self, first_sample_index: int, n: int, wait_s: float = 0.0) -> np.ndarray:
+        return np.ones(n, dtype=np.int8)
 
     def true_preload_n(self) -> float | None:
         return None
@@ -340,7 +340,25 @@ class ScriptedDetector:
         return []
 
 
-def simple_analyzer(kind: str, data: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
-    """A stand-in analysis: the largest displacement and the number of samples."""
-    return {"max_displacement_um": float(np.max(data["displacement_um"])),
-            "n_analysed": int(data["displacement_um"].size), "kind_seen": kind}
+class SimpleAnalysis:
+    """A stand-in streaming analysis: the largest displacement and the number of samples."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.max_um = -np.inf
+        self.n = 0
+        self.meta_seen: dict[str, Any] = {}
+
+    def feed(self, columns: dict[str, np.ndarray]) -> None:
+        d = columns["displacement_um"]
+        if d.size:
+            self.max_um = max(self.max_um, float(np.max(d)))
+        self.n += int(d.size)
+
+    def result(self, meta: dict[str, Any]) -> dict[str, Any]:
+        self.meta_seen = meta
+        return {"max_displacement_um": self.max_um, "n_analysed": self.n, "kind_seen": self.kind}
+
+
+#: the engine's analysis_factory for the tests
+simple_analyzer = SimpleAnalysis

@@ -18,7 +18,7 @@ RATE = 20_000.0
 
 def _engine(rig, tmp_path: Path, **kw) -> RunEngine:
     c = itertools.count()
-    return RunEngine(rig.session, tmp_path, analyzer=simple_analyzer, block_samples=500,
+    return RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer, block_samples=500,
                      detector_factory=lambda r, ctx: ScriptedDetector(r, None),
                      clock=lambda: next(c) * 1e-3, **kw)
 

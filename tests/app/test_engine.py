@@ -38,7 +38,7 @@ def _counter_clock(step_s: float = 0.001):
 def _engine(rig, tmp_path: Path, *, at_sample: int | None = None, clock_step_s: float = 0.001,
             **kw: Any) -> RunEngine:
     kw.setdefault("block_samples", 500)
-    return RunEngine(rig.session, tmp_path, analyzer=simple_analyzer,
+    return RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer,
                      detector_factory=lambda rate, ctx: ScriptedDetector(rate, at_sample),
                      clock=_counter_clock(clock_step_s), **kw)
 
@@ -211,7 +211,9 @@ def test_amplifier_trip_in_the_last_poll_interval_is_still_caught(tmp_path: Path
     handle.subscribe(lambda b: setattr(rig.amp, "tripped", True))
     res = handle.wait(30)
     assert res.status == "aborted" and "amplifier tripped during the run" in res.abort_reason
-    assert rig.amp.polls == 3  # before the start, the first poll, the final check: rate-bounded
+    # before the start, the first poll, the final check, and the supervisor's read-back after
+    # disabling it in the safe state: rate-bounded
+    assert rig.amp.polls == 4
 
 
 @pytest.mark.parametrize("policy", ["warn", "abort"])
@@ -269,7 +271,7 @@ def _broken_factory(rate, ctx):
 def test_a_failing_detector_never_blocks_acquisition_unless_the_run_relies_on_it(
         policy: str, tmp_path: Path) -> None:
     rig = make_fake_rig()
-    eng = RunEngine(rig.session, tmp_path, analyzer=simple_analyzer, block_samples=500,
+    eng = RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer, block_samples=500,
                     detector_factory=lambda r, c: _BrokenDetector(), on_separation=policy,
                     clock=_counter_clock())
     res = eng.run(PROTOCOLS["sine"])

@@ -33,7 +33,7 @@ def _engine(rig: Any, tmp_path: Path, **kw: Any) -> RunEngine:
     c = itertools.count()
     kw.setdefault("detector_factory", lambda rate, ctx: ScriptedDetector(rate, None))
     kw.setdefault("block_samples", 500)
-    return RunEngine(rig.session, tmp_path, analyzer=simple_analyzer,
+    return RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer,
                      clock=lambda: next(c) * 1e-3, **kw)
 
 
@@ -126,10 +126,10 @@ class _TruthTimesOut:
     def __init__(self, at_sample: int) -> None:
         self.at_sample = at_sample
 
-    def contact(self, first_sample_index: int, n: int) -> np.ndarray:
+    def contact(self, first_sample_index: int, n: int, wait_s: float = 0.0) -> np.ndarray:
         if first_sample_index >= self.at_sample:
             raise DeviceTimeout("sim_control", "read_truth", "no reply in 1 s")
-        return np.ones(n, dtype=bool)
+        return np.ones(n, dtype=np.int8)
 
     def true_preload_n(self) -> float | None:
         return None
@@ -137,15 +137,21 @@ class _TruthTimesOut:
     def close(self) -> None: ...
 
 
-def test_sim_control_timeout_mid_run_aborts_and_the_daq_still_ramps_to_0_v(tmp_path: Path) -> None:
+def test_sim_truth_failing_mid_run_is_cut_off_and_recorded_as_unknown(tmp_path: Path) -> None:
+    """Ground truth is the simulator's, for the record only: its link failing mid-run cuts the
+    truth sink off (reported), the run goes on, and the rows after it are unknown, not
+    "no contact" (fabricated separations)."""
     rig = make_fake_rig()
     rig.session.truth = _TruthTimesOut(2000)
     res = _engine(rig, tmp_path).run(Square(cycles=3, sample_rate_hz=RATE))
-    assert res.status == "aborted" and "sim_control" in res.abort_reason, res.abort_reason
-    # the DAQ link is fine: the engine ramped the output itself (not left to the watchdog)
-    assert rig.daq.safe_stops and rig.daq.held_ao_v == 0.0
-    assert "watchdog" not in res.abort_reason
-    assert read_run(res.file).status == "aborted"
+    assert res.status == "complete", res.abort_reason
+    assert any("sim truth failed" in f and "sim_control" in f for f in res.results["faults"])
+    rec = read_run(res.file)
+    assert rec.status == "complete"
+    contact = np.asarray(rec.sim["contact"])
+    assert (contact[:2000] == 1).all()  # truth before the failure
+    assert (contact[2000:] == -1).all()  # unknown after it, never 0
+    assert rig.daq.held_ao_v == 0.0 and not rig.amp.enabled  # the safe state at the end
 
 
 # -- 2. the detector knows the sensor's range ------------------------------------------------
@@ -174,8 +180,8 @@ def test_detector_context_carries_the_sensor_range_from_the_rig_config(tmp_path:
 class _StaleTruth:
     """A truth stream whose last block came from earlier playback (preload 0 N)."""
 
-    def contact(self, first_sample_index: int, n: int) -> np.ndarray:
-        return np.ones(n, dtype=bool)
+    def contact(self, first_sample_index: int, n: int, wait_s: float = 0.0) -> np.ndarray:
+        return np.ones(n, dtype=np.int8)
 
     def true_preload_n(self) -> float | None:
         return 0.0
@@ -217,7 +223,7 @@ def test_each_record_of_a_two_run_sequence_has_its_own_true_preload(tmp_path: Pa
     with open_rig(sim=True, pace="fast", seed=3) as session:
         assert session.sim_control is not None
         session.sim_control.set_preload_n(0.0)
-        eng = RunEngine(session, tmp_path, analyzer=simple_analyzer, block_samples=1000,
+        eng = RunEngine(session, tmp_path, analysis_factory=simple_analyzer, block_samples=1000,
                         detector_factory=lambda rate, ctx: ScriptedDetector(rate, None))
         first = eng.run(Square(name="sq-0N", cycles=2, sample_rate_hz=RATE))
         session.sim_control.set_preload_n(10.0)

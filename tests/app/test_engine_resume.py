@@ -141,7 +141,7 @@ def test_resume_after_the_boundary_on_the_myrio_service_completes_the_run(tmp_pa
         # long enough that the part after the pause is more than the engine's lead
         proto = Staircase(dwell_s=0.2, sample_rate_hz=50_000.0)
         compiled = proto.compile()
-        engine = RunEngine(rig.session, tmp_path, analyzer=simple_analyzer, lead_s=0.0,
+        engine = RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer, lead_s=0.0,
                            block_samples=BLOCK,
                            detector_factory=lambda rate, ctx: ScriptedDetector(rate, None))
         seen: list[int] = []

@@ -14,7 +14,7 @@ from app.protocols import Staircase
 def test_subscribers_passed_to_start_see_every_sample_once(tmp_path: Path) -> None:
     rig = make_fake_rig(um_per_v=2.0)
     clock = itertools.count()
-    eng = RunEngine(rig.session, tmp_path, analyzer=simple_analyzer, block_samples=500,
+    eng = RunEngine(rig.session, tmp_path, analysis_factory=simple_analyzer, block_samples=500,
                     detector_factory=lambda rate, ctx: ScriptedDetector(rate, None),
                     clock=lambda: next(clock) * 0.001)
     proto = Staircase(dwell_s=0.01, step_ramp_s=0.001, sample_rate_hz=20_000)
