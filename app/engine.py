@@ -101,10 +101,10 @@ def _default_detector_factory(sample_rate_hz: float, context: dict[str, Any]) ->
     return make_detector(sample_rate_hz, DetectorContext(**context))
 
 
-def _default_analysis_factory(kind: str) -> Any:
+def _default_analysis_factory(kind: str, meta: dict[str, Any]) -> Any:
     from app.analysis.stream import StreamingAnalysis
 
-    return StreamingAnalysis(kind)
+    return StreamingAnalysis(kind, meta)
 
 
 def _detector_context(protocol: Any, offset_mm: float | None, preload: PreloadEstimate | None,
@@ -178,8 +178,9 @@ class RunEngine:
     session: the open RigSession. out_dir: where records go (created).
     on_separation: "warn" (record and go on) or "abort" (safe stop on the first event).
     detector_factory(sample_rate_hz, context_dict) -> detector with feed()/finish();
-    recorder_factory(path, **RunRecorder kwargs) -> recorder; analysis_factory(kind) -> a
-    streaming analysis with feed(columns) and result(meta): injectable for tests; the defaults
+    recorder_factory(path, **RunRecorder kwargs) -> recorder; analysis_factory(kind, meta) -> a
+    streaming analysis (meta: the compiled protocol's metadata) with feed(columns) and
+    result(late_meta): injectable for tests; the defaults
     are app.detection / app.recorder / app.analysis.stream.
     criterion_policy: "warn" or "refuse" when the preload estimate is below the criterion's
     minimum. on_stream_gap: "warn" or "abort" on sample-index gaps / FIFO flags.
@@ -195,7 +196,7 @@ class RunEngine:
         on_separation: str = "warn",
         detector_factory: Callable[[float, dict[str, Any]], Any] | None = None,
         recorder_factory: Callable[..., Any] | None = None,
-        analysis_factory: Callable[[str], Any] | None = None,
+        analysis_factory: Callable[[str, dict[str, Any]], Any] | None = None,
         criterion_policy: str = "warn",
         on_stream_gap: str = "abort",
         criterion_model: CriterionModel | None = None,
@@ -570,7 +571,8 @@ class RunHandle:
             )
             return meta
 
-        sinks.append(AnalysisSink(protocol.kind, make_meta, eng.analysis_factory))
+        sinks.append(AnalysisSink(protocol.kind, make_meta,
+                                  lambda kind: eng.analysis_factory(kind, dict(compiled.metadata))))
         with self._lock:
             subscribers = list(self._subscribers)
         sinks.extend(LiveSink(cb, i) for i, cb in enumerate(subscribers))
@@ -629,6 +631,7 @@ class RunHandle:
                 self._set(state="aborting" if status != "complete" else "running")
                 last_v = loop.last_command_v if loop.started else 0.0
                 safety = sup.safe_state(last_v, link_lost=link_lost)
+                ctx.faults.extend(sup.retried)  # steps that needed their second attempt
                 sup.unwatch()
                 if safety:
                     reason = reason + (f"; {safety}" if reason else safety)
@@ -721,13 +724,21 @@ class RunHandle:
 
         rec_status = "complete" if status == "complete" else "aborted"
         try:
-            recorder.finish(rec_status, abort_reason=reason, analysis=results, sim_truth=truth)
+            done = recorder.finish(rec_status, abort_reason=reason, analysis=results,
+                                   sim_truth=truth)
         except RecorderError as exc:
             log.error("record not finished: %s", exc)
+            written = bool(getattr(exc, "status_written", False))
+            if written:  # the status is in the file; only the final attributes are missing
+                return rec_status, f"record finished without its final attributes: {exc}"
             return "incomplete", f"record left incomplete: {describe(exc)}"
-        except Exception as exc:  # the result says so; the run is over anyway
+        except BaseException as exc:  # the result says so; the run is over anyway
             log.exception("record not finished")
             return "incomplete", f"record left incomplete: {describe(exc)}"
+        file_status = getattr(done, "status", rec_status)
+        if file_status != rec_status:
+            err = getattr(done, "write_error", None)
+            return str(file_status), f"record left {file_status}" + (f": {err}" if err else "")
         return rec_status, ""
 
     def _warm_detector(self, rate_hz: float, context: dict[str, Any]) -> None:
@@ -769,5 +780,5 @@ def _close_quietly(recorder: Any) -> None:
     try:
         if not getattr(recorder, "finished", True):
             recorder.close()
-    except Exception as exc:  # the result already says the record is incomplete
+    except BaseException as exc:  # the result already says the record is incomplete
         log.error("record not closed: %s", exc)

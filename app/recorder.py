@@ -82,7 +82,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = "1.0"
+#: 1.1: /entry/sim/contact is int8 with -1 unknown (was bool); /entry/sim/contact_unknown_samples.
+FORMAT_VERSION = "1.1"
 FINAL_STATUSES = ("complete", "aborted")
 ALL_STATUSES = ("complete", "aborted", "incomplete")
 REQUIRED_CHANNELS = ("command_v", "amplifier_v", "displacement_um")

@@ -63,7 +63,7 @@ def _config(seconds: float, rate_hz: float, block_samples: int, fifo_blocks: int
         "endpoints": {"host": "127.0.0.1", **dict(zip(names, free_ports(len(names)), strict=True))},
         "sim": {"pace": "realtime", "plant": "linear", "sample_rate_hz": rate_hz,
                 "block_samples": block_samples, "fifo_blocks": fifo_blocks},
-        "daq": {"max_waveform_samples": max(1000, total)},
+        "daq": {"max_queued_samples": max(1000, total)},
         "watchdog": ({} if watchdog_timeout_s is None else
                      {"timeout_s": watchdog_timeout_s, "safe_state_max_s": watchdog_timeout_s + 0.2}),
     })

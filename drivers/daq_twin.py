@@ -36,6 +36,7 @@ from drivers.errors import (
     NotController,
     ProtocolError,
     StreamError,
+    StreamStalled,
 )
 from drivers.interfaces import AcquisitionConfig, AiBlock, ChannelRange, DaqStatus
 
@@ -647,8 +648,8 @@ class TwinDaq:
                 if self.link.link_lost:
                     raise NotConnected(self.name, "read_block", "heartbeat lost: the rig does not answer")
                 if left <= 0:
-                    raise StreamError(self.name, "read_block", f"no AI block within {timeout_s:g} s "
-                                      "(stream stalled)")
+                    raise StreamStalled(self.name, "read_block", f"no AI block within "
+                                        f"{timeout_s:g} s (stream stalled)")
                 continue
             frames = self._stream.recv_multipart(copy=False)
             try:

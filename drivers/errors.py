@@ -53,6 +53,10 @@ class StreamError(DeviceError):
         super().__init__(device, request, message, code="stream")
 
 
+class StreamStalled(StreamError):
+    """No block arrived within the timeout asked for (the stream may only be slow)."""
+
+
 class DeviceFault(DeviceError):
     """The device reports a fault state: amplifier tripped, sensor unplugged or over range."""
 

@@ -127,8 +127,8 @@ class Daq(Protocol):
 
         ao_v: shape (n_samples,) for one AO channel or (n_samples, n_ao), volts at the AO pins.
         final: this load is the last one (the end or a pause boundary): playback reaching its
-        end is the intended end, not an underflow. A DAQ that cannot tell the two apart accepts
-        the flag and ignores it (`load_marks_final` says which).
+        end is the intended end, not an underflow. Only a DAQ whose `load_marks_final` is true
+        takes final=True (others refuse it: the engine then tells the two apart itself).
         """
         ...
 

@@ -19,7 +19,10 @@ dwell, a Welch segment), never by the run's length.
 
 from __future__ import annotations
 
+import functools
 import math
+import sys
+import types
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any, Protocol
 
@@ -60,9 +63,10 @@ class Grow:
         return self._a[:self.n]
 
 
-def held_array_bytes(obj: Any) -> int:
-    """Bytes of the numpy arrays reachable from obj (attributes, containers; each buffer once):
-    what a streaming analysis holds."""
+def held_bytes(obj: Any) -> int:
+    """Bytes held by obj: the buffers of the numpy arrays reachable from it (attributes,
+    containers, each buffer once) plus the size of every other Python object on the way (but
+    functions, classes and modules): what a streaming analysis holds."""
     seen: set[int] = set()
     bases: set[int] = set()
     total = 0
@@ -79,14 +83,21 @@ def held_array_bytes(obj: Any) -> int:
             if id(base) not in bases:
                 bases.add(id(base))
                 total += base.nbytes
-        elif isinstance(o, dict):
+            continue
+        if isinstance(o, (type, types.ModuleType, types.FunctionType, types.BuiltinFunctionType)):
+            continue
+        total += sys.getsizeof(o)
+        if isinstance(o, dict):
+            stack.extend(o.keys())
             stack.extend(o.values())
         elif isinstance(o, (list, tuple, set, frozenset)):
             stack.extend(o)
-        elif hasattr(o, "__dict__") and not isinstance(o, type) and not callable(o):
-            stack.extend(vars(o).values())
-        elif hasattr(o, "__slots__"):
-            stack.extend(getattr(o, s) for s in o.__slots__ if hasattr(o, s))
+        elif isinstance(o, types.MethodType):
+            stack.append(o.__self__)
+        elif isinstance(o, functools.partial):
+            stack.extend((o.func, *o.args, *o.keywords.values()))
+        elif hasattr(o, "__dict__"):
+            stack.append(vars(o))
     return total
 
 
@@ -106,60 +117,79 @@ class Consumer(Protocol):
         """No later row can belong to the window."""
 
 
-class Windows:
-    """Windows [start, end) of DAQ sample indices (end None: to the end of the run).
+class _Group:
+    """Windows i = 0 .. n-1 of one kind: start(i), end(i) (None: to the end of the run) and
+    open(i) -> the consumer, made only when the window is reached."""
 
-    add() them all, then feed() blocks in order (strictly increasing sample indices) and
+    def __init__(self, n: int, start: Callable[[int], int], end: Callable[[int], int | None],
+                 open_: Callable[[int], Consumer]) -> None:
+        self.n, self.start, self.end, self.open = n, start, end, open_
+        prev = None
+        self.order: np.ndarray | None = None  # only if the starts are not in order
+        for i in range(n):
+            s = start(i)
+            if prev is not None and s < prev:
+                self.order = np.argsort(np.fromiter((start(j) for j in range(n)),
+                                                    dtype=np.int64, count=n), kind="stable")
+                break
+            prev = s
+        self.next = 0
+
+    def at(self, j: int) -> int:
+        return j if self.order is None else int(self.order[j])
+
+
+class Windows:
+    """Windows [start, end) of DAQ sample indices, in groups (a cycle per protocol cycle, a
+    dwell per step ...) described by functions of the window's number: nothing is stored per
+    window until it is reached, and it is dropped once closed.
+
+    add_group() them all, then feed() blocks in order (strictly increasing sample indices) and
     finish() at the end of the run; a window never reached closes empty.
     """
 
     def __init__(self) -> None:
-        self._specs: list[tuple[int, float, Consumer]] = []
-        self._starts: np.ndarray | None = None
-        self._ends: np.ndarray | None = None
-        self._cons: list[Consumer] = []
-        self._next = 0
-        self._open: list[int] = []
+        self._groups: list[_Group] = []
+        self._open: list[tuple[int, int | None, Consumer]] = []
+        self._started = False
 
-    def add(self, start: int, end: int | None, consumer: Consumer) -> None:
-        if self._starts is not None:
-            raise RuntimeError("windows: add() after the first block")
-        self._specs.append((int(start), math.inf if end is None else float(end), consumer))
+    def add_group(self, n: int, start: Callable[[int], int], end: Callable[[int], int | None],
+                  open_: Callable[[int], Consumer]) -> None:
+        if self._started:
+            raise RuntimeError("windows: add_group() after the first block")
+        self._groups.append(_Group(int(n), start, end, open_))
 
-    def _seal(self) -> None:
-        self._specs.sort(key=lambda s: s[0])
-        self._starts = np.fromiter((s[0] for s in self._specs), dtype=np.int64,
-                                   count=len(self._specs))
-        self._ends = np.fromiter((s[1] for s in self._specs), dtype=np.float64,
-                                 count=len(self._specs))
-        self._cons = [s[2] for s in self._specs]
-        self._specs = []
+    def _reach(self, last: float) -> None:
+        for g in self._groups:
+            while g.next < g.n:
+                i = g.at(g.next)
+                s = int(g.start(i))
+                if s > last:
+                    break
+                e = g.end(i)
+                self._open.append((s, None if e is None else int(e), g.open(i)))
+                g.next += 1
 
     @property
     def open_count(self) -> int:
         return len(self._open)
 
     def feed(self, idx: np.ndarray, row0: int, cols: Mapping[str, np.ndarray]) -> None:
-        if self._starts is None:
-            self._seal()
-        assert self._starts is not None and self._ends is not None
+        self._started = True
         n = idx.size
         if n == 0:
             return
         first, last = int(idx[0]), int(idx[-1])
-        stop = int(np.searchsorted(self._starts, last, side="right"))
-        if stop > self._next:
-            self._open.extend(range(self._next, stop))
-            self._next = stop
-        still: list[int] = []
+        self._reach(last)
+        still: list[tuple[int, int | None, Consumer]] = []
         for w in self._open:
-            start, end = int(self._starts[w]), float(self._ends[w])
+            start, end, cons = w
+            # (integer keys: a float one would make searchsorted convert the whole block)
             lo = 0 if start <= first else int(np.searchsorted(idx, start))
-            hi = n if end > last else int(np.searchsorted(idx, end))
-            cons = self._cons[w]
+            hi = n if end is None or end > last else int(np.searchsorted(idx, end))
             if hi > lo:
                 cons.take(cols, row0, lo, hi)
-            if end - 1 <= last:
+            if end is not None and end - 1 <= last:
                 cons.close()
             else:
                 cons.detach()
@@ -167,14 +197,11 @@ class Windows:
         self._open = still
 
     def finish(self) -> None:
-        if self._starts is None:
-            self._seal()
-        for w in self._open:
-            self._cons[w].close()
-        for w in range(self._next, len(self._cons)):
-            self._cons[w].close()
+        self._started = True
+        self._reach(math.inf)
+        for _, _, cons in self._open:
+            cons.close()
         self._open = []
-        self._next = len(self._cons)
 
 
 class Collect:
@@ -296,7 +323,9 @@ class SecondDifferenceMAD:
     """
 
     CAP_DISTINCT = 1 << 20
-    PENDING = 1 << 20
+    #: values waiting to be counted: at least this many, at most as many as already counted
+    #: (amortised: each is sorted a few times), never more than CAP_DISTINCT
+    PENDING = 1 << 16
 
     def __init__(self) -> None:
         self.rows = 0
@@ -323,7 +352,7 @@ class SecondDifferenceMAD:
             return
         self._pending.append(d2)
         self._pending_n += d2.size
-        if self._pending_n >= self.PENDING:
+        if self._pending_n >= max(self.PENDING, self._values.size):
             self._compact()
 
     def _drop(self) -> None:

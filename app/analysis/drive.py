@@ -106,35 +106,47 @@ class DriveStream:
                              "meta['period_samples'] (the compiled protocol's); analyze() and "
                              "analyze_record() find the cycles in the drive")
         self.rate = rate
-        self.starts = [int(x) for x in starts]
+        # the meta's lists are read where needed, never copied (a long run has many cycles)
+        self.starts: list[int] = starts
+        self.n_cycles = len(starts)
         self.period = period = int(period)
         self.drive_hz = rate / period
         # Ringing of interest lies well above the drive: at least 5 drive harmonics up.
         self.f_min_hz = max(5.0 * self.drive_hz, 20.0)
         self.noise = SecondDifferenceMAD()
-        if kind == "square":
-            self.rise_starts = [int(x) for x in meta.get("rise_starts", self.starts)]
-            self.fall_starts = [int(x) for x in meta.get("fall_starts",
-                                                          [s + period // 2 for s in self.starts])]
-            self.edge = int(meta.get("edge_samples", 1))
-        else:
-            self.peaks = [int(x) for x in meta.get("peak_indices",
-                                                    [s + period // 2 for s in self.starts])]
+        self._rise_starts = meta.get("rise_starts")
+        self._fall_starts = meta.get("fall_starts")
+        self._peaks = meta.get("peak_indices")
+        self.edge = int(meta.get("edge_samples", 1))
         # per complete cycle
         self._k, self._amp, self._p2p = Grow(np.int64), Grow(), Grow()
         self._rise, self._fall, self._mirror = Grow(), Grow(), Grow()
         self._has_rise, self._has_fall, self._has_mirror = Grow(bool), Grow(bool), Grow(bool)
-        self._first_incomplete = len(self.starts)
+        self._first_incomplete = self.n_cycles
         # per ringing edge: the cycle it belongs to, and what decides it at the end
         self._ek, self._ef, self._eamp, self._eh = Grow(np.int64), Grow(), Grow(), Grow()
         self._epk, self._epn = Grow(), Grow(np.int64)
         cols = ("displacement_um",)
-        for k, s in enumerate(self.starts):
-            core.windows.add(s, s + period, Collect(cols, partial(self._cycle, k)))
-            if kind == "triangle" and k + 1 < len(self.starts):
-                # the ringing after the bottom vertex, up to the next cycle's top
-                core.windows.add(s + period, self.peaks[k + 1],
-                                 Collect(cols, partial(self._cross_edge, k)))
+        core.windows.add_group(self.n_cycles, self.start, lambda k: self.start(k) + period,
+                               lambda k: Collect(cols, partial(self._cycle, k)))
+        if kind == "triangle":
+            # the ringing after each bottom vertex, up to the next cycle's top
+            core.windows.add_group(self.n_cycles - 1, lambda k: self.start(k) + period,
+                                   lambda k: self.peak(k + 1),
+                                   lambda k: Collect(cols, partial(self._cross_edge, k)))
+
+    def start(self, k: int) -> int:
+        return int(self.starts[k])
+
+    def rise_start(self, k: int) -> int:
+        return self.start(k) if self._rise_starts is None else int(self._rise_starts[k])
+
+    def fall_start(self, k: int) -> int:
+        return (self.start(k) + self.period // 2 if self._fall_starts is None
+                else int(self._fall_starts[k]))
+
+    def peak(self, k: int) -> int:
+        return self.start(k) + self.period // 2 if self._peaks is None else int(self._peaks[k])
 
     def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None:
         self.noise.feed(cols["displacement_um"])
@@ -147,13 +159,13 @@ class DriveStream:
             return
         if k > self._first_incomplete:
             return  # after an incomplete cycle: not analysed
-        rate, s = self.rate, self.starts[k]
+        rate, s = self.rate, self.start(k)
         cyc = arrays["displacement_um"]
         p2p = float(np.ptp(cyc))
         t = np.arange(cyc.size) / rate
         mirror: float | None = None
         if self.kind == "square":
-            r0, f0 = self.rise_starts[k] - s, self.fall_starts[k] - s
+            r0, f0 = self.rise_start(k) - s, self.fall_start(k) - s
             high_tail = cyc[r0 + int(0.7 * (f0 - r0)):f0]
             low_tail = cyc[f0 + int(0.7 * (cyc.size - f0)):]
             lo, hi = float(np.mean(low_tail)), float(np.mean(high_tail))
@@ -161,7 +173,7 @@ class DriveStream:
             self._edge(k, cyc[f0 + self.edge:])
             rise_seg, fall_seg = slice(r0, f0), slice(f0, cyc.size)
         else:
-            p = self.peaks[k] - s
+            p = self.peak(k) - s
             lo, hi = float(np.min(cyc)), float(np.max(cyc))
             self._edge(k, cyc[p + 1:])
             rise_seg, fall_seg = slice(0, p + 1), slice(p + 1, cyc.size)
@@ -190,11 +202,11 @@ class DriveStream:
                 fall_time = f10 - f90
         for g, v in ((self._k, k), (self._amp, hi - lo), (self._p2p, p2p)):
             g.append(v)
-        for g, has, x in ((self._rise, self._has_rise, rise_time),
-                          (self._fall, self._has_fall, fall_time),
-                          (self._mirror, self._has_mirror, mirror)):
-            g.append(math.nan if x is None else x)
-            has.append(x is not None)
+        for g, has, val in ((self._rise, self._has_rise, rise_time),
+                            (self._fall, self._has_fall, fall_time),
+                            (self._mirror, self._has_mirror, mirror)):
+            g.append(math.nan if val is None else val)
+            has.append(val is not None)
 
     def _cross_edge(self, k: int, arrays: dict[str, np.ndarray], count: int,
                     row0: int | None) -> None:

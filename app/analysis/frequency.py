@@ -200,10 +200,15 @@ class SweepStream:
             if not meta.get("steps"):
                 raise ValueError("stepped sweep analysis needs meta['steps']")
             self._points: dict[int, tuple[float, complex, float, dict[str, complex]]] = {}
-            for i, st in enumerate(meta["steps"]):
-                f = float(st["frequency_hz"])
-                core.windows.add(int(st.get("measure_start", st["start"])), int(st["end"]),
-                                 _LockInWindow(f, rate, partial(self._step, i, f)))
+            steps = meta["steps"]
+
+            def open_(i: int) -> _LockInWindow:
+                f = float(steps[i]["frequency_hz"])
+                return _LockInWindow(f, rate, partial(self._step, i, f))
+
+            core.windows.add_group(len(steps),
+                                   lambda i: int(steps[i].get("measure_start", steps[i]["start"])),
+                                   lambda i: int(steps[i]["end"]), open_)
             return
         starts = [int(s) for s in meta.get("sweep_starts", [0])]
         n_sweep = int(meta.get("sweep_samples") or 0) or None  # None: to the end of the run
@@ -215,8 +220,9 @@ class SweepStream:
         self.nperseg0 = 1 << int(round(math.log2(rate / resolution_hz)))
         self.welch: WelchAverager | None = None
         self.sweeps_recorded = 0
-        for s in starts:
-            core.windows.add(s, None if n_sweep is None else s + n_sweep, _WelchWindow(self))
+        core.windows.add_group(len(starts), lambda i: starts[i],
+                               lambda i: None if n_sweep is None else starts[i] + n_sweep,
+                               lambda i: _WelchWindow(self))
 
     def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None: ...
 

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.analysis.accumulate import Collect
+from app.analysis.accumulate import Collect, Grow
 from app.analysis.signals import VOLTAGE_CHANNELS
 
 if TYPE_CHECKING:
@@ -114,12 +114,24 @@ class StaircaseStream:
                              "the drive")
         self.source = str(meta.get("step_source", "protocol"))
         self._meta_steps = steps_meta
-        self._done: dict[int, dict[str, Any]] = {}
+        sf = self.settled_fraction
+        # per recorded dwell: its step, settled mean, std, rows and each voltage channel's mean
+        self._i, self._mean, self._std, self._rows = Grow(np.int64), Grow(), Grow(), Grow(np.int64)
+        self._volts = {name: Grow() for name in VOLTAGE_CHANNELS}
         cols = ("displacement_um", *VOLTAGE_CHANNELS)
-        for i, st in enumerate(steps_meta):
-            a, b = int(st.get("hold_start", st["start"])), int(st["end"])
-            keep = max(2, int(round(self.settled_fraction * max(0, b - a))))
-            core.windows.add(a, b, Collect(cols, partial(self._dwell, i), keep_last=keep))
+
+        def hold(i: int) -> int:
+            st = steps_meta[i]
+            return int(st.get("hold_start", st["start"]))
+
+        def end(i: int) -> int:
+            return int(steps_meta[i]["end"])
+
+        def open_(i: int) -> Collect:
+            keep = max(2, int(round(sf * max(0, end(i) - hold(i)))))
+            return Collect(cols, partial(self._dwell, i), keep_last=keep)
+
+        core.windows.add_group(len(steps_meta), hold, end, open_)
 
     def block(self, idx: np.ndarray, row0: int, cols: dict[str, np.ndarray]) -> None: ...
 
@@ -128,27 +140,28 @@ class StaircaseStream:
             return  # not recorded (an aborted run)
         k = max(2, int(round(self.settled_fraction * count)))
         seg = arrays["displacement_um"][-k:]
-        self._done[i] = {
-            "voltage_v": {name: float(np.mean(arrays[name][-k:]))
-                          for name in VOLTAGE_CHANNELS if name in arrays},
-            "mean_um": float(np.mean(seg)),
-            "std_um": float(np.std(seg)),
-            "settled_rows": int(seg.size),
-        }
+        self._i.append(i)
+        self._mean.append(float(np.mean(seg)))
+        self._std.append(float(np.std(seg)))
+        self._rows.append(int(seg.size))
+        for name, g in self._volts.items():
+            g.append(float(np.mean(arrays[name][-k:])) if name in arrays else math.nan)
 
     def finish(self, core: StreamingAnalysis, meta: dict[str, Any], vname: str,
                reread: Any) -> dict[str, Any]:
         steps: list[dict[str, Any]] = []
-        for i in sorted(self._done):
-            st, d = self._meta_steps[i], self._done[i]
+        order = np.argsort(self._i.values, kind="stable")
+        volts = self._volts[vname].values
+        for j in order.tolist():
+            st = self._meta_steps[int(self._i.values[j])]
             steps.append({
                 "level_v": float(st["level_v"]),
                 "direction": str(st.get("direction", "up")),
                 "repeat": int(st.get("repeat", 0)),
-                "voltage_v": d["voltage_v"][vname],
-                "mean_um": d["mean_um"],
-                "std_um": d["std_um"],
-                "settled_rows": d["settled_rows"],
+                "voltage_v": float(volts[j]),
+                "mean_um": float(self._mean.values[j]),
+                "std_um": float(self._std.values[j]),
+                "settled_rows": int(self._rows.values[j]),
             })
         return staircase_results(steps, vname, self.source)
 

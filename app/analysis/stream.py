@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from app.analysis.accumulate import Windows, held_array_bytes
+from app.analysis.accumulate import Windows, held_bytes
 from app.analysis.drive import DriveStream, complete_drive_meta
 from app.analysis.frequency import SineStream, SweepStream
 from app.analysis.prediction import model_prediction
@@ -66,9 +66,11 @@ class StreamingAnalysis:
 
     kind: staircase, square, triangle, sine or sweep. meta: the analysis meta known before the
     run (the compiled protocol's metadata with sample_rate_hz: steps, cycle_starts,
-    period_samples, sweep_starts ...; see app.analysis). The windows are set up from it, so
-    it must be given here; a meta given to result() adds what is known only at the end
-    (events, detector_events, offset_mm, preload_n, stage_config ...).
+    period_samples, sweep_starts ...; see app.analysis). The windows are set up from it; a
+    meta given to result() adds what is known only at the end (events, detector_events,
+    offset_mm, preload_n, stage_config ...) and may repeat, not change, the set-up keys.
+    Without meta (StreamingAnalysis(kind)) nothing can be set up: the blocks are kept and
+    analysed at result(meta), in memory that grows with the run — give the meta to stream.
 
     feed(block): a mapping of 1-D columns of equal length, in run order: displacement_um, one
     or both of amplifier_v / command_v (every block the same), optionally sample_index
@@ -81,9 +83,14 @@ class StreamingAnalysis:
     triangle's noise estimate; the error says so).
     """
 
-    def __init__(self, kind: str, meta: Mapping[str, Any]) -> None:
+    def __init__(self, kind: str, meta: Mapping[str, Any] | None = None) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"analysis: protocol kind {kind!r} is not one of {', '.join(KINDS)}")
         self.kind = kind
-        self.meta = dict(meta)
+        #: Without a meta up front the blocks are kept until result(meta) (memory grows with
+        #: the run, as an in-memory analysis): give the meta here to stream.
+        self._deferred: list[dict[str, np.ndarray]] | None = [] if meta is None else None
+        self.meta = dict(meta or {})
         self.windows = Windows()
         self.rows = 0
         self._last_index: int | None = None
@@ -96,7 +103,7 @@ class StreamingAnalysis:
         self._sep_rows = 0
         self._sep_last = False
         self._closed = False
-        self._impl = _impl(kind, self, self.meta)
+        self._impl = None if self._deferred is not None else _impl(kind, self, self.meta)
 
     # -- feeding ------------------------------------------------------------------------------
 
@@ -104,6 +111,9 @@ class StreamingAnalysis:
         """Analyse the next block of rows (see the class docstring)."""
         if self._closed:
             raise RuntimeError("streaming analysis: feed() after result()")
+        if self._deferred is not None:
+            self._deferred.append({k: np.array(v) for k, v in block.items() if k in COLUMNS})
+            return
         if "displacement_um" not in block:
             raise ValueError(f"data has no displacement_um (channels: {sorted(block)})")
         disp = np.asarray(block["displacement_um"], dtype=np.float64)
@@ -161,6 +171,7 @@ class StreamingAnalysis:
                                                                            self._sep_last)
             self._sep_last = bool(s[-1])
             self._sep_rows += s.size
+        assert self._impl is not None
         self._impl.block(idx, row0, cols)
         self.windows.feed(idx, row0, cols)
         self.rows += idx.size
@@ -184,8 +195,8 @@ class StreamingAnalysis:
         return choose_voltage_channel(stats)
 
     def held_bytes(self) -> int:
-        """Bytes of numpy arrays the analysis holds now (its memory, but for Python objects)."""
-        return held_array_bytes(self)
+        """Bytes the analysis holds now (arrays and Python objects, the meta included)."""
+        return held_bytes(self)
 
     def _final_meta(self, late: Mapping[str, Any] | None) -> dict[str, Any]:
         if not late:
@@ -200,6 +211,15 @@ class StreamingAnalysis:
     def result(self, meta: Mapping[str, Any] | None = None, reread: Reread | None = None
                ) -> dict[str, Any]:
         """The run's results (see the class docstring); ends the stream."""
+        if self._deferred is not None:  # no meta up front: the whole run, analysed now
+            held, self._deferred = self._deferred, None
+            self._closed = True
+            keys = list(held[0]) if held else ["displacement_um", *VOLTAGE_CHANNELS]
+            data = {k: np.concatenate([b[k] for b in held]) if held else np.zeros(0)
+                    for k in keys}
+            return analyze_stream(self.kind, data, dict(meta or {}))
+        if self._impl is None:
+            raise RuntimeError("streaming analysis: result() called twice on a deferred stream")
         if not self._closed:
             self.windows.finish()
             self._closed = True

@@ -21,13 +21,15 @@ import numpy as np
 from app.protocols import CompiledProtocol
 from app.run.sinks import RunContext, SinkSet
 from app.run.types import Block, Stop
-from drivers.errors import StreamError
+from drivers.errors import StreamError, StreamStalled
 from drivers.interfaces import AcquisitionConfig, AiBlock
 
 log = logging.getLogger(__name__)
 
 #: Blocks a DAQ may play ahead of the reader (the twin's fast-pace credit window is 16).
 RUN_AHEAD_BLOCKS = 24
+#: Longest single wait for a block, s: the loop reports progress (the lease) between waits.
+READ_SLICE_S = 0.1
 
 
 class AcquisitionLoop:
@@ -208,11 +210,27 @@ class AcquisitionLoop:
                            + (f": {st.detail}" if st.detail else ""))
 
     def _read(self) -> AiBlock | None:
-        try:
-            return self.s.daq.read_block(timeout_s=self.eng.stall_timeout_s)
-        except StreamError as exc:
-            raise Stop("aborted", f"stream stalled or broken at t = {self.acquired / self.rate:.3f}"
-                       f" s: {exc.message}") from None
+        """The next block, waiting up to stall_timeout_s in slices of READ_SLICE_S.
+
+        Between slices the loop reports progress, so a slow stream (a low sample rate, a long
+        block) keeps the lease while a frozen loop does not (drivers.interfaces.ProgressWatched).
+        """
+        deadline = self.eng.clock() + self.eng.stall_timeout_s
+        while True:
+            wait_s = min(READ_SLICE_S, max(0.0, deadline - self.eng.clock()))
+            try:
+                return self.s.daq.read_block(timeout_s=wait_s)
+            except StreamStalled as exc:
+                if self.eng.clock() < deadline:
+                    self.report_progress()
+                    self._poll_control()
+                    continue
+                raise Stop("aborted", f"stream stalled at t = {self.acquired / self.rate:.3f} s: "
+                           f"no block within {self.eng.stall_timeout_s:g} s ({exc.message})"
+                           ) from None
+            except StreamError as exc:
+                raise Stop("aborted", f"stream stalled or broken at t = "
+                           f"{self.acquired / self.rate:.3f} s: {exc.message}") from None
 
     def _hold_paused(self) -> None:
         """Played up to a segment boundary: hold there until resume or abort.

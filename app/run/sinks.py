@@ -100,7 +100,7 @@ class SinkSet:
             fn()
         except Stop:
             raise
-        except Exception as exc:  # another module: cut off, reported, never silent
+        except BaseException as exc:  # another module (or an interrupt in it): cut off, reported
             self._fault(sink, where, exc)
             if sink.required:
                 raise SinkFailed(sink.name, where, exc) from exc
@@ -123,7 +123,7 @@ class SinkSet:
                     s.finish(self.ctx)
                 elif hasattr(s, "summarise"):  # cut off: what it found up to its fault
                     s.summarise(self.ctx)
-            except Exception as exc:  # reported; finishing goes on
+            except BaseException as exc:  # reported; finishing goes on
                 self._fault(s, "finish", exc)
 
     def get(self, name: str) -> Any | None:

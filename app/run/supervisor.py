@@ -56,7 +56,8 @@ class LatchFile:
 
     def read(self) -> str | None:
         try:
-            return self.path.read_text(encoding="utf-8").strip() or "emergency stop"
+            text = self.path.read_text(encoding="utf-8").strip()
+            return text.splitlines()[0] if text else "emergency stop"  # the reason line
         except FileNotFoundError:
             return None
         except OSError as exc:  # unreadable: treat as latched, and say why
@@ -93,6 +94,8 @@ class Supervisor:
         self._withdrawn = False  # the lease was withdrawn so the rig's watchdog trips
         #: the last safe_state's timing and outcome (benchmarks/safe_state.py reads it)
         self.last_safe_state: dict[str, Any] = {}
+        #: safe-state steps that failed and were retried, one line each (the run reports them)
+        self.retried: list[str] = []
 
     # -- the latch ------------------------------------------------------------------------------
 
@@ -167,6 +170,7 @@ class Supervisor:
         what was done instead (for the run's reason).
         """
         t0 = time.monotonic()
+        self.retried = []
         s = self.session
         if last_pzt_v is None:
             last_pzt_v = s.limits().pzt_max_v
@@ -181,11 +185,13 @@ class Supervisor:
                 break
             except DeviceError as exc:
                 daq_error = exc.message
+                self.retried.append(f"safe stop attempt {attempt + 1} failed: {exc.message}")
                 log.error("safe stop failed (attempt %d): %s", attempt + 1, exc)
                 if isinstance(exc, NotConnected | DeviceTimeout):
                     break  # gone: the watchdog's turn (below)
             except BaseException as exc:  # a broken driver (or an interrupt) must not stop it
                 daq_error = f"{type(exc).__name__}: {exc}"
+                self.retried.append(f"safe stop attempt {attempt + 1} failed: {daq_error}")
                 log.exception("safe stop failed (attempt %d)", attempt + 1)
         if daq_error is not None:
             # The DAQ would not ramp: stop renewing the lease, so the rig's own watchdog ramps
@@ -224,9 +230,13 @@ class Supervisor:
             except DeviceError as exc:
                 log.error("amplifier disable failed (attempt %d): %s", attempt + 1, exc)
                 note = f"amplifier not disabled ({exc.message})"
+                self.retried.append(f"amplifier disable attempt {attempt + 1} failed: "
+                                    f"{exc.message}")
             except BaseException as exc:  # reported in the reason; the safe state goes on
                 log.exception("amplifier disable failed (attempt %d)", attempt + 1)
                 note = f"amplifier not disabled ({type(exc).__name__}: {exc})"
+                self.retried.append(f"amplifier disable attempt {attempt + 1} failed: "
+                                    f"{type(exc).__name__}: {exc}")
         if note:
             return note
         try:

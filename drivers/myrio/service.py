@@ -38,8 +38,8 @@ built around the simulated rig), so this is a small loop of its own with the sam
   socket closed (linger 0) and the context terminated, exit status 2, no traceback.
 
 The backend is any `Daq` whose blocks report the AO played (`AiBlock.ao_v`); on the myRIO it is
-`FpgaDaq`. Tests serve `FpgaDaq` over a fake nifpga
-Session (tests/drivers/test_myrio_service.py): no myRIO is here.
+`FpgaDaq`. Tests serve `FpgaDaq` over a fake nifpga Session (tests/drivers/test_myrio_service.py):
+no myRIO is here.
 """
 
 from __future__ import annotations

@@ -343,8 +343,9 @@ class ScriptedDetector:
 class SimpleAnalysis:
     """A stand-in streaming analysis: the largest displacement and the number of samples."""
 
-    def __init__(self, kind: str) -> None:
+    def __init__(self, kind: str, meta: dict[str, Any] | None = None) -> None:
         self.kind = kind
+        self.meta_up_front = meta or {}
         self.max_um = -np.inf
         self.n = 0
         self.meta_seen: dict[str, Any] = {}

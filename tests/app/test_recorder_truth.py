@@ -272,7 +272,7 @@ def test_the_report_draws_only_known_separations(tmp_path: Path,
     def spy(fig: Figure, path: Path) -> Path:
         for ax in fig.axes:
             for line in ax.get_lines():
-                drawn.append((str(line.get_label()), len(line.get_xdata())))
+                drawn.append((str(line.get_label()), int(np.size(line.get_xdata()))))
         return save(fig, path)
 
     monkeypatch.setattr(report_mod, "_save", spy)

@@ -98,8 +98,8 @@ def test_separation_at_low_preload_and_none_at_10_n(session, tmp_path: Path, pro
     low = _run(session, tmp_path, proto, 0.0, 0.0)
     enough = _run(session, tmp_path, proto, 0.0, 10.0)
     # the ground truth, for the failure message only (the detector never sees it)
-    truth = {name: float(np.mean(read_run(r.file).sim["contact"]))
-             for name, r in (("0 N", low), ("10 N", enough))}
+    contact = {name: read_run(r.file).sim["contact"] for name, r in (("0 N", low), ("10 N", enough))}
+    truth = {name: float(np.mean(c[c >= 0] == 1)) for name, c in contact.items()}  # known rows
     assert _separated(low) >= 1, (f"no separation flagged at 0 N ({low.status}: "
                                   f"{low.abort_reason}); true contact fraction {truth}")
     assert enough.status == "complete", enough.abort_reason

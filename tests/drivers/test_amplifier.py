@@ -99,7 +99,8 @@ def test_silent_amplifier_times_out() -> None:
             amp.connect()
 
 
-def test_thorlabs_only_mode_uses_only_thorlabs_commands_and_refuses_disable() -> None:
+def test_thorlabs_only_mode_uses_only_thorlabs_commands() -> None:
+    """(Its E-stop, which zeroes the output instead of disabling it: test_amplifier_estop.py.)"""
     script = [CONNECT[0], CONNECT[1], (b"xvoltage?\r", b"*[   0.0]\r"),
               (b"xmin?\r", b"*[ -30.0]\r"), (b"xmax?\r", b"*[ 150.0]\r")]
     with expected_protocol(script) as port:
@@ -108,9 +109,6 @@ def test_thorlabs_only_mode_uses_only_thorlabs_commands_and_refuses_disable() ->
         st_ = amp.state()
         assert (st_.output_low_v, st_.output_high_v, st_.gain_v_per_v) == (-30.0, 150.0, 20.0)
         assert "Thorlabs command set only" in st_.detail
-        with pytest.raises(DeviceError, match="front panel") as e:
-            amp.disable()
-        assert e.value.code == "unsupported"
 
 
 def test_slew_limit_is_current_over_capacitance() -> None:

@@ -70,8 +70,9 @@ SITES: list[tuple[str, str, tuple[int, ...]]] = [
     ("analysis", "result", (1,)),
     ("truth", "contact", (2, 8, 16)),
 ]
-#: Seeded extra injections beyond one per protocol × site × call (another exception type).
-EXTRA = 40
+#: Seeded extra injections beyond one per protocol × site × call: a first call again, with
+#: another exception type.
+EXTRA = 70
 #: Sinks whose failure the run survives (cut off and reported); the rest stop the run.
 SURVIVABLE = {"live", "analysis", "truth", "detector"}
 #: What an injection raises (cycled with a seed): another module's bugs, a full disk, a
@@ -107,8 +108,9 @@ def injections(seed: int = 0) -> list[Injection]:
         for site, method, calls in SITES:
             for nth in calls:
                 out.append(Injection(proto, site, method, nth, rnd.randrange(len(EXCEPTIONS))))
+    firsts = [i for i in out if i.nth == 1 and (i.site, i.method) != ("daq", "status")]
     for _ in range(EXTRA):
-        base = rnd.choice(out)
+        base = rnd.choice(firsts)
         out.append(Injection(base.protocol, base.site, base.method, base.nth,
                              (base.exc + 1 + rnd.randrange(len(EXCEPTIONS) - 1)) % len(EXCEPTIONS)))
     return out
@@ -227,6 +229,8 @@ class ChaosRig:
         self.rig = start_rig(self.cfg)
         self.session: RigSession = connect_devices(self.cfg, sim_control=True)
         self.watcher = AoWatcher(self.cfg)
+        #: detector warm-ups done (per rate), shared by the engines made here: one per run
+        self.warmed: set[float] = set()
 
     def close(self) -> None:
         self.watcher.close()
@@ -266,8 +270,8 @@ class ChaosRig:
         elif inj.site == "analysis":
             from app.engine import _default_analysis_factory
 
-            def analysis_factory(kind: str) -> Any:
-                a = _default_analysis_factory(kind)
+            def analysis_factory(kind: str, meta: dict[str, Any]) -> Any:
+                a = _default_analysis_factory(kind, meta)
                 trig.patch(a, inj.method)
                 return a
             engine_kw["analysis_factory"] = analysis_factory
@@ -275,6 +279,7 @@ class ChaosRig:
         if inj.site == "live":
             subscribers.append(trig.wrap(lambda b: None))
         engine = RunEngine(s, self.out_dir, **engine_kw)
+        engine._warmed_rates = self.warmed  # the compiled detector is warm after the first
         before = {t.ident for t in threading.enumerate()}
         self.watcher.start()
         try:

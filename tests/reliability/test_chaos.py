@@ -30,8 +30,6 @@ def test_every_injected_fault_ends_at_0_v_with_a_truthful_record(tmp_path: Path)
     finally:
         rig.close()
     fired = [o for o in outcomes if o.fired]
-    assert len(fired) >= 200, f"only {len(fired)} of {len(outcomes)} injections fired"
-    assert {o.injection.protocol for o in fired} == {"staircase", "square", "triangle", "sweep"}
     problems: list[str] = []
     for o in outcomes:
         inj = o.injection
@@ -64,3 +62,5 @@ def test_every_injected_fault_ends_at_0_v_with_a_truthful_record(tmp_path: Path)
         elif o.status != "aborted" or o.record_status not in ("aborted", "incomplete"):
             problems.append(f"{what}: a stopped run must be aborted")
     assert not problems, "\n".join(problems[:40])
+    assert len(fired) >= 200, f"only {len(fired)} of {len(outcomes)} injections fired"
+    assert {o.injection.protocol for o in fired} == {"staircase", "square", "triangle", "sweep"}

@@ -65,7 +65,8 @@ def _samples_in(path: Path) -> int:
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-def test_sigint_to_stagelab_run_aborts_and_records(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_to_stagelab_run_aborts_and_records(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "runs"
     proc = subprocess.Popen(
         [*STAGELAB, "run", "square", "--sim", "--sim-preload-n", "10", "--out", str(out),
@@ -83,7 +84,7 @@ def test_sigint_to_stagelab_run_aborts_and_records(tmp_path: Path) -> None:
         assert proc.poll() is None, f"stagelab run ended early: {proc.communicate()}"
         assert files, "no record appeared within 90 s"
         t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=60.0)
         stop_s = time.monotonic() - t0
     finally:
@@ -93,13 +94,16 @@ def test_sigint_to_stagelab_run_aborts_and_records(tmp_path: Path) -> None:
     assert proc.returncode == 1, (proc.returncode, stderr[-2000:])
     runs = json.loads(stdout)["runs"]
     assert runs[0]["status"] == "aborted", runs
-    assert "SIGINT" in runs[0]["abort_reason"], runs
+    assert sig.name in runs[0]["abort_reason"], runs
+    assert runs[0]["record_status"] == "aborted", runs
     record = read_run(runs[0]["file"])
     assert record.status == "aborted"
-    assert "SIGINT" in str(record.attrs.get("abort_reason", ""))
+    assert sig.name in str(record.attrs.get("abort_reason", ""))
+    assert "Traceback" not in stderr
     cmd = record.data["command_v"]
     assert cmd.size > 0 and abs(float(cmd[-1])) <= 1.0, f"last recorded command {cmd[-1]} V"
-    _figure({"figure": "estop_cli", "sigint_to_exit_s": stop_s, "last_command_v": float(cmd[-1])})
+    _figure({"figure": f"estop_cli_{sig.name}", "signal_to_exit_s": stop_s,
+             "last_command_v": float(cmd[-1])})
 
 
 # ------------------------------------------------------------------------------------------------

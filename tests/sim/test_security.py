@@ -43,9 +43,10 @@ def test_only_allowed_client_keys_get_in(tmp_path: Path) -> None:
                                                  "allowed_clients": ["client"]}})
     with ThreadedRig(cfg, "fast", plant_factory=linear_factory) as tr:
         good = CurveClientKeys.from_config(cfg)
-        with TwinDaq(tr.endpoints, cfg, curve=good, timeout_s=2.0) as daq:
-            daq.write_ao_v("ao0", 1.0)
-            assert daq.status().ao_v["ao0"] == pytest.approx(1.0, abs=0.002)
+        owner = TwinDaq(tr.endpoints, cfg, curve=good, timeout_s=2.0)
+        owner.connect()  # holds the lease (heartbeat) while the intruders try
+        owner.write_ao_v("ao0", 1.0)
+        assert owner.status().ao_v["ao0"] == pytest.approx(1.0, abs=0.002)
         intruder = CurveClientKeys.from_files(tmp_path, client="intruder")
         for keys in (intruder, None):
             daq = TwinDaq(tr.endpoints, cfg, curve=keys, timeout_s=0.5)
@@ -53,3 +54,5 @@ def test_only_allowed_client_keys_get_in(tmp_path: Path) -> None:
                 daq.connect()
             daq.abandon()
         assert tr.rig.ao_v()["ao0"] == pytest.approx(1.0, abs=0.002)  # nobody else commanded
+        owner.close()  # and closing ramps the output to 0 V first
+        assert tr.rig.ao_v()["ao0"] == pytest.approx(0.0, abs=0.002)

@@ -18,7 +18,7 @@ from app.tui.app import ConsoleApp
 from app.tui.screens import OperatorStepScreen
 
 from .conftest import choose as _choose
-from .conftest import run_async, wait_for
+from .conftest import run_async, text_of, wait_for
 from .conftest import text_of as _text
 
 pytestmark = pytest.mark.timeout(120)
@@ -169,3 +169,32 @@ async def test_campaign_operator_steps_are_confirm_dialogs(
         assert [e.protocol for e in app.history] == ["mini-stair"]
         assert app.history[-1].status == "complete", app.history[-1].abort_reason
         assert app.backend.session.sim_control.state()["preload_n"] == 8.0
+
+
+@run_async
+async def test_emergency_stop_latches_until_the_operator_re_arms(
+        make_sim_app: Callable[[], ConsoleApp]) -> None:
+    """F12 latches: F5 then starts nothing and the amplifier stays off; Ctrl+R re-arms, and the
+    next F5 runs (and enables the amplifier itself)."""
+    app = make_sim_app()
+    amp = app.backend.session.amplifier
+    engine = app.backend.engine
+    async with app.run_test(size=(100, 30)) as pilot:
+        await _choose(app, pilot, "staircase", dwell_s="0.02", step_v="50", v_max_v="100")
+        await pilot.press("f12")
+        await wait_for(pilot, lambda: app.backend.latched is not None, timeout_s=10,
+                       what="the latch")
+        await wait_for(pilot, lambda: not amp.state().enabled, timeout_s=10, what="amp off")
+        runs_before = len(app.history)
+        await pilot.press("f5")
+        await pilot.pause(0.5)
+        assert not engine.busy and not app.run_active, "a run started while latched"
+        assert len(app.history) == runs_before
+        assert not amp.state().enabled, "the amplifier was enabled while latched"
+        assert "LATCHED" in text_of(app, "#sep-banner")
+        await pilot.press("ctrl+r")
+        await wait_for(pilot, lambda: app.backend.latched is None, timeout_s=10, what="re-arm")
+        await pilot.press("f5")
+        await wait_for(pilot, lambda: len(app.history) > runs_before, timeout_s=60,
+                       what="the run after re-arming")
+        assert app.history[-1].status == "complete", app.history[-1]
