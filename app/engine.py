@@ -641,7 +641,8 @@ class RunHandle:
             ctx.status, ctx.reason, ctx.truth = status, reason, truth
             sinkset.finish(skip=("recorder",))
             results: dict[str, Any] = {"status": status, "samples": int(loop.acquired),
-                                       "gap_samples": loop.gap_samples}
+                                       "gap_samples": loop.gap_samples,
+                                       "max_progress_gap_s": round(sup.max_progress_gap_s, 4)}
             results.update(ctx.results)
             results.setdefault("detected_separations", 0)
             if ctx.faults:
@@ -737,8 +738,8 @@ class RunHandle:
             return "incomplete", f"record left incomplete: {describe(exc)}"
         file_status = getattr(done, "status", rec_status)
         if file_status != rec_status:
-            err = getattr(done, "write_error", None)
-            return str(file_status), f"record left {file_status}" + (f": {err}" if err else "")
+            # the write error itself is already in the reason (the recorder sink's failure)
+            return str(file_status), f"record left {file_status}"
         return rec_status, ""
 
     def _warm_detector(self, rate_hz: float, context: dict[str, Any]) -> None:

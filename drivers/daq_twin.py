@@ -10,6 +10,7 @@ touches the request socket.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import itertools
 import logging
@@ -17,6 +18,7 @@ import math
 import secrets
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -145,6 +147,8 @@ class TwinLink:
         #: called within this many seconds; None = free-running. Heartbeats withheld so far.
         self.progress_timeout_s: float | None = None
         self.last_progress = 0.0
+        #: monotonic start of the holder's command now waiting on the rig (None: none)
+        self._holder_request_since: float | None = None
         self.heartbeats_withheld = 0
 
     def socket(self) -> zmq.Socket[Any]:
@@ -207,7 +211,7 @@ class TwinLink:
         wait_s = self.timeout_s if timeout_s is None else timeout_s
         if self.link_lost:  # the heartbeat says the rig is gone: fail fast
             wait_s = min(wait_s, LOST_LINK_TIMEOUT_S)
-        with self._lock:
+        with self._lock, self._in_flight(as_holder):
             rid = next(self._ids)
             upd: dict[str, Any] = {"id": rid, "session": self.session if as_holder else "",
                                    "arrays": tuple(wire.array_meta(a) for a in arrs)}
@@ -284,9 +288,31 @@ class TwinLink:
         """The control loop made progress (call it once per block, or more often)."""
         self.last_progress = time.monotonic()
 
+    @contextlib.contextmanager
+    def _in_flight(self, as_holder: bool) -> Iterator[None]:
+        """Mark a holder's command as waiting on the rig (see _progress_stale)."""
+        if not as_holder:
+            yield
+            return
+        self._holder_request_since = time.monotonic()
+        try:
+            yield
+        finally:
+            self._holder_request_since = None
+            self.last_progress = max(self.last_progress, time.monotonic())
+
     def _progress_stale(self, now: float) -> bool:
+        """The loop made no progress within the window, and is not waiting on the rig.
+
+        A command of the holder's in flight (a load the rig is slow to take) is the loop
+        waiting on the rig, not a frozen loop: the heartbeats go on until its own request
+        timeout, which then fails it (DeviceTimeout) and the engine's safe stop follows.
+        """
         limit = self.progress_timeout_s
-        return limit is not None and now - self.last_progress > limit
+        if limit is None or now - self.last_progress <= limit:
+            return False
+        since = self._holder_request_since
+        return since is None or now - since > self.timeout_s
 
     def _heartbeat(self, period_s: float, miss_limit: int) -> None:
         """The heartbeat thread: any end other than stop_heartbeat() marks the link lost.

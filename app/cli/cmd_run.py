@@ -213,4 +213,5 @@ def cmd_run(args: argparse.Namespace) -> int:
             for k, v in r.results.items():
                 if isinstance(v, (int, float, str, bool)) or v is None:
                     print(f"  {k}: {v}")
-    return 0 if all(r.status == "complete" for r in results) else 1
+    return 0 if all(r.status == "complete" and r.record_status in ("complete", "")
+                    for r in results) else 1

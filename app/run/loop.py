@@ -95,7 +95,10 @@ class AcquisitionLoop:
         """Load waveform samples [start, end); marked final when loading stops there (the limit:
         the end or a pause boundary)."""
         final = self.final_aware and end >= self.limit
-        self.s.daq.load_waveform(self.ao_chunk(start, end), append=append, final=final)
+        chunk = self.ao_chunk(start, end)
+        self.report_progress()
+        self.s.daq.load_waveform(chunk, append=append, final=final)
+        self.report_progress()
         self._final_at = end if final else -1
         self.loaded = end
 
@@ -144,12 +147,15 @@ class AcquisitionLoop:
         s.daq.configure(AcquisitionConfig(
             sample_rate_hz=self.rate, ao_channels=(s.ao_channel,),
             ai_channels=tuple(s.ai_channels), block_samples=self.eng.block_samples))
+        self.report_progress()
         amp = s.amplifier.state()
         if amp.tripped:
             raise Stop("failed", f"amplifier tripped before the run: {amp.detail}")
         if not amp.enabled:
             enable_amplifier()
+        self.report_progress()
         self.sinks.start()
+        self.report_progress()
         self.h._set(state="running")
         self._start_at(0)
         while True:

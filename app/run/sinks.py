@@ -68,6 +68,12 @@ class SinkFailed(Exception):
         super().__init__(f"{sink} failed ({where}): {describe(exc)}")
 
 
+def _is_record_write_error(exc: BaseException) -> bool:
+    from app.recorder import RecordWriteError
+
+    return isinstance(exc, RecordWriteError)
+
+
 def describe(exc: BaseException) -> str:
     """One line for an exception: a device error names the device and the request."""
     device, request = getattr(exc, "device", None), getattr(exc, "request", None)
@@ -87,7 +93,10 @@ class SinkSet:
 
     def _fault(self, sink: Any, where: str, exc: BaseException) -> None:
         line = f"{sink.name} failed ({where}): {describe(exc)}"
-        log.error("%s", line, exc_info=exc)
+        # One line for the operator — a required sink's failure is the run's reason, said once
+        # at the end; the traceback for a developer (debug).
+        log.log(logging.INFO if sink.required else logging.ERROR, "%s", line)
+        log.debug("%s", line, exc_info=exc)
         self.ctx.faults.append(line)
         if sink in self.active:
             self.active.remove(sink)
@@ -104,6 +113,10 @@ class SinkSet:
             self._fault(sink, where, exc)
             if sink.required:
                 raise SinkFailed(sink.name, where, exc) from exc
+            if _is_record_write_error(exc):
+                # another sink writing into the record (the truth) hit the disk: the record is
+                # gone for the run, and the record is required
+                raise SinkFailed("recorder", f"{sink.name} {where}", exc) from exc
 
     def start(self) -> None:
         for s in list(self.active):
@@ -162,6 +175,10 @@ class RecorderSink:
     def block(self, b: Block) -> None:
         try:
             self.append(b)
+            # a write that failed for another writer of this record (the truth) shows here
+            earlier = getattr(self.rec, "write_error", None)
+            if isinstance(earlier, BaseException):
+                raise earlier
         except BaseException as exc:
             self.failed = exc
             raise

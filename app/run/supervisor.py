@@ -92,6 +92,8 @@ class Supervisor:
         self.latch_file = latch_file
         self._lock = threading.Lock()
         self._withdrawn = False  # the lease was withdrawn so the rig's watchdog trips
+        self._last_progress: float | None = None
+        self.max_progress_gap_s = 0.0
         #: the last safe_state's timing and outcome (benchmarks/safe_state.py reads it)
         self.last_safe_state: dict[str, Any] = {}
         #: safe-state steps that failed and were retried, one line each (the run reports them)
@@ -133,6 +135,10 @@ class Supervisor:
         """A run starts driving: renew the lease only from the loop's progress."""
         d = self._watched()
         self._withdrawn = False
+        self._last_progress = time.monotonic()
+        #: the longest the loop went without reporting progress this run, s (against the
+        #: lease timeout: the margin a healthy run has before the rig's watchdog would trip)
+        self.max_progress_gap_s = 0.0
         if d is not None:
             d.watch_progress(self._lease_timeout_s())
             d.progress()
@@ -146,6 +152,10 @@ class Supervisor:
                 log.warning("lease back to free-running: %s", exc)
 
     def progress(self) -> None:
+        now = time.monotonic()
+        if self._last_progress is not None:
+            self.max_progress_gap_s = max(self.max_progress_gap_s, now - self._last_progress)
+        self._last_progress = now
         d = self._watched()
         if d is not None:
             d.progress()

@@ -74,7 +74,7 @@ def test_resume_after_the_daq_reached_the_pause_boundary_completes_the_run(
         for k in range(pauses):
             assert _wait_for(lambda: handle.progress().state == "paused" or handle.done), \
                 f"pause {k + 1}: never paused"
-            assert not handle.done, "the run ended instead of pausing"
+            assert not handle.done, f"the run ended instead of pausing: {handle.wait(1)}"
             # the DAQ itself has played up to the boundary and stopped there
             st = session.daq.raw_status()
             assert not st["running"] and not st["underflow"], st
@@ -125,6 +125,12 @@ WINDOW_SCANS = 8 * BLOCK  # < the engine's lead (24 blocks ahead)
 def test_resume_after_the_boundary_on_the_myrio_service_completes_the_run(tmp_path: Path
                                                                            ) -> None:
     rig = make_fake_rig()
+    # The lease follows the engine loop's progress; this test's service, FPGA emulator and
+    # engine share one process and its GIL on a loaded 2-core machine, so it gets the 2 s
+    # watchdog the other in-process rig tests use (the 0.3 s default is for the rig).
+    rig.session.rig_config = rig.session.rig_config.model_validate(
+        {**rig.session.rig_config.model_dump(),
+         "watchdog": {"timeout_s": 2.0, "safe_state_max_s": 2.5}})
     fpga = _PacedFpga()
     fpga_daq = FpgaDaq(MyRioConfig(fifo_depth_scans=8192), rig.session.rig_config.daq,
                        hal=rig.session.rig_config.hal, nifpga_module=emulated_nifpga(fpga),
@@ -155,7 +161,9 @@ def test_resume_after_the_boundary_on_the_myrio_service_completes_the_run(tmp_pa
         handle = engine.start(proto, subscribers=[on_block])
         try:
             assert _wait_for(lambda: handle.progress().state == "paused" or handle.done)
-            assert not handle.done, "the run ended instead of pausing"
+            assert not handle.done, (f"the run ended instead of pausing: {handle.wait(1)}; "
+                                     f"withheld {daq.link.heartbeats_withheld}, misses "
+                                     f"{daq.link.heartbeat_misses}")
             st = daq.raw_status()
             assert not st["running"] and not st["underflow"], st  # held at the boundary
             handle.resume()
