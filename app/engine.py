@@ -44,7 +44,7 @@ import numpy as np
 
 from app.protocols import Campaign, CheckReport, CompiledProtocol
 from app.protocols.campaign import OperatorStep
-from app.protocols.checks import CriterionModel, check
+from app.protocols.checks import CriterionModel, check, check_compiled
 from app.rig_session import RigSession
 from app.run import simrig
 from app.run.campaign import CampaignExecutor
@@ -236,6 +236,7 @@ class RunEngine:
         self._handle: RunHandle | None = None
         self._warmed_rates: set[float] = set()
         self._lock = threading.Lock()
+        self._compiled: tuple[Any, CompiledProtocol] | None = None
 
     @classmethod
     def from_settings(cls, session: RigSession, out_dir: Path, settings: Any,
@@ -265,9 +266,34 @@ class RunEngine:
             offset_mm = self.session.offset_mm()
         except DeviceError as exc:
             log.warning("offset unknown for the checks: %s", exc)
-        return check(protocol, self.session.limits(), preload_estimate, self.criterion_model,
-                     criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
-                     offset_mm=offset_mm)
+        return self._check(protocol, preload_estimate, offset_mm)
+
+    def _check(self, protocol: Any, preload: PreloadEstimate | float | None,
+               offset_mm: float | None) -> CheckReport:
+        if isinstance(protocol, Campaign):
+            return check(protocol, self.session.limits(), preload, self.criterion_model,
+                         criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
+                         offset_mm=offset_mm)
+        try:
+            compiled = self.compile(protocol)
+        except ValueError as exc:
+            report = CheckReport(protocol=protocol.label)
+            report.add("compile", "error", str(exc))
+            return report
+        return check_compiled(compiled, protocol.drive_components(), self.session.limits(),
+                              preload, self.criterion_model,
+                              criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
+                              offset_mm=offset_mm)
+
+    def compile(self, protocol: Any) -> CompiledProtocol:
+        """Compile a protocol at its own rate, once: the checks and the run share it (a long
+        run's compiled form holds one entry per cycle; compiling it twice doubled the peak)."""
+        cached = self._compiled
+        if cached is not None and cached[0] == protocol:
+            return cached[1]
+        compiled = protocol.compile(protocol.sample_rate_hz)
+        self._compiled = (protocol, compiled)
+        return compiled
 
     # -- the latch ------------------------------------------------------------------------------
 
@@ -489,14 +515,12 @@ class RunHandle:
         except DeviceError as exc:
             preload = session.last_preload  # None: the checks warn "preload unknown"
             log.warning("no fresh preload estimate (torque tool): %s; using %s", exc, preload)
-        report = check(protocol, session.limits(), preload, eng.criterion_model,
-                       criterion_policy=eng.criterion_policy,  # type: ignore[arg-type]
-                       offset_mm=offset_mm)
+        report = eng._check(protocol, preload, offset_mm)
         if not report.ok:
             return self._refuse(name, report.summary(), report, kind)
         if self._aborting() is not None:
             return RunResult(None, name, "aborted", self._aborting() or "", check=report, kind=kind)
-        compiled = protocol.compile(protocol.sample_rate_hz)
+        compiled = eng.compile(protocol)
         gain = session.gain_v_per_v()
         ao_channel = session.ao_channel
         ao_rng = session.daq.ao_range(ao_channel)

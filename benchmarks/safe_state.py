@@ -99,21 +99,25 @@ def watchdog_path(out_dir: Path, repeats: int) -> dict[str, Any]:
 
             def freeze(b: Any, release: threading.Event = release, frozen: list[float] = frozen
                        ) -> None:
-                if b.first_sample_index >= 4000 and not frozen and b.command_v[-1] > 1.0:
+                if b.first_sample_index >= 4000 and not frozen and b.command_v.max() > 1.0:
                     frozen.append(time.monotonic())
                     release.wait(3.0)  # the loop is stuck here; the heartbeat thread lives
 
             eng = RunEngine(session, out_dir, stall_timeout_s=2.0)
             watcher.start()
-            handle = eng.start(Square(high_v=60.0, frequency_hz=5.0, cycles=8, duty=0.9,
-                                      sample_rate_hz=10_000.0, edge_s=0.002),
+            # never at 0 V while it drives (low 20 V): the first 0 V the watcher sees is the trip
+            handle = eng.start(Square(low_v=20.0, high_v=60.0, frequency_hz=5.0, cycles=8,
+                                      duty=0.9, sample_rate_hz=10_000.0, edge_s=0.002),
                                subscribers=[freeze])
             deadline = time.monotonic() + 20
             while not frozen and time.monotonic() < deadline:
                 time.sleep(0.01)
             time.sleep(1.5)
             release.set()
-            handle.wait(timeout_s=30)
+            res = handle.wait(timeout_s=30)
+            if not frozen:
+                print(f"watchdog path: the run never froze ({getattr(res, 'status', res)})",
+                      file=sys.stderr)
             watcher.stop()
             if frozen:
                 t, _ = watcher.zero_after(frozen[0])

@@ -36,6 +36,19 @@ FrequencyHz = Annotated[float, *ranged(0.1, 20_000.0, "Hz")]
 Cycles = Annotated[int, *ranged(1, 1_000_000, "cycles")]
 
 
+#: Whole cycles of a periodic drive are grouped into segments of about this long (pause/resume
+#: lands on a segment boundary): an hour of a 100 Hz square is 36 000 segments, not 360 000.
+SEGMENT_S = 0.1
+
+
+def _cycle_group_label(k: int, cycles: int, frequency_hz: float) -> str:
+    """The segment label of cycle k (0-based): cycles grouped by about SEGMENT_S."""
+    per = max(1, int(round(SEGMENT_S * frequency_hz)))
+    first = (k // per) * per
+    last = min(cycles, first + per)
+    return f"cycle {first + 1}" if last == first + 1 else f"cycles {first + 1}-{last}"
+
+
 class _DriveProtocol(ProtocolModel):
     """Fields every drive protocol has."""
 
@@ -198,7 +211,8 @@ class Square(_DriveProtocol):
         )
         cycle_starts, fall_starts = [], []
         for k in range(self.cycles):
-            start, _ = b.add(one, f"cycle {k + 1}")
+            start, _ = b.add(one, _cycle_group_label(k, self.cycles, self.frequency_hz),
+                             merge=True)
             cycle_starts.append(start)
             fall_starts.append(start + max(n_edge, n_high))
         return {
@@ -248,7 +262,8 @@ class Triangle(_DriveProtocol):
         one = np.concatenate([rise, fall])
         cycle_starts, peaks = [], []
         for k in range(self.cycles):
-            start, _ = b.add(one, f"cycle {k + 1}")
+            start, _ = b.add(one, _cycle_group_label(k, self.cycles, self.frequency_hz),
+                             merge=True)
             cycle_starts.append(start)
             peaks.append(start + n_rise - 1)
         return {
@@ -301,7 +316,7 @@ class Sine(_DriveProtocol):
             return values
 
         # Segments of about 0.1 s (whole cycles), so pause/resume lands on a cycle start.
-        per_seg = max(1, int(round(0.1 * self.frequency_hz)))
+        per_seg = max(1, int(round(SEGMENT_S * self.frequency_hz)))
         origin = b.n
         cycle_starts = [origin + int(round(k * rate / self.frequency_hz)) for k in range(self.cycles)]
         for k in range(0, self.cycles, per_seg):

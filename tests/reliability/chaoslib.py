@@ -33,14 +33,17 @@ from drivers.config import RigConfig
 from drivers.daq_twin import TwinLink
 from drivers.errors import DeviceError, DeviceFault
 
-#: The four protocols, short (0.1–0.3 s of drive at 20 kS/s).
+#: The four protocols, short (0.1–0.3 s of drive at 20 kS/s), never at 0 V while they drive
+#: (their low levels are 20 V at the PZT), so the first 0 V the watcher sees after a fault is
+#: the safe state, not the waveform passing through 0 V.
 PROTOCOLS: dict[str, Callable[[], Any]] = {
-    "staircase": lambda: Staircase(name="chaos-staircase", v_max_v=40.0, step_v=20.0,
-                                   dwell_s=0.02, step_ramp_s=0.002, sample_rate_hz=20_000.0),
-    "square": lambda: Square(name="chaos-square", high_v=60.0, frequency_hz=20.0, cycles=3,
-                             edge_s=0.002, sample_rate_hz=20_000.0),
-    "triangle": lambda: Triangle(name="chaos-triangle", high_v=60.0, frequency_hz=20.0,
-                                 cycles=3, sample_rate_hz=20_000.0),
+    "staircase": lambda: Staircase(name="chaos-staircase", v_start_v=20.0, v_max_v=60.0,
+                                   step_v=20.0, dwell_s=0.02, step_ramp_s=0.002,
+                                   sample_rate_hz=20_000.0),
+    "square": lambda: Square(name="chaos-square", low_v=20.0, high_v=60.0, frequency_hz=20.0,
+                             cycles=3, edge_s=0.002, sample_rate_hz=20_000.0),
+    "triangle": lambda: Triangle(name="chaos-triangle", low_v=20.0, high_v=60.0,
+                                 frequency_hz=20.0, cycles=3, sample_rate_hz=20_000.0),
     "sweep": lambda: Sweep(name="chaos-sweep", bias_v=20.0, amplitude_v=5.0, f_start_hz=50.0,
                            f_stop_hz=500.0, sweep_s=0.15, settle_s=0.01,
                            sample_rate_hz=20_000.0),

@@ -41,14 +41,15 @@ def test_a_frozen_loop_lets_the_watchdog_ramp_the_output(tmp_path: Path) -> None
         frozen: list[float] = []
 
         def freeze(b: Any) -> None:
-            if not frozen and b.first_sample_index >= 5000 and b.command_v[-1] > 30.0:
+            if not frozen and b.first_sample_index >= 5000 and b.command_v.max() > 30.0:
                 frozen.append(time.monotonic())
                 release.wait(4 * LEASE_S + 2.0)  # the loop is stuck; the heartbeat thread lives
 
         engine = RunEngine(session, tmp_path, stall_timeout_s=3.0)
         watcher.start()
-        handle = engine.start(Square(name="frozen", high_v=60.0, frequency_hz=2.0, duty=0.9,
-                                     cycles=6, sample_rate_hz=10_000.0, edge_s=0.002),
+        # never at 0 V while it drives (low 20 V): the first 0 V the watcher sees is the trip
+        handle = engine.start(Square(name="frozen", low_v=20.0, high_v=60.0, frequency_hz=2.0,
+                                     duty=0.9, cycles=6, sample_rate_hz=10_000.0, edge_s=0.002),
                               subscribers=[freeze])
         deadline = time.monotonic() + 30
         while not frozen and time.monotonic() < deadline:
@@ -58,7 +59,7 @@ def test_a_frozen_loop_lets_the_watchdog_ramp_the_output(tmp_path: Path) -> None
         while time.monotonic() < frozen[0] + bound_s + 0.5:
             time.sleep(0.05)
         zero_s, peak_v = watcher.zero_after(frozen[0])
-        assert peak_v > 1.0, "the output was not driven at the freeze"
+        assert peak_v > 0.5, "the output was not driven at the freeze"  # AO V (20 V PZT = 1 V)
         assert zero_s is not None and zero_s <= bound_s, (zero_s, peak_v)
         assert not handle.done  # still frozen: the rig made itself safe, not the engine
         release.set()
