@@ -2,13 +2,15 @@
 
     python benchmarks/safe_state.py [--json] [--seed N] [--per-kind K]
 
-On the simulated rig (its own process, fast pace, the linear plant: this measures the safe
-state, not the model), the chaos library (tests/reliability/chaoslib.py) injects exceptions at
+On the simulated rig (its own process, realtime pace so the ramp to 0 V takes its real
+duration, the linear plant: this measures the safe state, not the model), the chaos library (tests/reliability/chaoslib.py) injects exceptions at
 the run's call sites across the four protocols; a watcher on its own link (no lease) polls the
 DAQ twin's AO every 2 ms and the time from the raised exception to the first AO reading at 0 V is
 taken. Failure kinds: device (a DAQ, amplifier or sensor call), recorder (append, flush,
-add_event, finish), detector, live view, analysis, sim truth; faults that hit while the AO was
-already at 0 V are counted but not timed.
+add_event, finish), detector, live view, analysis, sim truth. A fault in a sink the run does
+not need (live view, analysis, sim truth, the detector when it does not stop on separation) cuts
+that sink off and the run goes on to its end: counted as `run_went_on`, not timed. Faults that
+hit while the AO was already at 0 V are counted but not timed.
 
 The baseline in the same run is the watchdog path: a control loop frozen mid-run (a live
 subscriber that blocks) with the process and its heartbeat thread alive; the lease is renewed
@@ -46,7 +48,7 @@ def _stats(values: list[float]) -> dict[str, Any]:
 
 
 def faults(out_dir: Path, seed: int, per_kind: int) -> dict[str, Any]:
-    from chaoslib import ChaosRig, injections
+    from chaoslib import SURVIVABLE, ChaosRig, injections
 
     pool = injections(seed)
     rnd = random.Random(seed)
@@ -54,9 +56,11 @@ def faults(out_dir: Path, seed: int, per_kind: int) -> dict[str, Any]:
     for kind in sorted(set(KINDS.values())):
         of_kind = [i for i in pool if KINDS[i.site] == kind]
         chosen.extend(rnd.sample(of_kind, min(per_kind, len(of_kind))))
-    rig = ChaosRig(out_dir)
+    # realtime pace: the ramp to 0 V takes its real duration at the twin, as on the rig
+    rig = ChaosRig(out_dir, pace="realtime")
     times: dict[str, list[float]] = {k: [] for k in set(KINDS.values())}
     fired: dict[str, int] = dict.fromkeys(times, 0)
+    went_on: dict[str, int] = dict.fromkeys(times, 0)
     untimed: dict[str, int] = dict.fromkeys(times, 0)
     worst: dict[str, str] = {}
     try:
@@ -66,6 +70,9 @@ def faults(out_dir: Path, seed: int, per_kind: int) -> dict[str, Any]:
             if not o.fired:
                 continue
             fired[kind] += 1
+            if inj.site in SURVIVABLE and o.status == "complete":
+                went_on[kind] += 1  # cut off and reported; the run went on to its end
+                continue
             if o.ao_zero_after_s is None:
                 untimed[kind] += 1  # the AO was at 0 V already when it hit
                 continue
@@ -74,7 +81,8 @@ def faults(out_dir: Path, seed: int, per_kind: int) -> dict[str, Any]:
                 worst[kind] = inj.label
     finally:
         rig.close()
-    return {kind: {**_stats(times[kind]), "fired": fired[kind], "at_0_v_already": untimed[kind],
+    return {kind: {**_stats(times[kind]), "fired": fired[kind],
+                   "run_went_on": went_on[kind], "at_0_v_already": untimed[kind],
                    "worst": worst.get(kind, "")} for kind in sorted(times)}
 
 

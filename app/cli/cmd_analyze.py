@@ -30,20 +30,25 @@ def _short(v: Any) -> str:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from app.recorder import RecorderError, read_run
-    from app.report import analyse_record
+    """Analyse the record in chunks (app.analysis.stream.analyze_record): memory bounded by
+    the chunk, so a record of any length (an endurance run of many GB) can be analysed."""
+    from app.analysis.record import read_record_info
+    from app.analysis.stream import analyze_record
+    from app.recorder import RecorderError
 
     path: Path = args.file
     if not path.is_file():
         return fail(f"{path}: no such file")
     try:
-        run = read_run(path)
-    except RecorderError as exc:
+        run = read_record_info(path)
+    except (RecorderError, OSError) as exc:
         return fail(str(exc))
     try:
-        results = analyse_record(run)
+        results = analyze_record(path)
     except ValueError as exc:
         return fail(f"{path}: cannot analyse: {exc}")
+    except (RecorderError, OSError) as exc:
+        return fail(str(exc))
     out = {"file": str(path), "protocol": run.protocol, "kind": run.protocol_kind,
            "status": run.status, "results": results}
     if args.json:

@@ -226,9 +226,9 @@ class AoWatcher:
 class ChaosRig:
     """A simulated rig, a session on it and a watcher; run injections one after the other."""
 
-    def __init__(self, out_dir: Path) -> None:
+    def __init__(self, out_dir: Path, pace: str = "fast") -> None:
         self.out_dir = out_dir
-        self.cfg = rig_config(pace="fast", plant="linear")
+        self.cfg = rig_config(pace=pace, plant="linear")
         self.rig = start_rig(self.cfg)
         self.session: RigSession = connect_devices(self.cfg, sim_control=True)
         self.watcher = AoWatcher(self.cfg)
