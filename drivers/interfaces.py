@@ -103,6 +103,9 @@ class Daq(Protocol):
     """Hardware-timed analog output with synchronised analog input streaming."""
 
     name: str
+    #: load_waveform(final=True) is honoured: the end of a final load is the intended end, and
+    #: only a real underflow is flagged (else the caller tells the two apart itself)
+    load_marks_final: bool
 
     def connect(self) -> None: ...
     def close(self) -> None: ...

@@ -29,6 +29,8 @@ __all__ = ["FakeDaq", "FakeSensor", "LinearPlant", "linear_factory"]
 class FakeDaq:
     """The Daq interface in-process over a SimRig (see the module docstring)."""
 
+    load_marks_final = False
+
     def __init__(self, config: RigConfig | None = None, real_model: bool = False,
                  name: str = "fake_daq") -> None:
         self.name = name

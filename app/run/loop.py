@@ -69,7 +69,7 @@ class AcquisitionLoop:
         # their hello) ends a streamed waveform at its final load as "complete" and flags an
         # underflow only on the block that really ran dry; with any other the loop tells the two
         # apart itself.
-        self.final_aware = bool(getattr(self.s.daq, "load_marks_final", False))
+        self.final_aware = bool(self.s.daq.load_marks_final)
         self._final_at = -1  # `loaded` when the last load was marked final
 
     # -- AO loading -------------------------------------------------------------------------

@@ -146,6 +146,10 @@ class FpgaDaq:
     sleep, clock: injected for the safe_stop ramp and timeouts (tests pass fakes).
     """
 
+    #: final=True is accepted and ignored (this driver plays what is queued; the service above
+    #: it honours the flag and says so in its hello)
+    load_marks_final = False
+
     def __init__(self, myrio: MyRioConfig, daq: DaqConfig, *, hal: HalLimits | None = None,
                  amplifier_gain_v_per_v: float = 20.0, nifpga_module: ModuleType | Any = None,
                  sleep: Callable[[float], None] = time.sleep,

@@ -18,7 +18,8 @@ built around the simulated rig), so this is a small loop of its own with the sam
 - one controlling session (a lease renewed by every request and heartbeat, lost after
   `watchdog.timeout_s`); other sessions may query, commands get `not_controller`;
 - **watchdog**: when the controlling session's lease expires while the output is live, the DAQ
-  is `safe_stop`ped (AO ramped to 0 V over `watchdog.ramp_s`);
+  is `safe_stop`ped (AO ramped to 0 V over `watchdog.ramp_s`); a release by the controlling
+  session while the output is live ramps it the same way (end block reason `released`);
 - **final loads** (its hello says `load_final`), as the DAQ twin: the FPGA's clock stops when
   it has played every scan loaded (`ScanCount`); if the waveform was extended while it played (a
   streamed waveform) and the last chunk was not marked `final`, that end is an AO underflow (the
@@ -109,6 +110,8 @@ class DaqService:
         self._stop = threading.Event()
         self.lease = wire.Lease(config.watchdog.timeout_s)
         self.watchdog = Watchdog()
+        #: releases by the controlling client while the output was driven (ramped to 0 V)
+        self.release_ramps = 0
         self.acq = AcquisitionConfig(sample_rate_hz=config.sim.sample_rate_hz,
                                      ao_channels=tuple(config.daq.ao),
                                      ai_channels=tuple(config.daq.ai),
@@ -308,6 +311,11 @@ class DaqService:
         if isinstance(h, wire.Release):
             if self.lease.holder == h.session:
                 self.lease.holder = ""
+                # a released lease must never leave the output driven: ramp it as a trip would
+                if self._playing or any(abs(v) > 0 for v in self.daq.status().ao_v.values()):
+                    self.daq.safe_stop(self.config.watchdog.ramp_s)
+                    self._end_stream("released")
+                    self.release_ramps += 1
             return {"controller": False}
         if mtype in COMMANDS:
             if not self.lease.claim(h.session, now, self._looked_at):

@@ -51,6 +51,7 @@ class FakeStage:
 
 
 class FakeDaq:
+    load_marks_final = False
     name = "fake-daq"
 
     def __init__(self, cfg: RigConfig, stage: FakeStage, amp: FakeAmplifier,

@@ -202,3 +202,24 @@ def test_service_process_with_the_emulated_fpga_serves_a_twin_client() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=5.0)
+
+
+def test_a_release_with_the_output_driven_ramps_it_to_zero(served: Served) -> None:
+    """A released lease must never leave the output driven (as on the simulated rig): the
+    service ramps it as a watchdog trip would; a release at 0 V changes nothing."""
+    from drivers import wire
+
+    client = TwinDaq(served.endpoints, served.config, timeout_s=2.0)
+    client.connect()
+    client.write_ao_v("ao0", 2.5)  # 50 V at the PZT, held
+    assert client.status().ao_v["ao0"] == pytest.approx(2.5, abs=0.002)
+    client.link.request(wire.Release(id=0))  # a raw release (TwinDaq.close would ramp itself)
+    client.abandon()
+    watcher = TwinDaq(served.endpoints, served.config, timeout_s=2.0)
+    watcher.link.open(want_control=False)
+    try:
+        st = watcher.link.request(wire.DaqStatus(id=0))
+        assert abs(float(st["ao_v"]["ao0"])) <= 5.0 / 4095, st["ao_v"]
+        assert served.service.release_ramps == 1
+    finally:
+        watcher.link.close(release=False)

@@ -88,6 +88,7 @@ class FakeAmplifier:
 
 
 class FakeDaq:
+    load_marks_final = False
     name = "daq"
     endpoint = "tcp://127.0.0.1:0"
 
