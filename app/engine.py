@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import re
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -464,6 +465,11 @@ class RunHandle:
             return self._abort_reason
 
     def _main(self) -> None:
+        # SIGINT/SIGTERM are for the main thread (stagelab run's handler aborts the run): blocked
+        # here, the kernel never delivers one to this thread, so no system call of the record's
+        # writer is cut short with EINTR (HDF5 does not retry it) while the run stops.
+        if hasattr(signal, "pthread_sigmask"):
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         try:
             if isinstance(self.protocol, Campaign):
                 self._result = CampaignExecutor(self, self.operator_step).run(self.protocol)

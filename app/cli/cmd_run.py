@@ -151,6 +151,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (DeviceError, RigConfigError, OSError) as exc:
         return fail(f"cannot open the rig: {exc}")
     bar = _ProgressBar()
+    handle: Any = None
+    engine: Any = None
+    interrupts = {"n": 0}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        # From the main thread, at once: the worker ramps the output to 0 V and finishes the
+        # record; a second signal is an emergency stop (latched). Installed before the run
+        # starts and kept until the session is closed, so no signal ever lands as a
+        # KeyboardInterrupt in the middle of a stop, a record's finish or the session's close.
+        interrupts["n"] += 1
+        name = signal.Signals(signum).name
+        if handle is None:
+            return  # not started yet: the check below refuses to start
+        if interrupts["n"] == 1:
+            handle.abort(f"interrupted ({name})")
+        elif engine is not None:
+            try:
+                engine.emergency_stop(f"emergency stop ({name} twice)")
+            except DeviceError as exc:
+                print(f"stagelab: emergency stop: {exc}", file=sys.stderr)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         engine = RunEngine.from_settings(session, Path(args.out), exp.run)
         # the pre-run checks' warnings (e.g. the minimum preload) go to stderr before anything
@@ -161,41 +183,27 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.rearm and was_latched is not None:
             engine.rearm()
             print(f"stagelab: re-armed (was: {was_latched})", file=sys.stderr)
+        if interrupts["n"]:
+            return fail("interrupted before the run started; nothing moved", code=1)
         try:
             handle = engine.start(exp.protocol, metadata={"experiment": str(args.experiment)})
         except (RunRefused, RigLatched) as exc:
             return fail(str(exc), code=1)
-        interrupts = {"n": 0}
-
-        def on_signal(signum: int, frame: Any) -> None:
-            # From the main thread, at once: the worker ramps the output to 0 V and finishes
-            # the record; a second signal is an emergency stop (latched).
-            interrupts["n"] += 1
-            name = signal.Signals(signum).name
-            if interrupts["n"] == 1:
-                handle.abort(f"interrupted ({name})")
-            else:
-                try:
-                    engine.emergency_stop(f"emergency stop ({name} twice)")
-                except DeviceError as exc:
-                    print(f"stagelab: emergency stop: {exc}", file=sys.stderr)
-
-        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            while not handle.done:
-                bar.show(handle.progress())
-                try:
-                    result = handle.wait(timeout_s=0.1)
-                except TimeoutError:
-                    continue
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+        while not handle.done:
+            bar.show(handle.progress())
+            try:
+                result = handle.wait(timeout_s=0.1)
+            except TimeoutError:
+                continue
         result = handle.wait()
         bar.show(handle.progress(), force=True)
     finally:
         bar.done()
-        session.close()
+        try:
+            session.close()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     results = result if isinstance(result, list) else [result]
     runs = [r.as_dict() for r in results]
     for r in results:
