@@ -638,6 +638,7 @@ class RunHandle:
             loop = AcquisitionLoop(self, compiled, sinkset, ctx, ao_low_v=ao_low_v,
                                    ao_high_v=ao_high_v, progress=sup.progress,
                                    poll_record=rec_sink.poll)
+            sinkset.start()  # before the lease follows the loop: a sink may load its modules
             sup.watch()
             try:
                 loop.run(enable_amplifier=eng._enable_amplifier)

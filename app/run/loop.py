@@ -141,7 +141,9 @@ class AcquisitionLoop:
         """Play the waveform and pass every block on; return when it has all played.
 
         enable_amplifier: called when the amplifier is not enabled (the supervisor refuses it
-        while an emergency stop is latched).
+        while an emergency stop is latched). The sinks are started before (SinkSet.start): what
+        they load (the analysis' modules, the detector's compiled kernels) is loaded before the
+        lease follows the loop.
         """
         s = self.s
         s.daq.configure(AcquisitionConfig(
@@ -153,8 +155,6 @@ class AcquisitionLoop:
             raise Stop("failed", f"amplifier tripped before the run: {amp.detail}")
         if not amp.enabled:
             enable_amplifier()
-        self.report_progress()
-        self.sinks.start()
         self.report_progress()
         self.h._set(state="running")
         self._start_at(0)
