@@ -95,7 +95,8 @@ class SinkSet:
         line = f"{sink.name} failed ({where}): {describe(exc)}"
         # One line for the operator — a required sink's failure is the run's reason, said once
         # at the end; the traceback for a developer (debug).
-        log.log(logging.INFO if sink.required else logging.ERROR, "%s", line)
+        said_at_end = sink.required or _is_record_write_error(exc)
+        log.log(logging.INFO if said_at_end else logging.ERROR, "%s", line)
         log.debug("%s", line, exc_info=exc)
         self.ctx.faults.append(line)
         if sink in self.active:
