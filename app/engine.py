@@ -787,8 +787,12 @@ class RunHandle:
         n = eng.block_samples
         try:
             det = eng.detector_factory(rate_hz, context)
-            zeros = np.zeros(n)
-            det.feed(0, zeros, zeros, zeros)
+            # a drive that starts off 0 V and moves, so every compiled path a run takes is
+            # loaded here (the model bank primes its members when the first sample is not at
+            # 0 V: a run's first sample is its lead-in's first step, never exactly 0 V)
+            pzt_v = np.linspace(0.5, 5.0, n)
+            det.feed(0, pzt_v, 0.1 * pzt_v, pzt_v)
+            det.feed(n, pzt_v[::-1].copy(), 0.1 * pzt_v[::-1], pzt_v[::-1].copy())
             det.finish()
         except Exception as exc:  # the run's own detector reports real failures
             log.warning("detector warm-up failed: %s", exc)

@@ -268,6 +268,110 @@ def _dumps(value: Any, what: str) -> str:
         raise ValueError(f"{what} is not JSON-serialisable: {exc}") from exc
 
 
+#: Values of a long list or array encoded at once by json_pieces (bounds its temporaries).
+JSON_CHUNK_VALUES = 1 << 14
+_PLAIN_JSON = (str, int, bool, type(None))
+
+
+def _finite_plain(v: Any) -> bool:
+    t = type(v)
+    return t in _PLAIN_JSON or (t is float and math.isfinite(v))
+
+
+def json_pieces(value: Any) -> Iterator[str]:
+    """The text of `json.dumps(jsonable(value), allow_nan=False, sort_keys=True)` (what the
+    record stores), in pieces, without the copy jsonable makes: a long list or a numpy array
+    is encoded JSON_CHUNK_VALUES values at a time, so an array of a million values never
+    becomes a million Python objects at once. The text is ASCII (ensure_ascii): one byte a
+    character. Raises TypeError for a value JSON cannot hold, as json.dumps does."""
+    if isinstance(value, dict):
+        items = {str(k): v for k, v in value.items()}
+        if not items:
+            yield "{}"
+            return
+        yield "{"
+        for i, key in enumerate(sorted(items)):
+            yield (", " if i else "") + json.dumps(key) + ": "
+            yield from json_pieces(items[key])
+        yield "}"
+    elif isinstance(value, (list, tuple)):
+        yield from _json_sequence(value)
+    elif isinstance(value, np.ndarray):
+        if value.ndim == 0:
+            yield from json_pieces(value.item())
+        else:
+            yield from _json_sequence(value)
+    elif isinstance(value, np.generic):
+        yield from json_pieces(value.item())
+    elif isinstance(value, float) and not math.isfinite(value):
+        yield "null"
+    elif isinstance(value, Path):
+        yield json.dumps(str(value))
+    else:
+        yield json.dumps(value, allow_nan=False)
+
+
+def _json_sequence(seq: Any) -> Iterator[str]:
+    """A list, tuple or array (not 0-d) as a JSON array, a chunk of values at a time."""
+    n = len(seq)
+    if n == 0:
+        yield "[]"
+        return
+    numeric = isinstance(seq, np.ndarray) and seq.ndim == 1 and seq.dtype.kind in "biuf"
+    yield "["
+    for a in range(0, n, JSON_CHUNK_VALUES):
+        part = seq[a:a + JSON_CHUNK_VALUES]
+        if a:
+            yield ", "
+        if numeric:
+            values = part.tolist()
+            if part.dtype.kind == "f" and not bool(np.isfinite(part).all()):
+                values = [v if math.isfinite(v) else None for v in values]
+            yield json.dumps(values)[1:-1]
+        elif not isinstance(seq, np.ndarray) and all(_finite_plain(v) for v in part):
+            yield json.dumps(list(part))[1:-1]
+        else:
+            for i, v in enumerate(part):
+                if i:
+                    yield ", "
+                yield from json_pieces(v)
+    yield "]"
+
+
+def _json_size(value: Any, what: str) -> int:
+    """Bytes of value's record JSON (see json_pieces); ValueError if it is not JSON-able."""
+    try:
+        return sum(len(p) for p in json_pieces(value))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not JSON-serialisable: {exc}") from exc
+
+
+def _write_json(ds: h5py.Dataset, value: Any, size: int, buffer_bytes: int = 1 << 20) -> None:
+    """Replace a resizable uint8 dataset's content with value's record JSON (size bytes, from
+    _json_size), written a buffer at a time: the whole text is never held."""
+    ds.resize((size,))
+    at = 0
+    buf: list[str] = []
+    held = 0
+
+    def put() -> None:
+        nonlocal at, buf, held
+        raw = np.frombuffer("".join(buf).encode("ascii"), dtype=np.uint8)
+        if raw.size:
+            ds[at:at + raw.size] = raw
+        at += raw.size
+        buf, held = [], 0
+
+    for piece in json_pieces(value):
+        buf.append(piece)
+        held += len(piece)
+        if held >= buffer_bytes:
+            put()
+    put()
+    if at != size:  # the value changed between sizing and writing: keep what was written
+        ds.resize((at,))
+
+
 def _utc_now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
@@ -978,8 +1082,11 @@ class RunRecorder:
         """Write the rest, the final status, analysis and ground truth; close the file.
 
         status: "complete" or "aborted". abort_reason: why it stopped (aborted runs).
-        analysis: JSON-able results (numpy values allowed). sim_truth: ground truth of the
-        simulated rig, e.g. {"true_preload_n": 10.0}.
+        analysis: JSON-able results (numpy values allowed). Stored as results_json (the text
+        of _dumps, encoded into the file a chunk at a time: a per-cycle series of a million
+        values, list or array, is never one text nor a second copy) and, after SWMR, one
+        dataset per numeric result, written from the values themselves (an array as it is).
+        sim_truth: ground truth of the simulated rig, e.g. {"true_preload_n": 10.0}.
 
         Returns what was written. A write failure here raises RecordWriteError (once); after
         an earlier one nothing is written and nothing raised: the result says status
@@ -989,7 +1096,10 @@ class RunRecorder:
             raise ValueError(f"finish: status {status!r} is not one of {FINAL_STATUSES}")
         if self._write_error is not None:
             return self._given_up()
-        analysis_json = _dumps(analysis or {}, "analysis")
+        # the analysis (its per-cycle series may hold a million values) is sized and checked
+        # here, then encoded again straight into the record: never held as one text
+        analysis = analysis or {}
+        analysis_size = _json_size(analysis, "analysis")
         truth_json = _dumps(sim_truth or {}, "sim_truth")
         try:
             f = self._require_open("finish")
@@ -998,7 +1108,7 @@ class RunRecorder:
                 end_time = _utc_now_iso()
                 final = {"status": status, "abort_reason": abort_reason, "end_time": end_time}
                 h = self._ds
-                _write_bytes(h["analysis/results_json"], analysis_json)
+                _write_json(h["analysis/results_json"], analysis, analysis_size)
                 if self.settings.sim:
                     _write_bytes(h["sim/truth_json"], truth_json)
                     truth = sim_truth or {}
@@ -1015,11 +1125,11 @@ class RunRecorder:
         self._finished = True
         self._status = status
         self._status_written = True
-        self._final_attributes(status, end_time, abort_reason, analysis_json)
+        self._final_attributes(status, end_time, abort_reason, analysis, analysis_size)
         return FinishResult(status, True, self._rows_written)
 
     def _final_attributes(self, status: str, end_time: str, abort_reason: str,
-                          analysis_json: str) -> None:
+                          analysis: dict[str, Any], analysis_size: int) -> None:
         """Out of SWMR: now attributes and new datasets are safe to write.
 
         The r+ open marks the file "open for write" at once; a failure from there on (the file
@@ -1028,7 +1138,7 @@ class RunRecorder:
         FINAL_HEADROOM_BYTES to spare, the attributes are not tried: the record reads its
         status from /entry/live, as for a writer that stopped between the two phases.
         """
-        short = _space_short(self.path, FINAL_HEADROOM_BYTES + 4 * len(analysis_json))
+        short = _space_short(self.path, FINAL_HEADROOM_BYTES + 4 * analysis_size)
         if short is not None:
             self._write_error = RecordWriteError(
                 self.path, short[0], short[1], self._rows_written, "setting the final attributes",
@@ -1047,7 +1157,7 @@ class RunRecorder:
             entry.attrs["samples"] = np.int64(self._rows_written)
             if self.settings.sim:
                 entry["sim"].attrs["contact_unknown_samples"] = np.int64(self._unknown_written)
-            _write_analysis_datasets(entry["analysis"], json.loads(analysis_json))
+            _write_analysis_datasets(entry["analysis"], analysis)
             g.flush()
             g.close()
         except (OSError, RuntimeError) as exc:
@@ -1082,30 +1192,84 @@ class RunRecorder:
         self._file, self._fd, self._fd_ident, self._ds = None, None, None, {}
 
 
+def _plain(value: Any) -> Any:
+    """A result value as its JSON would read back, as far as the datasets care: numpy scalars
+    (and 0-d arrays) as Python ones, a non-finite float as None, a path as its text."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def _numeric_series(value: Any) -> np.ndarray | None:
+    """float64 values (NaN where the JSON holds null) of a list, tuple or 1-D array whose
+    values are all numbers (not bools) or null, at least one a number; else None."""
+    if isinstance(value, np.ndarray):
+        if value.ndim != 1:
+            return None  # nested lists in JSON
+        if value.dtype.kind in "iuf":
+            a = value.astype(np.float64, copy=False)  # no copy of a float64 series
+        elif value.dtype.kind == "O":
+            return _numeric_series(value.tolist())
+        else:
+            return None  # bools, strings
+    elif isinstance(value, (list, tuple)):
+        if not value:
+            return None
+        a = np.empty(len(value), dtype=np.float64)
+        for i, v in enumerate(value):
+            v = _plain(v)
+            if v is None:
+                a[i] = np.nan
+            elif isinstance(v, (int, float)) and not isinstance(v, bool):
+                a[i] = v
+            else:
+                return None
+    else:
+        return None
+    finite = np.isfinite(a)
+    if not a.size or not bool(finite.any()):
+        return None  # empty, or all null
+    if not bool(finite.all()):
+        a = np.where(finite, a, np.nan)  # inf is null in the JSON, hence NaN (a new array)
+    return a
+
+
 def _write_analysis_datasets(group: h5py.Group, results: dict[str, Any], depth: int = 0) -> None:
-    """One dataset per numeric result (scalars and numeric lists), one subgroup per dict."""
-    for key, value in results.items():
-        name = str(key).replace("/", "_")
+    """One dataset per numeric result (scalars and numeric lists or arrays), one subgroup per
+    dict: what the results' JSON (results_json) holds, written from the results themselves
+    (numpy arrays straight, never through JSON)."""
+    items = {str(k): v for k, v in results.items()}
+    for key in sorted(items):  # the order of the JSON (sort_keys): the first of a clash wins
+        value = items[key]
+        name = key.replace("/", "_")
         if not name or name in group:
             continue
-        if isinstance(value, dict) and depth < 3:
-            sub = group.create_group(name)
-            sub.attrs["NX_class"] = "NXcollection"
-            _write_analysis_datasets(sub, value, depth + 1)
+        if not isinstance(value, (dict, list, tuple)) and not (
+                isinstance(value, np.ndarray) and value.ndim):
+            value = _plain(value)
+        if isinstance(value, dict):
+            if depth < 3:
+                sub = group.create_group(name)
+                sub.attrs["NX_class"] = "NXcollection"
+                _write_analysis_datasets(sub, value, depth + 1)
         elif isinstance(value, bool):
             group.create_dataset(name, data=np.bool_(value))
         elif isinstance(value, (int, float)):
             group.create_dataset(name, data=np.float64(value))
         elif isinstance(value, str):
-            group.create_dataset(name, data=value)
-        elif isinstance(value, list) and value and all(
-                v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
-                for v in value) and any(v is not None for v in value):
-            # JSON null (a NaN result) back to NaN in the numeric dataset
-            group.create_dataset(name, data=np.asarray(
-                [np.nan if v is None else v for v in value], dtype=np.float64))
+            group.create_dataset(name, data=str.__str__(value))
         elif value is None:
             group.create_dataset(name, data=np.float64(np.nan))
+        else:
+            series = _numeric_series(value)
+            if series is not None:
+                group.create_dataset(name, data=series)
         if name in group:
             unit = _unit_from_name(name)
             if unit:

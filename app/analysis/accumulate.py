@@ -36,31 +36,59 @@ from scipy import signal
 
 
 class Grow:
-    """An append-only numpy array (amortised doubling): per-cycle summaries, 8 B a value."""
+    """An append-only numpy column: per-cycle / per-edge summaries, 8 B a float64 value.
+
+    Filled in blocks of BLOCK values that are never copied or freed as it grows (the first
+    block doubles from 16 up to BLOCK): at most one block is part-used. Growing by doubling the
+    whole array instead left every outgrown copy behind in the allocator (a long run's RSS grew
+    by about twice the final size). `values` joins the blocks into one (the blocks are then
+    replaced by it)."""
+
+    BLOCK = 1 << 16
 
     def __init__(self, dtype: Any = np.float64) -> None:
-        self._a = np.empty(16, dtype=dtype)
+        self._dtype = np.dtype(dtype)
+        self._full: list[np.ndarray] = []  # full blocks, in order
+        self._cur = np.empty(16, dtype=self._dtype)
+        self._m = 0  # values used in _cur
         self.n = 0
 
+    def _room(self) -> None:
+        """_cur is full: grow it (while small) or start a new block."""
+        if self._cur.size < self.BLOCK:
+            grown = np.empty(min(2 * self._cur.size, self.BLOCK), dtype=self._dtype)
+            grown[:self._m] = self._cur[:self._m]
+            self._cur = grown
+        else:
+            self._full.append(self._cur)
+            self._cur = np.empty(self.BLOCK, dtype=self._dtype)
+            self._m = 0
+
     def append(self, value: Any) -> None:
-        if self.n == self._a.size:
-            self._a = np.concatenate([self._a, np.empty_like(self._a)])
-        self._a[self.n] = value
+        if self._m == self._cur.size:
+            self._room()
+        self._cur[self._m] = value
+        self._m += 1
         self.n += 1
 
     def extend(self, values: np.ndarray) -> None:
-        values = np.asarray(values, dtype=self._a.dtype)
-        need = self.n + values.size
-        if need > self._a.size:
-            grown = np.empty(max(need, 2 * self._a.size), dtype=self._a.dtype)
-            grown[:self.n] = self._a[:self.n]
-            self._a = grown
-        self._a[self.n:need] = values
-        self.n = need
+        values = np.asarray(values, dtype=self._dtype).reshape(-1)
+        i = 0
+        while i < values.size:
+            if self._m == self._cur.size:
+                self._room()
+            k = min(values.size - i, self._cur.size - self._m)
+            self._cur[self._m:self._m + k] = values[i:i + k]
+            self._m += k
+            i += k
+        self.n += values.size
 
     @property
     def values(self) -> np.ndarray:
-        return self._a[:self.n]
+        if self._full:
+            joined = np.concatenate([*self._full, self._cur[:self._m]])
+            self._full, self._cur, self._m = [], joined, joined.size
+        return self._cur[:self._m]
 
 
 def held_bytes(obj: Any) -> int:

@@ -24,8 +24,11 @@ per-period peaks, and the Schmitt hysteresis below which it counts as an oscilla
 and its rows dropped. The noise estimate is the exact MAD of the whole run's second difference
 (accumulate.SecondDifferenceMAD); the decisions that depend on it and on the median amplitude
 (which edges ring, which peaks stand above the noise) are taken at the end from those summaries.
-Held: one cycle's rows, a few numbers per cycle and per edge (plus the per-period peaks of
-each edge's ringing), the noise estimate's counts.
+Held: one cycle's rows; per cycle 41 B (amplitude, peak-to-peak, rise, fall and, for a triangle,
+mirror asymmetry: float64 columns as long as the protocol's cycle count, allocated once and
+written by cycle number, plus a byte of flags); per ringing edge 32 B plus 8 B per period peak
+(numpy columns in blocks, never copied as they grow); the noise estimate's counts. No Python
+object per cycle: the per-cycle lists of the results are made at the end.
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ if TYPE_CHECKING:
 RINGING_MIN_FRACTION = 0.005
 #: An edge rings when its residual swings at least this often across ±half the threshold.
 RINGING_MIN_SWINGS = 3
+
+# a cycle's flags: analysed, and which of its figures it has
+_DONE, _HAS_RISE, _HAS_FALL, _HAS_MIRROR = 1, 2, 4, 8
 
 
 def count_separations(meta: dict[str, Any], channel_edges: int | None) -> tuple[int | None, str]:
@@ -118,14 +124,18 @@ class DriveStream:
         self._fall_starts = meta.get("fall_starts")
         self._peaks = meta.get("peak_indices")
         self.edge = int(meta.get("edge_samples", 1))
-        # per complete cycle
-        self._k, self._amp, self._p2p = Grow(np.int64), Grow(), Grow()
-        self._rise, self._fall, self._mirror = Grow(), Grow(), Grow()
-        self._has_rise, self._has_fall, self._has_mirror = Grow(bool), Grow(bool), Grow(bool)
-        self._first_incomplete = self.n_cycles
+        # per cycle, indexed by the cycle's number: columns of the protocol's length, allocated
+        # once (a page is only resident once a cycle in it is written), never regrown; flags
+        # say which cycles were analysed and which figures they have (41 B a cycle in all)
+        n = self.n_cycles
+        self._amp, self._p2p = np.empty(n), np.empty(n)
+        self._rise, self._fall = np.empty(n), np.empty(n)
+        self._mirror = np.empty(n if kind == "triangle" else 0)
+        self._flags = np.zeros(n, dtype=np.uint8)
+        self._first_incomplete = n
         # per ringing edge: the cycle it belongs to, and what decides it at the end
-        self._ek, self._ef, self._eamp, self._eh = Grow(np.int64), Grow(), Grow(), Grow()
-        self._epk, self._epn = Grow(), Grow(np.int64)
+        self._ek, self._ef, self._eamp, self._eh = Grow(np.int32), Grow(), Grow(), Grow()
+        self._epk, self._epn = Grow(), Grow(np.int32)
         cols = ("displacement_um",)
         core.windows.add_group(self.n_cycles, self.start, lambda k: self.start(k) + period,
                                lambda k: Collect(cols, partial(self._cycle, k)))
@@ -200,13 +210,18 @@ class DriveStream:
                 rise_time = t90 - t10
             if f90 is not None and f10 is not None:
                 fall_time = f10 - f90
-        for g, v in ((self._k, k), (self._amp, hi - lo), (self._p2p, p2p)):
-            g.append(v)
-        for g, has, val in ((self._rise, self._has_rise, rise_time),
-                            (self._fall, self._has_fall, fall_time),
-                            (self._mirror, self._has_mirror, mirror)):
-            g.append(math.nan if val is None else val)
-            has.append(val is not None)
+        self._amp[k], self._p2p[k] = hi - lo, p2p
+        flags = _DONE
+        if rise_time is not None:
+            self._rise[k] = rise_time
+            flags |= _HAS_RISE
+        if fall_time is not None:
+            self._fall[k] = fall_time
+            flags |= _HAS_FALL
+        if mirror is not None:
+            self._mirror[k] = mirror
+            flags |= _HAS_MIRROR
+        self._flags[k] = flags
 
     def _cross_edge(self, k: int, arrays: dict[str, np.ndarray], count: int,
                     row0: int | None) -> None:
@@ -269,36 +284,38 @@ class DriveStream:
                reread: Any) -> dict[str, Any]:
         kind = self.kind
         n_cycles = self._first_incomplete
-        order = np.argsort(self._k.values, kind="stable")
-        keep = order[self._k.values[order] < n_cycles]
-        amplitudes = self._amp.values[keep].tolist()
-        if not amplitudes:
+        flags = self._flags[:n_cycles]  # every cycle before the first incomplete one is done
+        done = (flags & _DONE) != 0
+        amp = self._amp[:n_cycles][done]
+        if not amp.size:
             raise ValueError(f"{kind} analysis: no complete drive cycle in the data")
-        p2p = self._p2p.values[keep].tolist()
-        rise_times = self._rise.values[keep][self._has_rise.values[keep]].tolist()
-        fall_times = self._fall.values[keep][self._has_fall.values[keep]].tolist()
-        mirror = self._mirror.values[keep][self._has_mirror.values[keep]].tolist()
+        # the medians need only arrays; the per-cycle lists are made once, for the results
+        rise_times = self._rise[:n_cycles][(flags & _HAS_RISE) != 0]
+        fall_times = self._fall[:n_cycles][(flags & _HAS_FALL) != 0]
+        mirror = (self._mirror[:n_cycles][(flags & _HAS_MIRROR) != 0] if kind == "triangle"
+                  else self._mirror)
         n_sep, sep_source = count_separations(meta, core.separation_edges)
         mad = self.noise.median_abs_deviation(
             None if reread is None else lambda: (b["displacement_um"] for b in reread()))
         # Sample-to-sample noise: the MAD of the second difference (σ·√6 for white noise).
         noise = float(1.4826 * mad / math.sqrt(6.0)) if self.noise.rows >= 4 else 0.0
         # Ringing must stand 4σ above the noise and above 0.5 % of the cycle amplitude.
-        min_amp_um = max(4.0 * noise, RINGING_MIN_FRACTION * float(np.median(amplitudes)))
+        min_amp_um = max(4.0 * noise, RINGING_MIN_FRACTION * float(np.median(amp)))
         ring = self._ringing(n_cycles, noise, min_amp_um)
-        rise_s = float(np.median(rise_times)) if rise_times else math.nan
-        fall_s = float(np.median(fall_times)) if fall_times else math.nan
-        asym = (fall_s - rise_s) / (fall_s + rise_s) if rise_times and fall_times else math.nan
+        rise_s = float(np.median(rise_times)) if rise_times.size else math.nan
+        fall_s = float(np.median(fall_times)) if fall_times.size else math.nan
+        asym = ((fall_s - rise_s) / (fall_s + rise_s) if rise_times.size and fall_times.size
+                else math.nan)
+        first, last = float(amp[0]), float(amp[-1])
         out: dict[str, Any] = {
             "kind": kind,
             "voltage_channel": vname,
             "drive_hz": self.drive_hz,
-            "cycles": len(amplitudes),
-            "amplitudes_um": amplitudes,
-            "peak_to_peak_um": p2p,
-            "mean_amplitude_um": float(np.mean(amplitudes)),
-            "amplitude_decay_pct": 100.0 * (amplitudes[0] - amplitudes[-1]) / amplitudes[0]
-            if amplitudes[0] > 0 else math.nan,
+            "cycles": int(amp.size),
+            "amplitudes_um": amp.tolist(),
+            "peak_to_peak_um": self._p2p[:n_cycles][done].tolist(),
+            "mean_amplitude_um": float(np.mean(amp)),
+            "amplitude_decay_pct": 100.0 * (first - last) / first if first > 0 else math.nan,
             "separation_events": n_sep,
             "separation_source": sep_source,
             "rise_time_s": rise_s,
@@ -308,5 +325,5 @@ class DriveStream:
             **ring,
         }
         if kind == "triangle":
-            out["mirror_asymmetry_pct"] = float(np.median(mirror)) if mirror else math.nan
+            out["mirror_asymmetry_pct"] = float(np.median(mirror)) if mirror.size else math.nan
         return out

@@ -5,9 +5,16 @@ from __future__ import annotations
 import json
 import math
 import sys
-from typing import Any
+from collections.abc import Iterator
+from typing import Any, TextIO
 
 import numpy as np
+
+#: Values of a long list or array encoded at once (bounds print_json's temporaries).
+CHUNK_VALUES = 1 << 14
+#: print_json writes to the stream in pieces of about this many characters.
+WRITE_CHARS = 1 << 16
+_PLAIN = (str, int, bool, type(None))
 
 
 def _jsonable(value: Any) -> Any:
@@ -24,10 +31,114 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def print_json(obj: dict[str, Any]) -> None:
-    """Print one JSON object on stdout (NaN/inf become null, numpy values become plain ones)."""
-    sys.stdout.write(json.dumps(_jsonable(obj), indent=2, sort_keys=False) + "\n")
-    sys.stdout.flush()
+def _scalar(value: Any) -> Any:
+    """A leaf as _jsonable gives it (numpy scalars and 0-d arrays as Python ones, non-finite
+    floats as None); containers are returned as they are."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    elif isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _is_container(value: Any) -> bool:
+    return isinstance(value, (dict, list, tuple)) or (
+        isinstance(value, np.ndarray) and value.ndim > 0)
+
+
+def _check(value: Any) -> None:
+    """Raise TypeError (as json.dumps would) for a value JSON cannot hold, before anything
+    is printed."""
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, (list, tuple)):
+            stack.extend(x for x in v if not (type(x) in _PLAIN or type(x) is float))
+        elif isinstance(v, np.ndarray) and v.ndim > 0:
+            if v.dtype.kind not in "biufU":
+                stack.extend(v.tolist() if v.dtype.kind == "O" else [v.flat[0]] if v.size
+                             else [])
+        else:
+            v = _scalar(v)
+            if not (type(v) in _PLAIN or isinstance(v, (int, float, str))):
+                raise TypeError(f"Object of type {type(v).__name__} is not JSON serializable")
+
+
+def _values_line(seq: Any) -> Iterator[str]:
+    """A sequence of scalars as a one-line JSON array, CHUNK_VALUES values at a time."""
+    yield "["
+    numeric = isinstance(seq, np.ndarray) and seq.dtype.kind in "biuf"
+    for a in range(0, len(seq), CHUNK_VALUES):
+        part = seq[a:a + CHUNK_VALUES]
+        if numeric:
+            values = part.tolist()
+            if part.dtype.kind == "f" and not bool(np.isfinite(part).all()):
+                values = [v if math.isfinite(v) else None for v in values]
+        else:
+            values = [_scalar(v) for v in part]
+        yield (", " if a else "") + json.dumps(values)[1:-1]
+    yield "]"
+
+
+def _pieces(value: Any, level: int) -> Iterator[str]:
+    """json.dumps(_jsonable(value), indent=2) in pieces, except that a list or array of
+    scalars (numbers, strings, booleans, null) is printed on one line."""
+    if isinstance(value, dict):
+        if not value:
+            yield "{}"
+            return
+        inner = "\n" + "  " * (level + 1)
+        items = {str(k): v for k, v in value.items()}
+        yield "{"
+        for i, (k, v) in enumerate(items.items()):
+            yield ("," if i else "") + inner + json.dumps(k) + ": "
+            yield from _pieces(v, level + 1)
+        yield "\n" + "  " * level + "}"
+        return
+    if isinstance(value, np.ndarray) and value.ndim > 0 and value.dtype.kind == "O":
+        value = value.tolist()  # Python objects already: as the list they are
+    if isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim > 0):
+        if len(value) == 0:
+            yield "[]"
+            return
+        if (isinstance(value, np.ndarray) and value.ndim == 1) or (
+                not isinstance(value, np.ndarray) and not any(_is_container(v) for v in value)):
+            yield from _values_line(value)
+            return
+        inner = "\n" + "  " * (level + 1)
+        yield "["
+        for i, v in enumerate(value):
+            yield ("," if i else "") + inner
+            yield from _pieces(v, level + 1)
+        yield "\n" + "  " * level + "]"
+        return
+    yield json.dumps(_scalar(value))
+
+
+def print_json(obj: dict[str, Any], stream: TextIO | None = None) -> None:
+    """Print one JSON object on stdout (NaN/inf become null, numpy values become plain ones).
+
+    Indented by 2, with every list or array of scalars on one line; written in pieces: a
+    result with a per-cycle series of a million values never becomes a million Python objects
+    (nor one text) at once. A value JSON cannot hold raises TypeError before anything is
+    printed."""
+    out = sys.stdout if stream is None else stream
+    _check(obj)
+    buf: list[str] = []
+    held = 0
+    for piece in _pieces(obj, 0):
+        buf.append(piece)
+        held += len(piece)
+        if held >= WRITE_CHARS:
+            out.write("".join(buf))
+            buf, held = [], 0
+    buf.append("\n")
+    out.write("".join(buf))
+    out.flush()
 
 
 def fail(message: str, code: int = 2) -> int:

@@ -122,8 +122,15 @@ BLOCK = 1000
 WINDOW_SCANS = 8 * BLOCK  # < the engine's lead (24 blocks ahead)
 
 
-def test_resume_after_the_boundary_on_the_myrio_service_completes_the_run(tmp_path: Path
-                                                                           ) -> None:
+def test_resume_after_the_boundary_on_the_myrio_service_completes_the_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The FPGA's clock is gated by hand here (one block per block consumed): the service's stall
+    # report (no AI data for STALL_S while playing) is not what this tests, and on a loaded
+    # machine a turn of the in-process service can come late (as in tests/drivers/
+    # test_myrio_final.py, which also tests the report itself).
+    import drivers.myrio.service as service_module
+
+    monkeypatch.setattr(service_module, "STALL_S", 30.0)
     rig = make_fake_rig()
     # The lease follows the engine loop's progress; this test's service, FPGA emulator and
     # engine share one process and its GIL on a loaded 2-core machine, so it gets the 2 s
