@@ -285,15 +285,19 @@ class DriveStream:
         kind = self.kind
         n_cycles = self._first_incomplete
         flags = self._flags[:n_cycles]  # every cycle before the first incomplete one is done
-        done = (flags & _DONE) != 0
-        amp = self._amp[:n_cycles][done]
+
+        def having(column: np.ndarray, bit: int) -> np.ndarray:
+            """The column's values of the cycles with that figure (a view when all have it)."""
+            has = (flags & bit) != 0
+            return column[:n_cycles] if bool(has.all()) else column[:n_cycles][has]
+
+        amp = having(self._amp, _DONE)
         if not amp.size:
             raise ValueError(f"{kind} analysis: no complete drive cycle in the data")
         # the medians need only arrays; the per-cycle lists are made once, for the results
-        rise_times = self._rise[:n_cycles][(flags & _HAS_RISE) != 0]
-        fall_times = self._fall[:n_cycles][(flags & _HAS_FALL) != 0]
-        mirror = (self._mirror[:n_cycles][(flags & _HAS_MIRROR) != 0] if kind == "triangle"
-                  else self._mirror)
+        rise_times = having(self._rise, _HAS_RISE)
+        fall_times = having(self._fall, _HAS_FALL)
+        mirror = having(self._mirror, _HAS_MIRROR) if kind == "triangle" else self._mirror
         n_sep, sep_source = count_separations(meta, core.separation_edges)
         mad = self.noise.median_abs_deviation(
             None if reread is None else lambda: (b["displacement_um"] for b in reread()))
@@ -313,7 +317,7 @@ class DriveStream:
             "drive_hz": self.drive_hz,
             "cycles": int(amp.size),
             "amplitudes_um": amp.tolist(),
-            "peak_to_peak_um": self._p2p[:n_cycles][done].tolist(),
+            "peak_to_peak_um": having(self._p2p, _DONE).tolist(),
             "mean_amplitude_um": float(np.mean(amp)),
             "amplitude_decay_pct": 100.0 * (first - last) / first if first > 0 else math.nan,
             "separation_events": n_sep,
