@@ -384,9 +384,6 @@ class RunEngine:
         if errors:
             raise errors[0]
 
-    def _ramp_s(self, from_v: float) -> float:
-        return self.supervisor.ramp_s(from_v)
-
 
 class RunHandle:
     """A run in progress: progress, pause/resume, abort, live subscription, result."""

@@ -1192,7 +1192,7 @@ class RunRecorder:
         self._file, self._fd, self._fd_ident, self._ds = None, None, None, {}
 
 
-def _plain(value: Any) -> Any:
+def plain_value(value: Any) -> Any:
     """A result value as its JSON would read back, as far as the datasets care: numpy scalars
     (and 0-d arrays) as Python ones, a non-finite float as None, a path as its text."""
     if isinstance(value, np.ndarray) and value.ndim == 0:
@@ -1223,7 +1223,7 @@ def _numeric_series(value: Any) -> np.ndarray | None:
             return None
         a = np.empty(len(value), dtype=np.float64)
         for i, v in enumerate(value):
-            v = _plain(v)
+            v = plain_value(v)
             if v is None:
                 a[i] = np.nan
             elif isinstance(v, (int, float)) and not isinstance(v, bool):
@@ -1252,7 +1252,7 @@ def _write_analysis_datasets(group: h5py.Group, results: dict[str, Any], depth: 
             continue
         if not isinstance(value, (dict, list, tuple)) and not (
                 isinstance(value, np.ndarray) and value.ndim):
-            value = _plain(value)
+            value = plain_value(value)
         if isinstance(value, dict):
             if depth < 3:
                 sub = group.create_group(name)

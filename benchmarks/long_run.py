@@ -56,7 +56,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -69,6 +68,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "reliability"))  # faultlib.free_ports
 
 from app.analysis import analyze, meta_for_run  # noqa: E402
 from app.analysis.stream import analyze_record  # noqa: E402
@@ -386,22 +386,10 @@ def one_run(minutes: float, edge_s: float, tmp_root: Path, bytes_per_sample: flo
 
 
 # ---------------------------------------------------------------------------------- myRIO
-def free_ports(n: int) -> list[int]:
-    """n distinct free loopback TCP ports (held open together while choosing)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def myrio_stream(seconds: float, edge_s: float, lead_s: float, chunk_s: float, poll_s: float,
                  block_samples: int) -> dict[str, Any]:
+    from faultlib import free_ports
+
     from drivers.config import EndpointsConfig, load_rig_config
     from drivers.daq_twin import TwinDaq
     from drivers.errors import DeviceError

@@ -32,15 +32,11 @@ def _jsonable(value: Any) -> Any:
 
 
 def _scalar(value: Any) -> Any:
-    """A leaf as _jsonable gives it (numpy scalars and 0-d arrays as Python ones, non-finite
-    floats as None); containers are returned as they are."""
-    if isinstance(value, np.ndarray) and value.ndim == 0:
-        value = value.item()
-    elif isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    """A leaf as JSON holds it (numpy scalars as Python ones, non-finite floats as None): the
+    recorder's conversion, one copy for the record and the command line."""
+    from app.recorder import plain_value
+
+    return plain_value(value)
 
 
 def _is_container(value: Any) -> bool:

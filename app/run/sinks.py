@@ -140,9 +140,6 @@ class SinkSet:
             except BaseException as exc:  # reported; finishing goes on
                 self._fault(s, "finish", exc)
 
-    def get(self, name: str) -> Any | None:
-        return next((s for s in self.active if s.name == name), None)
-
 
 # ----------------------------------------------------------------------------------------------
 # The record

@@ -94,8 +94,6 @@ class Supervisor:
         self._withdrawn = False  # the lease was withdrawn so the rig's watchdog trips
         self._last_progress: float | None = None
         self.max_progress_gap_s = 0.0
-        #: the last safe_state's timing and outcome (benchmarks/safe_state.py reads it)
-        self.last_safe_state: dict[str, Any] = {}
         #: safe-state steps that failed and were retried, one line each (the run reports them)
         self.retried: list[str] = []
 
@@ -179,7 +177,6 @@ class Supervisor:
         ramps the output; only the amplifier is tried). Returns "" when both were done, else
         what was done instead (for the run's reason).
         """
-        t0 = time.monotonic()
         self.retried = []
         s = self.session
         if last_pzt_v is None:
@@ -207,11 +204,7 @@ class Supervisor:
             # The DAQ would not ramp: stop renewing the lease, so the rig's own watchdog ramps
             # the output to 0 V within its timeout + ramp (docs/reliability.md).
             self._let_watchdog_trip()
-        t_ao = time.monotonic()
         amp_note = self.amplifier_off()
-        self.last_safe_state = {"ramp_s": ramp_s, "daq_s": t_ao - t0,
-                                "total_s": time.monotonic() - t0, "daq_error": daq_error,
-                                "amplifier": amp_note}
         if daq_error is None:
             return "" if not amp_note.startswith("amplifier not") else amp_note
         # the twin's and the myRIO service's watchdog alike (docs/reliability.md)
@@ -256,11 +249,3 @@ class Supervisor:
         if getattr(st, "can_disable", True):
             return "amplifier disabled"
         return "amplifier commanded to 0 V (it cannot be disabled over its link)"
-
-    def ao_at_zero(self) -> bool | None:
-        """Whether every AO channel reads back 0 V (None: the DAQ does not answer)."""
-        try:
-            ao = self.session.daq.status().ao_v
-        except DeviceError:
-            return None
-        return all(abs(v) <= ZERO_TOLERANCE_V for v in ao.values())
