@@ -85,6 +85,14 @@ def map_point(compiled: CompiledProtocol, offset_mm: float) -> tuple[str, dict[s
     """The drive's point in a map's axes (docs/maps.md names them), or None for a drive no map
     holds (staircase, sweep, a sine given in volts without its µm). Extra names are harmless:
     a map looks up only its own axes."""
+    try:
+        return _map_point(compiled, offset_mm)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return None  # a compiled drive without the facts a map is indexed by
+
+
+def _map_point(compiled: CompiledProtocol, offset_mm: float
+               ) -> tuple[str, dict[str, float]] | None:
     meta = compiled.metadata
     kind = compiled.kind
     point: dict[str, float] = {"offset_mm": float(offset_mm)}
@@ -129,8 +137,10 @@ class ThresholdSource:
 def threshold_from_map(compiled: CompiledProtocol, offset_mm: float,
                        search: Sequence[Path]) -> ThresholdSource | None:
     """Source 1: the first complete map in `search` covering the drive, or None."""
+    if not search:
+        return None
     where = map_point(compiled, offset_mm)
-    if where is None or not search:
+    if where is None:
         return None
     from app.maps.lookup import find_map
 

@@ -25,6 +25,11 @@ verifies:
   relation decides, as the paper's example does (stage-model.md: f_n = 227.64 Hz, A_i = 10 µm at
   500 Hz needs 7.31 N, so M_e ≈ 93 g; ≈ 212 µm / 10.8 ≈ 0.2 µm/V at 100 V).
 Relation 6 itself is sim_device.model.relations.min_preload_n (one copy).
+
+The preload advisor (app.maps.advise, docs/advisor.md) adds an `advice` item (the preload to set
+with its margin, and the screwdriver torque for it) and `CheckReport.advice`. When a complete
+preload design map covers the drive, the map's interpolated threshold with its uncertainty
+decides the separation item instead of the simulation (`_map_separation`).
 """
 
 from __future__ import annotations
@@ -234,6 +239,8 @@ class CheckReport:
     duration_s: float = 0.0
     #: the simulated separation check (None where the paper's relation decided)
     separation: SeparationVerdict | None = None
+    #: the preload advisor's answer (app.maps.advise.Advice, or CampaignAdvice); None if none
+    advice: Any = None
 
     @property
     def ok(self) -> bool:
@@ -263,6 +270,7 @@ class CheckReport:
             "preload_n": self.preload_n,
             "duration_s": self.duration_s,
             "separation": self.separation.as_dict() if self.separation else None,
+            "advice": self.advice.as_dict() if self.advice is not None else None,
             "items": [i.__dict__ for i in self.items],
         }
 
@@ -279,8 +287,11 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
                    limits: RigLimits, preload: PreloadEstimate | float | None,
                    model: Any = None, *,
                    criterion_policy: Literal["warn", "refuse"] = "warn",
-                   offset_mm: float | None = None) -> CheckReport:
-    """Check an already compiled protocol (see `check`)."""
+                   offset_mm: float | None = None, preload_config: Any = None,
+                   map_search: list[Any] | None = None) -> CheckReport:
+    """Check an already compiled protocol (see `check`). preload_config: the rig's
+    [torque.preload] for the advice's torque (default its defaults); map_search: where the
+    advisor looks for maps (default app.maps.advise.default_map_search())."""
     model = model or CriterionModel()
     rep = CheckReport(protocol=compiled.name, duration_s=compiled.duration_s)
     v_lo, v_hi = compiled.voltage_range_v()
@@ -334,9 +345,15 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
     value_n, unc_n = _preload_value(preload)
     rep.preload_n = value_n
     bad_level: Level = "error" if criterion_policy == "refuse" else "warning"
+    advise = _Advisor(compiled, components, limits, model, offset_mm, preload_config, map_search)
+    if advise.source is not None:  # a map covers the drive: it decides
+        _map_separation(rep, advise.source, value_n, unc_n, bad_level)
+        advise(rep)
+        return rep
     if callable(getattr(model, "separates", None)):
         _simulated_separation(rep, compiled, components, limits, model, value_n, unc_n,
                               offset_mm, bad_level)
+        advise(rep)
         return rep
     # The paper's no-separation criterion for each drive component; the worst one decides.
     need_n = max((model.min_preload_n(f, a, offset_mm) for f, a in components), default=0.0)
@@ -358,7 +375,78 @@ def check_compiled(compiled: CompiledProtocol, components: list[tuple[float, flo
     else:
         rep.add("separation", "ok", f"preload {value_n:.2f} ± {unc_n:.2f} N covers the minimum "
                 f"preload of {need_n:.2f} N", value_n, need_n)
+    advise(rep)
     return rep
+
+
+class _Advisor:
+    """The preload advisor's part in the check (app.maps.advise): a covering map's threshold
+    (`source`, looked up first), and the `advice` item from the map, the check's own
+    simulated verdict or the paper's criterion, whichever decided."""
+
+    def __init__(self, compiled: CompiledProtocol, components: list[tuple[float, float]],
+                 limits: RigLimits, model: Any, offset_mm: float | None, preload_config: Any,
+                 map_search: list[Any] | None) -> None:
+        from app.maps.advise import default_map_search, threshold_from_map
+
+        self.args = (compiled, components, model, limits)
+        self.off = offset_mm if offset_mm is not None else float(
+            getattr(model, "default_offset_mm", None) or 0.0)
+        self.preload_config = preload_config
+        search = default_map_search() if map_search is None else map_search
+        try:
+            self.source = threshold_from_map(compiled, self.off, search)
+        except ValueError as exc:  # a map that covers the drive but cannot be read there
+            self.source, self.problem = None, str(exc)
+        else:
+            self.problem = ""
+
+    def __call__(self, rep: CheckReport) -> None:
+        from app.maps.advise import advise_compiled, recommend
+        from drivers.preload import PreloadConfig
+
+        compiled, components, model, limits = self.args
+        config = self.preload_config or PreloadConfig()
+        top = getattr(model, "max_preload_n", None)
+        try:
+            if self.source is not None:
+                rep.advice = recommend(self.source, config, protocol=compiled.name,
+                                       offset_mm=self.off, max_preload_n=top)
+            else:
+                rep.advice = advise_compiled(compiled, components, model, limits, self.off,
+                                             search=[], preload_config=config,
+                                             verdict=rep.separation)
+        except ValueError as exc:
+            rep.add("advice", "warning", f"no preload advice: {exc}")
+            return
+        note = f" (a map could not be read: {self.problem})" if self.problem else ""
+        rep.add("advice", "ok", rep.advice.sentence() + note, rep.preload_n,
+                rep.advice.preload_n)
+
+
+def _map_separation(rep: CheckReport, source: Any, value_n: float | None, unc_n: float,
+                    bad_level: Level) -> None:
+    """The separation item from a map's threshold F ± k·u (k = the advisor's coverage): the
+    preload band [estimate ± u] wholly above it holds, wholly below separates, else uncertain."""
+    from app.maps.advise import DEFAULT_COVERAGE
+
+    thr, band = source.threshold_n, DEFAULT_COVERAGE * source.uncertainty_n
+    rep.min_preload_n = thr
+    need = (f"the map's threshold is {thr:.2f} ± {band:.2f} N (k = {DEFAULT_COVERAGE:g}) "
+            f"[{source.detail}]")
+    if value_n is None:
+        rep.add("separation", "warning", f"preload unknown; {need}", None, thr)
+        return
+    lo, hi = value_n - unc_n, value_n + unc_n
+    text = f"preload {value_n:.2f} ± {unc_n:.2f} N"
+    if hi < thr - band:
+        rep.add("separation", bad_level, f"{text}: PZT and stage are expected to separate; "
+                f"{need}", value_n, thr)
+    elif lo >= thr + band:
+        rep.add("separation", "ok", f"{text} holds contact; {need}", value_n, thr)
+    else:
+        rep.add("separation", "warning", f"{text} straddles the separation threshold: "
+                f"separation uncertain; {need}", value_n, thr)
 
 
 def _simulated_separation(rep: CheckReport, compiled: CompiledProtocol,
@@ -422,7 +510,8 @@ def _simulated_separation(rep: CheckReport, compiled: CompiledProtocol,
 def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimate | float | None,
           model: Any = None, *,
           criterion_policy: Literal["warn", "refuse"] = "warn",
-          offset_mm: float | None = None) -> CheckReport:
+          offset_mm: float | None = None, preload_config: Any = None,
+          map_search: list[Any] | None = None) -> CheckReport:
     """Check a protocol (or every run of a campaign) against the rig and the criterion.
 
     For a campaign, each run is checked with the preload its preceding steps set (or
@@ -430,11 +519,14 @@ def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimat
     """
     if isinstance(protocol, Campaign):
         rep = CheckReport(protocol=protocol.name)
+        steps: list[Any] = []
         for k, (planned_mm, planned_n, run) in enumerate(protocol.plan()):
             pre = planned_n if planned_n is not None else preload_estimate
             off = planned_mm if planned_mm is not None else offset_mm
             sub = check(run, rig_limits, pre, model, criterion_policy=criterion_policy,
-                        offset_mm=off)
+                        offset_mm=off, preload_config=preload_config, map_search=map_search)
+            if sub.advice is not None:
+                steps.append(sub.advice)
             tag = f"{k + 1}:{run.label}"
             rep.items.extend(CheckItem(i.name, i.level, f"[{tag}] {i.message}", i.value, i.limit)
                              for i in sub.items)
@@ -442,6 +534,11 @@ def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimat
             rep.duration_s += sub.duration_s
         value_n, _ = _preload_value(preload_estimate)
         rep.preload_n = value_n
+        if steps:
+            from app.maps.advise import CampaignAdvice
+
+            rep.advice = CampaignAdvice(protocol.name, steps)
+            rep.add("advice", "ok", rep.advice.sentence())
         return rep
     try:
         protocol = resolve_drive(protocol, model, _preload_value(preload_estimate)[0], offset_mm)
@@ -451,4 +548,5 @@ def check(protocol: Any, rig_limits: RigLimits, preload_estimate: PreloadEstimat
         rep.add("compile", "error", str(exc))
         return rep
     return check_compiled(compiled, protocol.drive_components(), rig_limits, preload_estimate,
-                          model, criterion_policy=criterion_policy, offset_mm=offset_mm)
+                          model, criterion_policy=criterion_policy, offset_mm=offset_mm,
+                          preload_config=preload_config, map_search=map_search)
