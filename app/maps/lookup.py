@@ -139,7 +139,8 @@ def open_map(path: str | Path) -> MapView:
     if mean.shape != tuple(a.size for a in axes.values()) or std.shape != mean.shape:
         raise ValueError(f"{path}: threshold_mean_n's shape {mean.shape} does not match the "
                          f"axes {[a.size for a in axes.values()]}")
-    err = float(np.nanmax(np.asarray(root["interp_error_n"][...], dtype=np.float64)))
+    err_all = np.asarray(root["interp_error_n"][...], dtype=np.float64).ravel()
+    err = float(err_all.max()) if err_all.size else math.nan
     return MapView(path, str(attrs.get("drive", "")), axes, mean, std, err)
 
 
