@@ -174,6 +174,27 @@ def _get(obj: Any, key: str, default: Any = None) -> Any:
     return getattr(obj, key, default)
 
 
+def advice_headline(advice: Any) -> str:
+    """The preload advisor's answer in a few words (app.maps.advise.Advice, or a campaign's
+    overall), for the top of the checks pane; '' when the report has none."""
+    if advice is None:
+        return ""
+    top = _get(advice, "overall", advice)
+    preload_n = _get(top, "preload_n")
+    if not isinstance(preload_n, (int, float)):
+        return ""
+    source = _get(_get(top, "source"), "kind", "")
+    if not math.isfinite(preload_n):
+        return f"recommended preload: none keeps contact under this drive ({source})"
+    text = f"recommended preload: {preload_n:.3g} N"
+    torque = _get(top, "torque")
+    if torque is not None:
+        k = float(_get(top, "coverage", 1.0))
+        text += (f" = {_get(torque, 'torque_nm') * 1e3:.3g} ± "
+                 f"{k * _get(torque, 'uncertainty_nm') * 1e3:.2g} mN·m")
+    return f"{text} (threshold from the {source}; details under advice)"
+
+
 def check_lines(report: Any) -> tuple[bool, list[tuple[str, str]]]:
     """(ok, [(level, text)]) for a pre-run CheckReport read structurally.
 
@@ -210,6 +231,9 @@ def check_lines(report: Any) -> tuple[bool, list[tuple[str, str]]]:
             text += f" (estimate {have:.3g} N)"
         if not any("minimum preload" in t for _, t in lines):
             lines.append(("ok", text))
+    headline = advice_headline(_get(report, "advice"))
+    if headline:
+        lines.insert(0, ("ok", headline))
     ok_attr = _get(report, "ok", _get(report, "passed"))
     ok = bool(ok_attr) if ok_attr is not None else not any(lv == "error" for lv, _ in lines)
     if not lines:
