@@ -59,6 +59,16 @@ class MapView:
         self._std_n = std_n
         self.interp_error_n = interp_error_n
 
+    @property
+    def mean_grid_n(self) -> np.ndarray:
+        """The mean threshold on the grid's nodes (axes...), N."""
+        return self._mean_n
+
+    @property
+    def std_grid_n(self) -> np.ndarray:
+        """The standard deviation over the samples on the grid's nodes (axes...), N."""
+        return self._std_n
+
     def __repr__(self) -> str:
         dims = ", ".join(f"{k}[{v.size}]" for k, v in self.axes.items())
         return f"MapView({str(self.path)!r}, drive={self.drive!r}, {dims})"
