@@ -82,9 +82,10 @@ def default_map_search(extra: Iterable[str | Path] = ()) -> list[Path]:
 
 
 def map_point(compiled: CompiledProtocol, offset_mm: float) -> tuple[str, dict[str, float]] | None:
-    """The drive's point in a map's axes (docs/maps.md names them), or None for a drive no map
-    holds (staircase, sweep, a sine given in volts without its µm). Extra names are harmless:
-    a map looks up only its own axes."""
+    """The drive's point in a map's axes (app.maps.spec.DRIVE_AXES, docs/maps.md), or None for
+    a drive no map holds (staircase, sweep, a sine given in volts without its µm, a square or
+    triangle not symmetric or not from 0 V). Extra names are harmless: a map looks up only its
+    own axes."""
     try:
         return _map_point(compiled, offset_mm)
     except (KeyError, TypeError, ValueError, ZeroDivisionError):
@@ -105,15 +106,21 @@ def _map_point(compiled: CompiledProtocol, offset_mm: float
                      amplitude_v=float(meta["amplitude_v"]), bias_v=float(meta["bias_v"]))
         return kind, point
     if kind in ("square", "triangle"):
+        # a map holds the symmetric drive from 0 V (app.maps.spec): anything else is not in it
         rate = compiled.sample_rate_hz
+        period = float(meta["period_samples"])
+        high = (float(meta["rise_samples"]) if kind == "triangle" else
+                float(meta["fall_starts"][0]) - float(meta["cycle_starts"][0]))
+        if float(meta["low_v"]) != 0.0 or abs(high / period - 0.5) > 1.0 / period + 1e-9:
+            return None
         height_v = float(meta["high_v"]) - float(meta["low_v"])
         point.update(height_v=height_v, low_v=float(meta["low_v"]),
                      high_v=float(meta["high_v"]), frequency_hz=float(meta["frequency_hz"]))
         if kind == "square":
             point["edge_ms"] = float(meta["edge_samples"]) / rate * 1e3
         else:
-            # the fall decides (the stack retracts): its rate, V/s
-            point["rate_v_per_s"] = height_v / (float(meta["fall_samples"]) / rate)
+            # the slope of the flanks, V/s (the map's: frequency = rate / (2·height))
+            point["rate_v_per_s"] = 2.0 * height_v * float(meta["frequency_hz"])
         return kind, point
     return None
 
@@ -292,7 +299,15 @@ def recommend(source: ThresholdSource, preload_config: PreloadConfig, *, protoco
         f_set = thr + margin_n
         u_read = reading_uncertainty_n(f_set, preload_config)
     else:
-        # F_set = F + k·√(u_src² + u_read(F_set)²): fixed point (contracts while k·u_read/F < 1)
+        # F_set = F + k·√(u_src² + u_read(F_set)²): a fixed point that exists while the
+        # reading's relative uncertainty at large F (u_K/K for the nut factor) is below 1/k
+        if (preload_config.method == "nut_factor" and coverage * preload_config.nut_factor_std
+                >= preload_config.nut_factor):
+            raise ValueError(
+                "torque.preload.nut_factor_rel_scatter: the screwdriver's preload reading "
+                f"scatters by {preload_config.nut_factor_std / preload_config.nut_factor:.0%} "
+                f"(u_K/K), at least 1/k = {1.0 / coverage:.0%} at coverage {coverage:g}: no "
+                "margin covers it; calibrate the torque tool, or give --margin")
         f_set = thr
         for _ in range(MARGIN_MAX_STEPS):
             u_read = reading_uncertainty_n(f_set, preload_config)

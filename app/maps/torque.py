@@ -63,7 +63,8 @@ class TorqueAdvice:
 
 def _check_preload(preload_n: float) -> float:
     if not isinstance(preload_n, (int, float)) or not math.isfinite(preload_n) or preload_n < 0:
-        raise ValueError(f"preload_n: Value of {preload_n!r} N is not in range [0, inf) N")
+        shown = f"{preload_n:g}" if isinstance(preload_n, (int, float)) else repr(preload_n)
+        raise ValueError(f"preload_n: Value of {shown} N is not in range [0, inf) N")
     return float(preload_n)
 
 
