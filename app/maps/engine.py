@@ -177,7 +177,7 @@ class _Pool:
 
 
 class _Dask:
-    def __init__(self, scheduler: str | None, workers: int) -> None:
+    def __init__(self, scheduler: str | None, workers: int, processes: bool = True) -> None:
         from distributed import Client, LocalCluster
 
         self.cluster = None
@@ -185,7 +185,7 @@ class _Dask:
             self.client = Client(scheduler, timeout="10s")
         else:
             self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1,
-                                        processes=True, dashboard_address=":0")
+                                        processes=processes, dashboard_address=":0")
             self.client = Client(self.cluster)
         self.workers = max(1, len(self.client.scheduler_info(n_workers=-1)["workers"]))
         from app.maps.points import warm_up
@@ -210,15 +210,17 @@ class _Dask:
 
 
 @contextmanager
-def executor(kind: str, workers: int = 1, scheduler: str | None = None) -> Iterator[Any]:
-    """A serial, pool or dask executor, closed on leaving."""
+def executor(kind: str, workers: int = 1, scheduler: str | None = None,
+             processes: bool = True) -> Iterator[Any]:
+    """A serial, pool or dask executor, closed on leaving (processes=False: a LocalCluster of
+    threads in this process, for tests)."""
     ex: Any
     if kind == "serial":
         ex = _Serial()
     elif kind == "pool":
         ex = _Pool(workers)
     elif kind == "dask":
-        ex = _Dask(scheduler, workers)
+        ex = _Dask(scheduler, workers, processes)
     else:
         raise ValueError(f"executor: {kind!r} is not one of serial, pool, dask")
     try:

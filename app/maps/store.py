@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -95,7 +96,7 @@ class MapStore:
             if is_map and overwrite:
                 shutil.rmtree(path)
             elif is_map:
-                root = zarr.open_group(str(path), mode="r+")
+                root = zarr.open_group(str(path), mode="r+", use_consolidated=False)
                 if not root.attrs.get("layout_written", False):
                     # killed while creating it: nothing was computed yet, create it again
                     shutil.rmtree(path)
@@ -187,6 +188,7 @@ class MapStore:
         _array(self.root, "interp_error_n", (), "float64", [])[...] = interp_error_n
         self.root.attrs.update({"summary": summary, "complete": True,
                                 "completed_unix_s": time.time()})
+        _consolidate(self.path)
 
     def threshold(self) -> np.ndarray:
         return np.asarray(self.root["threshold_n"][...])
@@ -198,13 +200,24 @@ class MapStore:
         return np.asarray(self.root["check_threshold_n"][...])
 
 
+def _consolidate(path: Path) -> None:
+    """Consolidated metadata (zarr.json holds every array's), so `xarray.open_zarr(path)` opens
+    a complete map without falling back (and warning). Zarr warns that consolidation is not
+    yet in the v3 specification: zarr-python and xarray read it, which is what a map needs."""
+    import zarr
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+        zarr.consolidate_metadata(str(path))
+
+
 def read_progress(path: Path) -> dict[str, Any]:
     """A store's chunks done / computed counts (readable while a map runs)."""
     import zarr
 
-    root = zarr.open_group(str(path), mode="r")
+    root = zarr.open_group(str(path), mode="r", use_consolidated=False)
     done = np.asarray(root["chunk_done"][...], dtype=bool)
-    return {"chunks": int(done.size), "done": int(done.sum()),
+    return {"chunks": int(done.size), "done": int(done.sum()), "done_mask": done,
             "computed": np.asarray(root["chunk_computed"][...]),
             "finished_unix_s": np.asarray(root["chunk_finished_unix_s"][...]),
             "complete": bool(root.attrs.get("complete", False))}
