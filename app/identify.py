@@ -59,6 +59,7 @@ FITTABLE = (
     "hardening_coefficient",
     "preload_path_hertz_n_per_um1p5",
     "stage_friction_n",
+    "stage_mass_kg",
 )
 DEFAULT_PARAMS = (
     "pzt_free_stroke_um_per_v",
@@ -69,13 +70,14 @@ DEFAULT_PARAMS = (
     "stage_damping_ratio",
     "mount_damping_ratio",
     "hysteresis_fraction",
+    "stage_mass_kg",
 )
 UNITS = {
     "pzt_free_stroke_um_per_v": "um/V", "mount_stiffness_n_per_um": "N/um",
     "base_mass_kg": "kg", "lever_input_stiffness_n_per_um": "N/um", "k1": "N/um",
     "stage_damping_ratio": "1", "mount_damping_ratio": "1", "hysteresis_fraction": "1",
     "contact_damping_s_per_m": "s/m", "hardening_coefficient": "N/um^2 per (N/um)^n",
-    "preload_path_hertz_n_per_um1p5": "N/um^1.5", "stage_friction_n": "N",
+    "preload_path_hertz_n_per_um1p5": "N/um^1.5", "stage_friction_n": "N", "stage_mass_kg": "kg",
 }
 #: Records longer than this are trimmed (s): a fit then takes seconds, not minutes.
 DEFAULT_MAX_SECONDS = 5.0
@@ -723,6 +725,26 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     chi2 = float(np.dot(sol.fun, sol.fun)) / max(1, len(sol.fun) - len(x))
     fit_s = time.monotonic() - t0
     st, ch = prob.params(x)
+    notes_k1: list[str] = []
+    if "k1" in params and k1_node is not None:
+        # The records are at one offset: k1 elsewhere keeps the shape of the stage file's
+        # table (the paper's FNF table) scaled by what this rig showed at its offset. A stage
+        # whose moving mass is not the criterion's M is identified with every stiffness scaled
+        # by M/M_rig (docs/identification.md): leaving the other offsets unscaled would make
+        # the stage inconsistent between offsets.
+        ratio = st.stage_linear_stiffness_n_per_um[node] / stage.stage_linear_stiffness_n_per_um[node]
+        k1_all = [v * ratio for v in stage.stage_linear_stiffness_n_per_um]
+        k1_all[node] = st.stage_linear_stiffness_n_per_um[node]
+        # k2(Δy) = γ·(k1(Δy) − k1(0))^n (StageParams.hardening_coefficient): scaling every k1
+        # by r scales k2 by r^n; γ·r^(1−n) makes it scale by r too, as every stiffness does.
+        n_h = st.hardening_exponent
+        st = type(st).model_validate({**st.model_dump(), "stage_linear_stiffness_n_per_um": k1_all,
+                                      "hardening_coefficient":
+                                      st.hardening_coefficient * (
+                                          1.0 if "hardening_coefficient" in params
+                                          else ratio ** (1.0 - n_h))})
+        notes_k1.append(f"k1 at the other offsets and the hardening scaled by {ratio:.4f} (the "
+                        "records' offset's change; the tables' shape kept)")
     start = {n: _value(stage, chain, n, node) for n in params}
     fitted = []
     for i, (name, v) in enumerate(prob.values(x).items()):
@@ -735,7 +757,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                             "fitted")
     notes = [f"{len(params)} parameters and {len(prob.pre_cols)} preloads fitted to "
              f"{n_data} samples of {len(records)} records; the sensor's zero per record "
-             f"projected out; {starts} start(s)"]
+             f"projected out; {starts} start(s)", *notes_k1]
     if holdout:
         kappa = math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0
         cv = predict_records(st, ch, holdout, k1_node=node, preload_scale=kappa)

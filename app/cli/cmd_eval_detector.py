@@ -45,6 +45,18 @@ def register(subparsers: Any) -> None:
                    "[0, 0.5] (default 0.1; the torque tool's nut factor scatters by ±0.25)")
     p.add_argument("--method", choices=("bank", "held_reference"), default="bank",
                    help="detector method (default bank; held_reference is the first method)")
+    p.add_argument("--identify", action="store_true",
+                   help="first characterise the plant (configs/experiments/characterise.toml on "
+                   "the simulated rig whose plant it is), identify the detector's model from "
+                   "those records (as `stagelab identify`), and evaluate the detector keeping "
+                   "the identified stage")
+    p.add_argument("--characterise", default="characterise", metavar="EXP.toml",
+                   help="with --identify: the experiment run on the plant (default "
+                   "configs/experiments/characterise.toml; its runs whose names hold 'holdout' "
+                   "are held out)")
+    p.add_argument("--identify-dir", default=None, metavar="DIR",
+                   help="with --identify: keep the plant's records and the identified stage "
+                   "here (default a new temporary directory)")
     p.add_argument("--limit", type=int, default=None,
                    help="run only the first N cases of the matrix (for smoke tests)")
     p.set_defaults(func=run)
@@ -56,6 +68,10 @@ def _check_args(args: argparse.Namespace) -> str | None:
                 f"[10000, 1e+06] Hz")
     if not (1 <= args.block_samples <= 1_000_000):
         return f"--block-samples: Value of {args.block_samples} is not in range [1, 1000000]"
+    if args.identify_dir is not None and not args.identify:
+        return "--identify-dir: only with --identify"
+    if args.characterise != "characterise" and not args.identify:
+        return "--characterise: only with --identify"
     if args.limit is not None and args.limit < 1:
         return f"--limit: Value of {args.limit} is not in range [1, inf)"
     if not (0.0 <= args.mismatch <= 0.3):
@@ -107,7 +123,25 @@ def run(args: argparse.Namespace) -> int:
 
     from app.detection.detector import DetectorConfig
 
-    config = DetectorConfig(method=args.method, stage_path=args.stage)
+    detector_stage = args.stage
+    identified: dict[str, Any] | None = None
+    if args.identify:
+        from app.detection.identify_plant import identify_plant
+        from app.identify import IdentifyError
+
+        if not args.json:
+            print("characterising the plant and identifying the detector's model ...",
+                  flush=True)
+        try:
+            ip = identify_plant(args.identify_dir, rig_path=args.rig, stage_path=args.stage,
+                                mismatch=args.mismatch, variant=args.variant,
+                                seed=0 if args.seed is None else args.seed,
+                                experiment=args.characterise)
+        except (OSError, ValueError, RuntimeError, IdentifyError) as exc:
+            return fail(f"--identify: {exc}")
+        detector_stage, identified = str(ip.stage_path), ip.summary
+        t0 = time.monotonic()
+    config = DetectorConfig(method=args.method, stage_path=detector_stage)
     try:
         result = ev.evaluate(cases, factory, daq, sample_rate_hz=args.sample_rate_hz,
                              block_samples=args.block_samples, config=config,
@@ -122,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
     result["plant_variant"] = args.variant
     result["plant_mismatch"] = args.mismatch
     result["method"] = args.method
+    result["identified"] = identified
     if args.json:
         print_json(result)
         return 0
@@ -141,6 +176,11 @@ def _print_summary(r: dict[str, Any]) -> None:
           f"(mismatch {r['plant_mismatch']:g}): {r['matrix']['cases']} cases, {r['matrix']['simulated_s']} s "
           f"simulated at {rules['sample_rate_hz']:g} Hz, blocks of {rules['block_samples']} "
           f"samples ({rules['block_ms']:g} ms), {r['elapsed_s']} s")
+    if r.get("identified"):
+        i = r["identified"]
+        print(f"  detector's model identified on the plant: reduced chi2 "
+              f"{i['reduced_chi2']:.2f}, held-out run at {i['holdout_residual_over_noise']:.2f}x "
+              f"the noise floor ({i['stage_path']})")
     print(f"  recall (separations >= {rules['min_separation_ms']:g} ms): {_fmt(r['recall'])}"
           f"  ({r['matched_separations']}/{r['scorable_separations']})")
     print(f"    deep (>= 0.5 ms or >= 1 um gap): {_fmt(r['recall_deep'])}  "

@@ -140,10 +140,10 @@ def test_bad_input_gives_one_line_errors(model_runs: dict[str, Path], tmp_path: 
     assert main(["identify", str(plain), "--out", out]) == 2
     err = capsys.readouterr().err.strip()
     assert "plain.h5" in err and "not a readable run record" in err and "\n" not in err
-    assert main(["identify", str(model_runs["sweep-10N"]), "--params", "stage_mass_kg",
+    assert main(["identify", str(model_runs["sweep-10N"]), "--params", "lever_ratio",
                  "--out", out]) == 2
     err = capsys.readouterr().err.strip()
-    assert "'stage_mass_kg'" in err and "allowed:" in err and "\n" not in err
+    assert "'lever_ratio'" in err and "allowed:" in err and "\n" not in err
     assert main(["identify", str(model_runs["sweep-10N"]), "--holdout",
                  str(model_runs["sweep-10N"]), "--out", out]) == 2
     assert "given twice" in capsys.readouterr().err
