@@ -151,7 +151,11 @@ def threshold_from_map(compiled: CompiledProtocol, offset_mm: float,
         return None
     from app.maps.lookup import find_map
 
-    hit = find_map(where[0], where[1], list(search))
+    try:
+        hit = find_map(where[0], where[1], list(search))
+    except (KeyError, OSError) as exc:  # a store with the attributes but not the arrays
+        raise ValueError(f"a map in {', '.join(str(p) for p in search)} cannot be read: "
+                         f"{type(exc).__name__}: {exc}") from None
     if hit is None:
         return None
     u_n = math.hypot(hit.std_n, hit.interp_error_n)

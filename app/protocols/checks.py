@@ -396,7 +396,7 @@ class _Advisor:
         search = default_map_search() if map_search is None else map_search
         try:
             self.source = threshold_from_map(compiled, self.off, search)
-        except ValueError as exc:  # a map that covers the drive but cannot be read there
+        except ValueError as exc:  # a damaged store: said in the advice, the check goes on
             self.source, self.problem = None, str(exc)
         else:
             self.problem = ""

@@ -255,3 +255,17 @@ def test_stagelab_advise_text_campaign_and_refusals(capsys) -> None:
     assert "--map no/such/store: no such map" in capsys.readouterr().err
     assert main(["advise", "no-such-experiment"]) == 2
     assert "no such experiment file" in capsys.readouterr().err
+
+
+def test_a_damaged_map_is_said_and_the_check_goes_on(model, limits, tmp_path, capsys) -> None:
+    import shutil
+
+    store = _square_map(tmp_path / "square.zarr")
+    shutil.rmtree(store / "threshold_std_n")  # the attributes say complete; an array is gone
+    rep = check(Square(), limits, 5.0, model, map_search=[tmp_path])
+    item = next(i for i in rep.items if i.name == "advice")
+    assert rep.advice.source.kind == "simulation" and "cannot be read" in item.message
+    assert main(["advise", "square", "--map", str(store)]) == 2
+    err = capsys.readouterr().err
+    assert "error: square: a map in" in err and "cannot be read: KeyError" in err
+    assert err.count("\n") == 1  # one line, no traceback
