@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -153,13 +154,14 @@ class _Pool:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        from app.maps.points import warm_up
+        from app.maps.points import init_pool_worker
 
         self.workers = workers
         # spawn: the parent holds the store's I/O threads, which a fork would copy
         self.pool = ProcessPoolExecutor(max_workers=workers,
                                         mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=warm_up)
+                                        initializer=init_pool_worker,
+                                        initargs=(os.getpid(),))
 
     def submit(self, task: ChunkTask) -> Any:
         from app.maps.points import compute_chunk
@@ -263,7 +265,8 @@ def run_map(plan: MapPlan, out: Path, *, kind: str = "pool", workers: int = 1,
                     pending.remove(fut)
                     cid = res.chunk_id
                     slices = plan.grid_slices[cid] if cid < plan.layout.n_grid_chunks else None
-                    store.write_chunk(cid, slices, res.threshold_n, res.status, res.elapsed_s)
+                    store.write_chunk(cid, slices, res.threshold_n, res.status, res.elapsed_s,
+                                      res.cpu_s)
                     failures.extend(res.messages[: max(0, 5 - len(failures))])
                     now_thr += plan.thresholds_in(cid)
                     if progress is not None:
@@ -318,6 +321,7 @@ def _finish(plan: MapPlan, store: MapStore, before: set[int], todo: list[int],
         "chunks_computed_more_than_once": int(np.count_nonzero(computed > 1)),
         **info, "wall_s": round(wall_s, 3),
         "compute_s": round(float(np.nansum(np.asarray(store.root["chunk_elapsed_s"][...]))), 3),
+        "compute_cpu_s": round(float(np.nansum(np.asarray(store.root["chunk_cpu_s"][...]))), 3),
         "no_preload_holds": int(np.count_nonzero(status == NO_PRELOAD_HOLDS)),
         "failed": int(np.count_nonzero(status == FAILED)), "failures": failures,
         "interp_error_n": interp_error,

@@ -66,6 +66,8 @@ class ChunkResult:
     elapsed_s: float  # compute time in the worker (warm-up included if it was the first)
     worker: str  # host:pid
     messages: list[str] = field(default_factory=list)  # the first failures' messages
+    cpu_s: float = 0.0  # the worker process's CPU time on it (less than elapsed_s when other
+    #                     load shares the cores)
 
 
 _STAGES: dict[int, tuple[Any, Any]] = {}  # per worker: sample index -> (StageParams, ChainParams)
@@ -156,6 +158,7 @@ def compute_chunk(task: ChunkTask) -> ChunkResult:
     import socket
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n_p, n_s = task.points.shape[0], len(task.samples)
     values = np.full((n_p, n_s), np.nan)
     status = np.zeros((n_p, n_s), dtype=np.int8)
@@ -169,7 +172,8 @@ def compute_chunk(task: ChunkTask) -> ChunkResult:
             if msg and len(messages) < 3:
                 messages.append(f"{point}, sample {sample.index}: {msg}")
     return ChunkResult(task.chunk_id, values, status, time.perf_counter() - t0,
-                       f"{socket.gethostname()}:{os.getpid()}", messages)
+                       f"{socket.gethostname()}:{os.getpid()}", messages,
+                       time.process_time() - c0)
 
 
 def warm_up() -> float:
@@ -185,3 +189,24 @@ def warm_up() -> float:
     chain = chain_from_config(chain, load_rig_config())
     TimeDomainModel(stage, chain, 100_000.0, 0.0, 5.0).advance(np.zeros(16))
     return time.perf_counter() - t0
+
+
+#: How often a pool worker checks that its parent (the map's writer) is alive, s.
+PARENT_POLL_S = 0.5
+
+
+def init_pool_worker(parent_pid: int) -> None:
+    """A process-pool worker's start: warm up, then leave as soon as the parent is gone (a
+    SIGKILLed `stagelab map` would otherwise leave its workers computing chunks nobody will
+    write; the resumed map recomputes them)."""
+    import threading
+
+    warm_up()
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(3)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+

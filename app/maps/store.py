@@ -10,7 +10,7 @@ Layout (readable with xarray.open_zarr(path); docs/maps.md):
 - per chunk (dimension `chunk`; grid chunks first, then the check points' chunks):
   `chunk_done` (bool, written after the chunk's values), `chunk_computed` (how many times it
   was computed: 1 for every chunk of a map resumed without recomputing),
-  `chunk_elapsed_s` (worker time), `chunk_finished_unix_s`;
+  `chunk_elapsed_s` (worker time), `chunk_cpu_s` (its CPU time), `chunk_finished_unix_s`;
 - the check points between nodes (dimension `check`): `check_<axis>` and `check_threshold_n`
   (nominal stage), and after completion `check_interp_n` (interpolated from the grid) and
   `check_error_n`;
@@ -23,6 +23,7 @@ Layout (readable with xarray.open_zarr(path); docs/maps.md):
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 import warnings
@@ -130,6 +131,7 @@ class MapStore:
         _array(root, "chunk_computed", (n,), "int32", ["chunk"], (1,), 0)
         _array(root, "chunk_elapsed_s", (n,), "float64", ["chunk"], (1,), np.nan)
         _array(root, "chunk_finished_unix_s", (n,), "float64", ["chunk"], (1,), np.nan)
+        _array(root, "chunk_cpu_s", (n,), "float64", ["chunk"], (1,), np.nan)
         n_check = lay.check.shape[0]
         cb = (max(1, lay.check_block),)
         for k, name in enumerate(names):
@@ -145,7 +147,8 @@ class MapStore:
         return self._computed.copy()
 
     def write_chunk(self, chunk_id: int, slices: tuple[slice, ...] | None,
-                    values: np.ndarray, status: np.ndarray | None, elapsed_s: float) -> None:
+                    values: np.ndarray, status: np.ndarray | None, elapsed_s: float,
+                    cpu_s: float = math.nan) -> None:
         """A grid chunk's (points, samples) values, or a check chunk's (points,) nominal
         values (slices None: chunk_id past the grid's); then its done flag, last."""
         lay = self.layout
@@ -162,6 +165,7 @@ class MapStore:
         self._computed[chunk_id] += 1
         self.root["chunk_computed"][chunk_id] = self._computed[chunk_id]
         self.root["chunk_elapsed_s"][chunk_id] = elapsed_s
+        self.root["chunk_cpu_s"][chunk_id] = cpu_s
         self.root["chunk_finished_unix_s"][chunk_id] = time.time()
         self.root["chunk_done"][chunk_id] = True
         self._done[chunk_id] = True
