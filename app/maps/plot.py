@@ -68,7 +68,7 @@ def plot_map(store: Path, out: Path | None = None) -> Path:
     combos = list(itertools.product(*(range(view.axes[n].size) for n in rest)))[:MAX_PANELS]
     cols = min(3, len(combos))
     rows = math.ceil(len(combos) / cols)
-    fig = Figure(figsize=(4.6 * cols, 3.8 * rows))
+    fig = Figure(figsize=(4.6 * cols, 3.8 * rows), layout="constrained")
     axs = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     xs = view.axes[x_name]
     mean, std = view.mean_grid_n, view.std_grid_n
