@@ -294,7 +294,7 @@ class RunEngine:
         if isinstance(protocol, Campaign):
             return check(protocol, self.session.limits(), preload, self.criterion_model,
                          criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
-                         offset_mm=offset_mm)
+                         offset_mm=offset_mm, preload_config=self._preload_config())
         try:
             protocol = self.resolve(protocol, preload, offset_mm)
             compiled = self.compile(protocol)
@@ -305,7 +305,12 @@ class RunEngine:
         return check_compiled(compiled, protocol.drive_components(), self.session.limits(),
                               preload, self.criterion_model,
                               criterion_policy=self.criterion_policy,  # type: ignore[arg-type]
-                              offset_mm=offset_mm)
+                              offset_mm=offset_mm, preload_config=self._preload_config())
+
+    def _preload_config(self) -> Any:
+        """The rig's [torque.preload] (the advice's torque), None without a rig config."""
+        cfg = getattr(self.session, "rig_config", None)
+        return cfg.torque.preload if cfg is not None else None
 
     def resolve(self, protocol: Any, preload: PreloadEstimate | float | None,
                 offset_mm: float | None) -> Any:
