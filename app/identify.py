@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,9 @@ class IdRecord:
     quantization_um_rms: float  # q/sqrt(12) of the sensor's converter channel
     trimmed_s: float  # record length used, s
     index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: (amplifier input, recorded amplifier monitor at the PZT) means over the second half of
+    #: each constant-command stretch ≥ REST_MIN_S, V; shape (k, 2), empty without a monitor
+    dwell_levels_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @property
     def noise_um_rms(self) -> float:
@@ -218,6 +221,11 @@ def load_record(path: str | Path, stage_chain: Any, max_seconds: float = DEFAULT
     amp_in = ao.low_v + np.round((np.clip(cmd / gain, ao.low_v, ao.high_v) - ao.low_v)
                                  / ao.lsb_v) * ao.lsb_v
     stride = max(1, int(math.ceil(n / max_points)))
+    dwell = np.zeros((0, 2))
+    if "amplifier_v" in run.data:
+        mon = np.asarray(run.data["amplifier_v"][:n], dtype=np.float64)
+        if np.all(np.isfinite(mon)):
+            dwell = _dwell_levels(amp_in, mon, rate)
     return IdRecord(
         path=p, kind=kind, sample_rate_hz=rate, offset_mm=float(offset),
         preload_estimate_n=float(fp),
@@ -225,7 +233,47 @@ def load_record(path: str | Path, stage_chain: Any, max_seconds: float = DEFAULT
         preload_scatter_n=scatter_n, amp_input_v=amp_in, measured_um=y, chain=chain,
         rest_noise_um_rms=_rest_noise_um(cmd, y, rate),
         quantization_um_rms=lsb_um / math.sqrt(12.0), trimmed_s=n / rate,
-        index=np.arange(0, n, stride, dtype=np.int64))
+        index=np.arange(0, n, stride, dtype=np.int64), dwell_levels_v=dwell)
+
+
+def _dwell_levels(amp_in_v: np.ndarray, monitor_v: np.ndarray, rate_hz: float) -> np.ndarray:
+    """(input, monitor) means over the second half of each constant-input stretch ≥ REST_MIN_S."""
+    n_min = max(8, int(REST_MIN_S * rate_hz))
+    change = np.flatnonzero(np.diff(amp_in_v) != 0.0) + 1
+    edges = np.concatenate([[0], change, [len(amp_in_v)]])
+    rows = [(float(amp_in_v[a]), float(np.mean(monitor_v[(a + b) // 2:b])))
+            for a, b in zip(edges[:-1], edges[1:], strict=True) if b - a >= n_min]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 2)
+
+
+#: The amplifier's settled gain and offset are read from the monitor when the dwells span at
+#: least this much at the PZT, V.
+AMPLIFIER_SPAN_V = 10.0
+
+
+def amplifier_correction(records: list[IdRecord]) -> tuple[float, float] | None:
+    """The amplifier's own settled gain and offset, from the recorded monitor at the dwells.
+
+    The fit is driven by the AO command (exact) through the model's amplifier (gain g); the
+    live detector is driven by the monitor (what the amplifier really gives). An amplifier
+    whose gain is (1 + ε)·g or whose output is offset would otherwise be fitted into the stroke
+    per volt, and the detector, reading the true output, would then see a stroke too strong.
+    Least squares over every record's dwells: V_mon = g·(a·u + b); returns (a, b) with b in
+    input volts, or None when the dwells do not span AMPLIFIER_SPAN_V at the PZT.
+    """
+    rows = [r.dwell_levels_v for r in records if r.dwell_levels_v.size]
+    if not rows:
+        return None
+    d = np.concatenate(rows)
+    gains = {float(r.chain.gain_v_per_v) for r in records}
+    if len(gains) != 1:
+        return None
+    g = gains.pop()
+    if np.ptp(d[:, 0]) * g < AMPLIFIER_SPAN_V:
+        return None
+    A = np.column_stack([d[:, 0], np.ones(len(d))])
+    (a, b), *_ = np.linalg.lstsq(A, d[:, 1] / g, rcond=None)
+    return float(a), float(b)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -694,6 +742,16 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                                 f"fitted record is (fitted at {offsets} mm): no overlap to "
                                 "predict it from")
     node = k1_node if k1_node is not None else 0
+    amp_notes: list[str] = []
+    corr = amplifier_correction([*records, *holdout])
+    if corr is not None:
+        a, b = corr
+        # copies: the caller's records are left as they were read
+        records = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in records]
+        holdout = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in holdout]
+        g = float(records[0].chain.gain_v_per_v)
+        amp_notes.append(f"the amplifier's settled gain read from its monitor: {a:.4f} x "
+                         f"nominal, offset {b * g:+.3f} V at the PZT (the drive corrected)")
     t0 = time.monotonic()
     prob = _Problem(stage, chain, records, tuple(params), node)
     sol = _solve(prob, prob.x0(), max_nfev)
@@ -757,7 +815,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                             "fitted")
     notes = [f"{len(params)} parameters and {len(prob.pre_cols)} preloads fitted to "
              f"{n_data} samples of {len(records)} records; the sensor's zero per record "
-             f"projected out; {starts} start(s)", *notes_k1]
+             f"projected out; {starts} start(s)", *amp_notes, *notes_k1]
     if holdout:
         kappa = math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0
         cv = predict_records(st, ch, holdout, k1_node=node, preload_scale=kappa)
