@@ -20,6 +20,7 @@ nominal alone when S = 0, std 0), the check points' interpolation error, complet
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -93,7 +94,10 @@ class MapPlan:
     def attrs(self) -> dict[str, Any]:
         nominal = {"stage": self.samples[0].stage, "chain": self.samples[0].chain}
         key = {"spec": self.spec.model_dump(mode="json"), "nominal": nominal,
-               "draws": [s.stage | {"chain": s.chain} for s in self.samples[1:]],
+               # the draws by their digest (S stages would make a large attribute)
+               "draws_sha256": hashlib.sha256(json.dumps(
+                   [s.stage | {"chain": s.chain} for s in self.samples[1:]],
+                   sort_keys=True).encode()).hexdigest(),
                "block": list(self.layout.block), "check_block": self.layout.check_block,
                "sample_rate_hz": self.sample_rate_hz}
         return {"drive": self.spec.map.drive, "map_toml": self.text,
