@@ -8,29 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import free_tcp_port
+from tests_support import port_base as _port_base
 
 STAGELAB = [sys.executable, "-m", "app.cli.main"]
-
-
-def _port_base() -> int:
-    """Seven consecutive free loopback ports (checked one by one)."""
-    for _ in range(50):
-        base = free_tcp_port()
-        if base + 7 < 65536 and all(_free(base + i) for i in range(7)):
-            return base
-    raise RuntimeError("no 7 consecutive free ports")
-
-
-def _free(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def test_sim_prints_endpoints_devices_answer_and_sigint_stops_it(repo_root: Path) -> None:
