@@ -15,7 +15,9 @@ trivial tasks (a function returning its argument) through the pool and the clust
 The large map: `stagelab map` of --large-points points (10⁴; --quick 10³) in a subprocess on 2
 pool workers, SIGKILLed when half its chunks are done, restarted with the same MAP.toml and
 --out: chunks recomputed among the finished ones (must be 0) and the wall times.
-The machine's load average is printed beside the figures (2 shared cores).
+The machine's load average is printed beside the figures (2 shared cores), and what the
+machine gives any two processes in the same run (pure-CPU work in one process, then in two at
+once, before and after the rates): the map's efficiency is also given against that.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import json
 import os
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -54,6 +57,32 @@ def _grid_toml(n_hz: int, n_amp: int, n_off: int, rel_tol: float, chunk_points: 
 
 def _identity(x: int) -> int:
     return x
+
+
+def _burn(n: int) -> float:
+    """Pure-Python CPU work (no I/O, no shared state), its wall time, s."""
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i * i
+    return time.perf_counter() - t0
+
+
+def _machine_efficiency(n: int = 10_000_000) -> dict[str, float]:
+    """What the shared machine gives any two processes now: the same pure-CPU work once in
+    this process, then twice at once in two spawned processes; efficiency = t1 / t2 (1.0 on
+    two free cores, 0.5 when other load leaves one)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        list(ex.map(_identity, range(2)))  # started
+        t1 = _burn(n)
+        t0 = time.perf_counter()
+        list(ex.map(_burn, [n, n]))
+        t2 = time.perf_counter() - t0
+    return {"one_process_s": round(t1, 3), "two_processes_s": round(t2, 3),
+            "efficiency": round(t1 / t2, 3)}
 
 
 def _rate(text: str, out: Path, kind: str, ex: Any = None) -> dict[str, Any]:
@@ -208,8 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="map_scale_"))
     try:
         t0 = time.perf_counter()
+        machine = [_machine_efficiency()]
         rates = _rates(text, tmp, 200 if args.quick else 1000)
+        machine.append(_machine_efficiency())
         rates_s = time.perf_counter() - t0
+        m_eff = statistics.mean(m["efficiency"] for m in machine)
+        for kind in ("pool", "dask"):
+            # the map's efficiency against what the machine gave two processes in this run
+            rates[f"{kind}_efficiency_2_workers_vs_machine"] = round(
+                rates[f"{kind}_efficiency_2_workers"] / m_eff, 3)
         large = None
         if not args.no_large:
             large = _large(args.large_points or (1000 if args.quick else 10_000), tmp)
@@ -223,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                          "note": "a threshold is one separation_threshold bisection "
                                  "(about 11 model runs)"},
            "baseline_serial_thresholds_per_s": rates["serial"]["thresholds_per_s"],
+           "machine_two_process_efficiency": machine,
            **rates, "rates_wall_s": round(rates_s, 1), "large_map": large}
     if args.json:
         print(json.dumps(out, indent=2))
@@ -234,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{k}: {r['thresholds_per_s']:.2f}/s (×{r['speedup_vs_serial']:.2f}), start "
                   f"{r['start_s']:.2f} s, warm-up {r['warm_up_per_worker_s']} s, trivial task "
                   f"{r['overhead_per_trivial_task_ms']:.3f} ms")
+        print(f"the machine gives two processes: {[m['efficiency'] for m in machine]}")
         print(f"efficiency on 2 workers: pool {rates['pool_efficiency_2_workers']}, dask "
               f"{rates['dask_efficiency_2_workers']} (by CPU time: "
               f"{rates['pool_efficiency_2_workers_cpu_time']}, "
