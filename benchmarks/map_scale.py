@@ -9,7 +9,9 @@ chunk by app.maps.engine):
 - the local process pool (concurrent.futures, spawned workers) with 1 and 2 workers;
 - a Dask LocalCluster (processes, one thread each) with 1 and 2 workers;
 each timed after its workers have started and warmed up (their start-up and the warm-up of
-each worker, the numba kernels loading from their on-disk cache, are reported apart).
+each worker, the numba kernels loading from their on-disk cache, are reported apart), every
+configuration once per round, --repeats rounds interleaved, medians (and each round's ratio:
+runs seconds apart see the same load on a shared machine).
 Parallel efficiency = rate on 2 workers / (2 × serial rate). The scheduler's overhead per task:
 trivial tasks (a function returning its argument) through the pool and the cluster.
 The large map: `stagelab map` of --large-points points (10⁴; --quick 10³) in a subprocess on 2
@@ -32,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -96,49 +99,74 @@ def _rate(text: str, out: Path, kind: str, ex: Any = None) -> dict[str, Any]:
             "worker_compute_s": s["compute_s"], "worker_cpu_s": s["compute_cpu_s"]}
 
 
-def _rates(text: str, tmp: Path, trivial_tasks: int) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+def _trivial_ms(kind: str, ex: Any, n: int) -> float:
+    """The scheduler's own cost: n trivial tasks, all in flight, ms per task."""
+    t1 = time.perf_counter()
+    if kind == "pool":
+        [f.result() for f in [ex.pool.submit(_identity, i) for i in range(n)]]
+    else:
+        ex.client.gather([ex.client.submit(_identity, i, pure=False) for i in range(n)])
+    return 1e3 * (time.perf_counter() - t1) / n
+
+
+CONFIGS = (("serial", 1), ("pool", 1), ("pool", 2), ("dask", 1), ("dask", 2))
+
+
+def _rates(text: str, tmp: Path, trivial_tasks: int, repeats: int) -> dict[str, Any]:
+    """Every configuration once per round, the rounds interleaved (a shared machine's load
+    drifts: each round's ratios compare runs seconds apart); medians over the rounds."""
     warm_up()  # this process too (numba's cache), before the baseline
-    serial = _rate(text, tmp / "serial.zarr", "serial")
-    out["serial"] = serial
-    for kind in ("pool", "dask"):
-        for n in (1, 2):
+    with ExitStack() as stack:
+        exs: dict[str, Any] = {}
+        info: dict[str, dict[str, Any]] = {}
+        for kind, n in CONFIGS[1:]:
             t0 = time.perf_counter()
-            with executor(kind, workers=n) as ex:
-                if kind == "pool":
-                    warm = [f.result() for f in [ex.pool.submit(warm_up) for _ in range(n)]]
-                else:
-                    warm = sorted(ex.warm_up_s.values())
-                start_s = time.perf_counter() - t0
-                r = _rate(text, tmp / f"{kind}{n}.zarr", kind, ex)
-                # the scheduler's own cost: trivial tasks, all in flight
-                t1 = time.perf_counter()
-                if kind == "pool":
-                    futs = [ex.pool.submit(_identity, i) for i in range(trivial_tasks)]
-                    [f.result() for f in futs]
-                else:
-                    futs = [ex.client.submit(_identity, i, pure=False)
-                            for i in range(trivial_tasks)]
-                    ex.client.gather(futs)
-                per_task = (time.perf_counter() - t1) / trivial_tasks
-            r.update({"workers": n, "start_s": round(start_s, 3),
-                      # the workers' busy fraction: their compute time over workers × wall
-                      # (1 = no scheduling gaps; CPU taken by other load still counts as busy)
-                      "busy_fraction": round(r["worker_compute_s"] / (n * r["wall_s"]), 3),
-                      "warm_up_per_worker_s": [round(w, 3) for w in warm],
-                      "speedup_vs_serial": round(r["thresholds_per_s"]
-                                                 / serial["thresholds_per_s"], 3),
-                      "overhead_per_trivial_task_ms": round(1e3 * per_task, 3)})
-            out[f"{kind}_{n}"] = r
+            ex = stack.enter_context(executor(kind, workers=n))
+            warm = ([f.result() for f in [ex.pool.submit(warm_up) for _ in range(n)]]
+                    if kind == "pool" else sorted(ex.warm_up_s.values()))
+            exs[f"{kind}_{n}"] = ex
+            info[f"{kind}_{n}"] = {"workers": n, "start_s": round(time.perf_counter() - t0, 3),
+                                   "warm_up_per_worker_s": [round(w, 3) for w in warm]}
+        rounds: list[dict[str, dict[str, Any]]] = []
+        for _ in range(repeats):
+            rnd = {}
+            for kind, n in CONFIGS:
+                key = "serial" if kind == "serial" else f"{kind}_{n}"
+                r = _rate(text, tmp / f"{key}.zarr", kind, exs.get(key))
+                # the workers' busy fraction: their compute time over workers × wall
+                # (1 = no scheduling gaps; CPU taken by other load still counts as busy)
+                r["busy_fraction"] = round(r["worker_compute_s"] / (n * r["wall_s"]), 3)
+                rnd[key] = r
+            rounds.append(rnd)
+        for key, ex in exs.items():
+            info[key]["overhead_per_trivial_task_ms"] = round(
+                _trivial_ms(key.split("_")[0], ex, trivial_tasks), 3)
+    out: dict[str, Any] = {"repeats": repeats}
+    med = statistics.median
+    for kind, n in CONFIGS:
+        key = "serial" if kind == "serial" else f"{kind}_{n}"
+        rates = [r[key]["thresholds_per_s"] for r in rounds]
+        out[key] = {"thresholds_per_s_median": round(med(rates), 3),
+                    "thresholds_per_s_each": rates,
+                    "busy_fraction_median": med(r[key]["busy_fraction"] for r in rounds),
+                    "worker_cpu_s_median": med(r[key]["worker_cpu_s"] for r in rounds),
+                    "thresholds": rounds[0][key]["thresholds"],
+                    "chunks": rounds[0][key]["chunks"], **info.get(key, {})}
+        if kind != "serial":
+            out[key]["speedup_vs_serial_median"] = round(med(
+                r[key]["thresholds_per_s"] / r["serial"]["thresholds_per_s"] for r in rounds), 3)
     for kind in ("pool", "dask"):
-        r2 = out[f"{kind}_2"]
-        out[f"{kind}_efficiency_2_workers"] = round(
-            r2["thresholds_per_s"] / (2 * serial["thresholds_per_s"]), 3)
+        k2 = f"{kind}_2"
+        eff = [r[k2]["thresholds_per_s"] / (2 * r["serial"]["thresholds_per_s"])
+               for r in rounds]
+        out[f"{kind}_efficiency_2_workers"] = round(med(eff), 3)
+        out[f"{kind}_efficiency_2_workers_each"] = [round(e, 3) for e in eff]
         # what other load on the shared cores does not decide: the CPU time per threshold of
         # the serial loop over the workers' (the work itself does not grow) times the
         # workers' busy fraction (the scheduler leaves no gaps)
-        out[f"{kind}_efficiency_2_workers_cpu_time"] = round(
-            (serial["worker_cpu_s"] / r2["worker_cpu_s"]) * r2["busy_fraction"], 3)
+        out[f"{kind}_efficiency_2_workers_cpu_time"] = round(med(
+            r["serial"]["worker_cpu_s"] / r[k2]["worker_cpu_s"] * r[k2]["busy_fraction"]
+            for r in rounds), 3)
     return out
 
 
@@ -229,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smaller rate grid and a 10³ map")
     ap.add_argument("--large-points", type=int, default=None)
     ap.add_argument("--no-large", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the rates")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
     # the rate grid: 4 amplitudes × 24 frequencies = 96 points (quick 24), 2 per chunk; the
@@ -238,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         t0 = time.perf_counter()
         machine = [_machine_efficiency()]
-        rates = _rates(text, tmp, 200 if args.quick else 1000)
+        rates = _rates(text, tmp, 200 if args.quick else 1000, args.repeats)
         machine.append(_machine_efficiency())
         rates_s = time.perf_counter() - t0
         m_eff = statistics.mean(m["efficiency"] for m in machine)
@@ -258,18 +287,19 @@ def main(argv: list[str] | None = None) -> int:
                          "rel_tol": 2e-3, "chunk_points": 2,
                          "note": "a threshold is one separation_threshold bisection "
                                  "(about 11 model runs)"},
-           "baseline_serial_thresholds_per_s": rates["serial"]["thresholds_per_s"],
+           "baseline_serial_thresholds_per_s": rates["serial"]["thresholds_per_s_median"],
            "machine_two_process_efficiency": machine,
            **rates, "rates_wall_s": round(rates_s, 1), "large_map": large}
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        s = rates["serial"]["thresholds_per_s"]
-        print(f"serial: {s:.2f} thresholds/s")
+        s = rates["serial"]["thresholds_per_s_median"]
+        print(f"serial: {s:.2f} thresholds/s (median of {args.repeats})")
         for k in ("pool_1", "pool_2", "dask_1", "dask_2"):
             r = rates[k]
-            print(f"{k}: {r['thresholds_per_s']:.2f}/s (×{r['speedup_vs_serial']:.2f}), start "
-                  f"{r['start_s']:.2f} s, warm-up {r['warm_up_per_worker_s']} s, trivial task "
+            print(f"{k}: {r['thresholds_per_s_median']:.2f}/s "
+                  f"(×{r['speedup_vs_serial_median']:.2f}), start {r['start_s']:.2f} s, warm-up "
+                  f"{r['warm_up_per_worker_s']} s, trivial task "
                   f"{r['overhead_per_trivial_task_ms']:.3f} ms")
         print(f"the machine gives two processes: {[m['efficiency'] for m in machine]}")
         print(f"efficiency on 2 workers: pool {rates['pool_efficiency_2_workers']}, dask "
