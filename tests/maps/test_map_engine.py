@@ -51,6 +51,9 @@ def test_small_map_on_a_dask_local_cluster(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.threshold_mean_n.values, a.threshold_n.values[..., 1])
     assert (a.threshold_n.values[..., 0] != a.threshold_n.values[..., 1]).any()
     assert float(a.interp_error_n) >= 0.0
+    png = tmp_path / "m.png"
+    assert main(["map", "--plot", str(tmp_path / "dask.zarr"), "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
     view = open_map(tmp_path / "dask.zarr")
     p = view.threshold({"offset_mm": 3.5, "drive_hz": 500.0, "amplitude_um": 10.0})
     assert p.mean_n == pytest.approx(float(a.threshold_mean_n.sel(
@@ -77,8 +80,11 @@ def test_another_map_against_the_store_is_refused(tmp_path: Path) -> None:
     other = text.replace("seed", "seed").replace("samples = 1", "samples = 0")
     with pytest.raises(MapStoreError, match="holds another map"):
         run_map(_plan(other), tmp_path / "m.zarr", kind="serial")
-    s = run_map(_plan(other), tmp_path / "m.zarr", kind="serial", overwrite=True)
+    calls: list[tuple[int, int]] = []
+    s = run_map(_plan(other), tmp_path / "m.zarr", kind="serial", overwrite=True,
+                progress=lambda done, total, _el, _left: calls.append((done, total)))
     assert s["samples"] == 0 and s["chunks_done_before"] == 0
+    assert len(calls) == s["chunks"] and calls[-1][0] == calls[-1][1]  # the bar's feed
     # the same map again: nothing recomputed
     again = run_map(_plan(other), tmp_path / "m.zarr", kind="serial")
     assert again["chunks_computed_now"] == 0 and again["chunks_done_before"] == s["chunks"]
