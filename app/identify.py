@@ -71,6 +71,7 @@ DEFAULT_PARAMS = (
     "mount_damping_ratio",
     "hysteresis_fraction",
     "stage_mass_kg",
+    "stage_friction_n",
 )
 UNITS = {
     "pzt_free_stroke_um_per_v": "um/V", "mount_stiffness_n_per_um": "N/um",
@@ -93,6 +94,15 @@ SECOND_START_CHI2 = 2.0
 #: The identified stage is reported worse than the starting one above this ratio of their
 #: held-out residuals.
 WORSE_FACTOR = 1.05
+#: Modelling choices the fit keeps fixed, with their relative standard uncertainty: not
+#: measured values (docs/model.md), so what they leave uncertain in the fitted parameters is
+#: part of the standard errors. The stack's stiffness is what pins the absolute force scale
+#: (the stage mass and every stiffness together) once the mass is fitted: with it exact, the
+#: scale would seem known to 0.4 %.
+CHOICE_REL_UNCERTAINTY = {
+    "stack_stiffness_n_per_um": 0.5,
+    "preload_path_hertz_n_per_um1p5": 0.5,
+}
 #: Leave-one-record-out refits: at most this many evaluations each (started at the full fit).
 LOO_MAX_NFEV = 8
 
@@ -352,10 +362,32 @@ def simulate_um(stage: Any, rec: IdRecord, preload_n: float, hysteresis_fraction
 
 def _record_residual(stage: Any, hyst: float, rec: IdRecord, preload_n: float
                      ) -> tuple[np.ndarray, float]:
-    """(residual at the fit points, in units of the noise floor, zero mean; the mean, µm)."""
+    """(residual at the fit points, in units of the noise floor, less the sensor's nuisances;
+    their mean, µm).
+
+    The nuisances of a displacement sensor, projected out per record by linear least squares:
+    its zero (the mean), a zero that drifts through the record (a linear trend) and mains hum
+    (sine and cosine at MAINS_HZ). None of them is the stage's.
+    """
     r = (simulate_um(stage, rec, preload_n, hyst) - rec.measured_um)[rec.index]
     mean = float(r.mean())
-    return (r - mean) / rec.noise_um_rms, mean
+    basis = _nuisance_basis(rec)
+    coef, *_ = np.linalg.lstsq(basis, r, rcond=None)
+    return (r - basis @ coef) / rec.noise_um_rms, mean
+
+
+#: Mains frequencies whose hum a sensor may pick up (projected out of every record), Hz.
+MAINS_HZ = (50.0, 60.0)
+
+
+def _nuisance_basis(rec: IdRecord) -> np.ndarray:
+    """[1, t, sin, cos at each of MAINS_HZ] at the record's fit points (t centred, s)."""
+    t = rec.index / rec.sample_rate_hz
+    t = t - t.mean()
+    cols = [np.ones_like(t), t]
+    for f in MAINS_HZ:
+        cols += [np.sin(2.0 * np.pi * f * t), np.cos(2.0 * np.pi * f * t)]
+    return np.column_stack(cols)
 
 
 def _autocorr_time(r: np.ndarray, batches: int = 20) -> float:
@@ -384,12 +416,14 @@ def _autocorr_time(r: np.ndarray, batches: int = 20) -> float:
 class FittedValue:
     name: str
     value: float
-    std_error: float
+    std_error: float  # total: the data's and the fixed choices' in quadrature
     start: float
     unit: str
+    std_error_choices: float = 0.0  # the part from CHOICE_REL_UNCERTAINTY
 
     def as_dict(self) -> dict[str, Any]:
         return {"name": self.name, "value": self.value, "std_error": self.std_error,
+                "std_error_choices": self.std_error_choices,
                 "start": self.start, "unit": self.unit,
                 "change_pct": 100.0 * (self.value - self.start) / self.start
                 if self.start else None}
@@ -592,6 +626,31 @@ class _Problem:
             rp = np.concatenate([*blocks, self._prior(xp)])
             J[:, i] = (rp - r0) / h
         return J
+
+
+def _choice_shifts(prob: _Problem, x: np.ndarray, J: np.ndarray, stage: Any, chain: Any,
+                   records: list[IdRecord], params: tuple[str, ...], node: int) -> np.ndarray:
+    """How far the fit would move if each fixed choice were off by its stated uncertainty.
+
+    Linear response of the least-squares solution: δx = −(JᵀJ)⁻¹·Jᵀ·∂r/∂ln c · u_c, with
+    ∂r/∂ln c by a secant at ±10 % of the choice c (CHOICE_REL_UNCERTAINTY). One row per choice,
+    in the fit's own coordinates (log for log-parameters).
+    """
+    rows = []
+    pinv = np.linalg.pinv(J)
+    for name, u in CHOICE_REL_UNCERTAINTY.items():
+        if name in params:
+            continue
+        v = float(getattr(stage, name))
+        if v == 0.0:
+            continue
+        r = []
+        for f in (0.9, 1.1):
+            st_c = type(stage).model_validate({**stage.model_dump(), name: v * f})
+            r.append(_Problem(st_c, chain, records, params, node).fun(x))
+        dr = (r[1] - r[0]) / math.log(1.1 / 0.9)
+        rows.append(-(pinv @ dr) * u)
+    return np.asarray(rows).reshape(-1, len(x))
 
 
 def _covariance_jac(prob: _Problem, x: np.ndarray) -> np.ndarray:
@@ -804,13 +863,20 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         notes_k1.append(f"k1 at the other offsets and the hardening scaled by {ratio:.4f} (the "
                         "records' offset's change; the tables' shape kept)")
     start = {n: _value(stage, chain, n, node) for n in params}
+    shifts = _choice_shifts(prob, x, J_cov, stage, chain, records, tuple(params), node)
     fitted = []
     for i, (name, v) in enumerate(prob.values(x).items()):
-        s = se[i] * v if prob.specs[i].log else se[i]
-        fitted.append(FittedValue(name, v, float(s), start[name], UNITS[name]))
+        scale = v if prob.specs[i].log else 1.0
+        s_stat = se[i] * scale
+        s_choice = float(np.sqrt(np.sum(shifts[:, i] ** 2))) * scale
+        fitted.append(FittedValue(name, v, float(math.hypot(s_stat, s_choice)), start[name],
+                                  UNITS[name], s_choice))
     k = prob.n_glob
-    sd = np.asarray([f.std_error for f in fitted])
-    covariance = corr[:k, :k] * np.outer(sd, sd)
+    sd_stat = np.asarray([se[i] * (f.value if prob.specs[i].log else 1.0)
+                          for i, f in enumerate(fitted)])
+    scale_v = np.asarray([f.value if prob.specs[i].log else 1.0 for i, f in enumerate(fitted)])
+    sys_dev = shifts[:, :k] * scale_v  # one row per fixed choice, the parameters' units
+    covariance = corr[:k, :k] * np.outer(sd_stat, sd_stat) + sys_dev.T @ sys_dev
     recs_fit = _records_fit(prob, x, _preload_se(prob, x, se, corr),
                             "fitted")
     notes = [f"{len(params)} parameters and {len(prob.pre_cols)} preloads fitted to "

@@ -81,11 +81,15 @@ def test_identify_on_the_model_itself_recovers_its_parameters(
         truth[f["name"]] = true
     # within two standard errors, every one (measured on seeds 0-3: within 1.1)
     assert max(ratios.values()) <= 2.0, ratios
-    # and jointly: (θ − θ_true)ᵀ·C⁻¹·(θ − θ_true) below χ²(8 dof) at 99 % (20.09)
+    # and jointly: (θ − θ_true)ᵀ·C⁻¹·(θ − θ_true) below χ² at 99 % for as many degrees of
+    # freedom as fitted parameters (C: the data's and the fixed choices' covariance)
     corr = np.asarray(d["correlation"])
     sd = np.asarray([f["std_error"] for f in d["fitted"]])
     delta = np.asarray([f["value"] - truth[f["name"]] for f in d["fitted"]])
-    assert float(delta @ np.linalg.pinv(corr * np.outer(sd, sd)) @ delta) < 20.09
+    from scipy.stats import chi2
+
+    assert float(delta @ np.linalg.pinv(corr * np.outer(sd, sd)) @ delta) < chi2.ppf(
+        0.99, len(delta))
     # every fitted record and the held-out one: at the records' noise floor
     for r in d["records"] + d["cross_validation"]["records"]:
         assert r["residual_over_noise"] < 1.4, r
@@ -117,15 +121,27 @@ def test_identify_on_a_perturbed_plant_predicts_a_run_it_did_not_fit(
     assert cv.residual_um_rms <= 2.0 * cv.noise_um_rms, cv
     # and with no refit at all: the preload at the fit's common scale of the torque estimates
     assert cv.residual_at_estimate_um_rms <= 2.0 * cv.noise_um_rms, cv
-    # the two moved parameters land on the plant's values (measured: +8.5 % for +8 %, -5.9 %
-    # for -6 %), the ones the plant shares with the model stay (measured: within 0.5 %)
+    # The two moved parameters land on the plant's values, the ones the plant shares with the
+    # model stay. The forces (the masses, the stiffnesses, the friction) are compared per unit
+    # stage mass: the records fix those ratios; their common scale comes from the preload prior
+    # and the fixed choices (the stack's stiffness), and has its own standard error.
     true = load_stage_params(plant_file)
-    for f in res.fitted:
-        name = f.name
+    got = {f.name: f for f in res.fitted}
+    m_fit, m_true = got["stage_mass_kg"].value, true.stage_mass_kg
+    assert abs(m_fit - m_true) < 2.0 * got["stage_mass_kg"].std_error
+    per_mass = {"mount_stiffness_n_per_um", "base_mass_kg", "lever_input_stiffness_n_per_um",
+                "k1", "stage_friction_n"}
+    for name, f in got.items():
+        if name == "stage_mass_kg":
+            continue
         want = (true.stage_linear_stiffness_n_per_um[0] if name == "k1"
                 else chain.hysteresis_fraction if name == "hysteresis_fraction"
                 else getattr(true, name))
-        assert abs(f.value - want) < 0.015 * want, (name, f.value, want)
+        value = f.value
+        if name in per_mass:
+            value, want = value / m_fit, want / m_true
+        tol = 0.1 if name == "stage_friction_n" else 0.015  # 0.02 N: a weak effect
+        assert abs(value - want) < tol * abs(want), (name, value, want)
 
 
 def test_bad_input_gives_one_line_errors(model_runs: dict[str, Path], tmp_path: Path,
