@@ -10,8 +10,8 @@ chunk by app.maps.engine):
 - a Dask LocalCluster (processes, one thread each) with 1 and 2 workers;
 each timed after its workers have started and warmed up (their start-up and the warm-up of
 each worker, the numba kernels loading from their on-disk cache, are reported apart), every
-configuration once per round, --repeats rounds interleaved, medians (and each round's ratio:
-runs seconds apart see the same load on a shared machine).
+configuration once per round in a rotating order, --repeats rounds (5) interleaved, medians
+(and each round's ratio: runs seconds apart see about the same load on a shared machine).
 Parallel efficiency = rate on 2 workers / (2 × serial rate). The scheduler's overhead per task:
 trivial tasks (a function returning its argument) through the pool and the cluster.
 The large map: `stagelab map` of --large-points points (10⁴; --quick 10³) in a subprocess on 2
@@ -114,33 +114,42 @@ CONFIGS = (("serial", 1), ("pool", 1), ("pool", 2), ("dask", 1), ("dask", 2))
 
 def _rates(text: str, tmp: Path, trivial_tasks: int, repeats: int) -> dict[str, Any]:
     """Every configuration once per round, the rounds interleaved (a shared machine's load
-    drifts: each round's ratios compare runs seconds apart); medians over the rounds."""
+    drifts: each round's ratios compare runs seconds apart); medians over the rounds. The
+    pools stay open across the rounds (idle workers cost nothing); a Dask LocalCluster is
+    started for its run and closed after it, since its scheduler runs in this process and would
+    take CPU from the serial baseline."""
     warm_up()  # this process too (numba's cache), before the baseline
-    with ExitStack() as stack:
-        exs: dict[str, Any] = {}
-        info: dict[str, dict[str, Any]] = {}
-        for kind, n in CONFIGS[1:]:
-            t0 = time.perf_counter()
-            ex = stack.enter_context(executor(kind, workers=n))
-            warm = ([f.result() for f in [ex.pool.submit(warm_up) for _ in range(n)]]
-                    if kind == "pool" else sorted(ex.warm_up_s.values()))
-            exs[f"{kind}_{n}"] = ex
-            info[f"{kind}_{n}"] = {"workers": n, "start_s": round(time.perf_counter() - t0, 3),
-                                   "warm_up_per_worker_s": [round(w, 3) for w in warm]}
-        rounds: list[dict[str, dict[str, Any]]] = []
-        for _ in range(repeats):
+    info: dict[str, dict[str, Any]] = {}
+
+    def start(kind: str, n: int, stack: ExitStack) -> Any:
+        t0 = time.perf_counter()
+        ex = stack.enter_context(executor(kind, workers=n))
+        warm = ([f.result() for f in [ex.pool.submit(warm_up) for _ in range(n)]]
+                if kind == "pool" else sorted(ex.warm_up_s.values()))
+        info.setdefault(f"{kind}_{n}", {"workers": n,
+                                        "start_s": round(time.perf_counter() - t0, 3),
+                                        "warm_up_per_worker_s": [round(w, 3) for w in warm]})
+        return ex
+
+    rounds: list[dict[str, dict[str, Any]]] = []
+    with ExitStack() as pools:
+        exs = {f"pool_{n}": start("pool", n, pools) for n in (1, 2)}
+        for k in range(repeats):
             rnd = {}
-            for kind, n in CONFIGS:
+            # the order rotates from round to round: no configuration always runs first
+            for kind, n in CONFIGS[k % len(CONFIGS):] + CONFIGS[:k % len(CONFIGS)]:
                 key = "serial" if kind == "serial" else f"{kind}_{n}"
-                r = _rate(text, tmp / f"{key}.zarr", kind, exs.get(key))
+                with ExitStack() as own:
+                    ex = exs.get(key) or (start(kind, n, own) if kind == "dask" else None)
+                    r = _rate(text, tmp / f"{key}.zarr", kind, ex)
+                    if k == 0 and ex is not None:
+                        info[key]["overhead_per_trivial_task_ms"] = round(
+                            _trivial_ms(kind, ex, trivial_tasks), 3)
                 # the workers' busy fraction: their compute time over workers × wall
                 # (1 = no scheduling gaps; CPU taken by other load still counts as busy)
                 r["busy_fraction"] = round(r["worker_compute_s"] / (n * r["wall_s"]), 3)
                 rnd[key] = r
             rounds.append(rnd)
-        for key, ex in exs.items():
-            info[key]["overhead_per_trivial_task_ms"] = round(
-                _trivial_ms(key.split("_")[0], ex, trivial_tasks), 3)
     out: dict[str, Any] = {"repeats": repeats}
     med = statistics.median
     for kind, n in CONFIGS:
@@ -257,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smaller rate grid and a 10³ map")
     ap.add_argument("--large-points", type=int, default=None)
     ap.add_argument("--no-large", action="store_true")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the rates")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds of the rates")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
     # the rate grid: 4 amplitudes × 24 frequencies = 96 points (quick 24), 2 per chunk; the
