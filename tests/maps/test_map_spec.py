@@ -62,3 +62,17 @@ def test_draws_from_the_calibration_std_errors(tmp_path: Path) -> None:
     assert std_errors(bare) == []
     same = stage_samples(stage, chain, [], 2, seed=1)
     assert all(x.stage == stage.model_dump() for x in same)
+
+
+def test_identified_stage_std_errors(tmp_path: Path) -> None:
+    """`stagelab identify`'s names: k1 at [identification] k1_offset_mm, a [chain] field."""
+    _stage, _chain, path = load_stage(None)
+    text = path.read_text(encoding="utf-8").split("# Target versus model")[0]
+    ident = tmp_path / "identified.toml"
+    ident.write_text(text + '\n[identification]\nk1_offset_mm = 3.5\n\n'
+                     '[[identification.fitted]]\nname = "k1"\nvalue = 0.29\nstd_error = 0.01\n\n'
+                     '[[identification.fitted]]\nname = "hysteresis_fraction"\nvalue = 0.12\n'
+                     'std_error = 0.005\n', encoding="utf-8")
+    got = {(e.section, e.field, e.node, e.std_error) for e in std_errors(ident)}
+    assert got == {("stage", "stage_linear_stiffness_n_per_um", 1, 0.01),
+                   ("chain", "hysteresis_fraction", None, 0.005)}
