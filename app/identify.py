@@ -71,7 +71,6 @@ DEFAULT_PARAMS = (
     "mount_damping_ratio",
     "hysteresis_fraction",
     "stage_mass_kg",
-    "stage_friction_n",
 )
 UNITS = {
     "pzt_free_stroke_um_per_v": "um/V", "mount_stiffness_n_per_um": "N/um",
@@ -96,9 +95,10 @@ SECOND_START_CHI2 = 2.0
 WORSE_FACTOR = 1.05
 #: Modelling choices the fit keeps fixed, with their relative standard uncertainty: not
 #: measured values (docs/model.md), so what they leave uncertain in the fitted parameters is
-#: part of the standard errors. The stack's stiffness is what pins the absolute force scale
-#: (the stage mass and every stiffness together) once the mass is fitted: with it exact, the
-#: scale would seem known to 0.4 %.
+#: part of the standard errors. With the stage mass fitted, the fixed forces (these, and the
+#: friction unless it is fitted) are what pin the absolute force scale (the mass and every
+#: stiffness together) besides the preload prior: taken as exact, they make the scale seem
+#: known to a fraction of a per cent (a stack stiffness ±50 % leaves it ±7 %).
 CHOICE_REL_UNCERTAINTY = {
     "stack_stiffness_n_per_um": 0.5,
     "preload_path_hertz_n_per_um1p5": 0.5,
