@@ -214,8 +214,8 @@ def _large(points: int, tmp: Path) -> dict[str, Any]:
     try:
         half = None
         while proc.poll() is None:
-            if (out / "chunk_done" / "zarr.json").exists():
-                p = read_progress(out)
+            p = read_progress(out)
+            if p is not None:
                 if half is None:
                     half = p["chunks"] // 2
                 if p["done"] >= half:
@@ -236,12 +236,14 @@ def _large(points: int, tmp: Path) -> dict[str, Any]:
         except ProcessLookupError:
             pass
     before = read_progress(out)
+    assert before is not None, "the map was killed before its store was created"
     finished = np.flatnonzero(before["done_mask"])
     t1 = time.perf_counter()
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=7200)
     second_s = time.perf_counter() - t1
     summary = json.loads(res.stdout)
     after = read_progress(out)
+    assert after is not None
     return {
         "points": summary["points"], "thresholds": summary["thresholds"],
         "chunks": before["chunks"], "chunk_shape": summary["chunk_shape"],

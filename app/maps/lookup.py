@@ -17,6 +17,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -139,8 +140,9 @@ def open_map(path: str | Path) -> MapView:
                          f"MAP.toml --out {path}`)")
     import zarr
 
-    root = zarr.open_group(str(path), mode="r")
-    dims = [str(d) for d in attrs.get("axes", [])]
+    root: Any = zarr.open_group(str(path), mode="r")
+    names = attrs.get("axes", [])
+    dims = [str(d) for d in names] if isinstance(names, list) else []
     if not dims:
         raise ValueError(f"{path}: the map names no axes")
     axes = {d: np.asarray(root[d][...], dtype=np.float64) for d in dims}

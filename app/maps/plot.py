@@ -57,7 +57,7 @@ def plot_map(store: Path, out: Path | None = None) -> Path:
     view = open_map(store)
     import zarr
 
-    attrs = dict(zarr.open_group(str(store), mode="r").attrs)
+    attrs: dict[str, Any] = dict(zarr.open_group(str(store), mode="r").attrs)
     nominal = json.loads(str(attrs["stage_params"]))
     stage = StageParams.model_validate(nominal["stage"])
     chain = ChainParams.model_validate(nominal["chain"])

@@ -215,11 +215,16 @@ def _consolidate(path: Path) -> None:
         zarr.consolidate_metadata(str(path))
 
 
-def read_progress(path: Path) -> dict[str, Any]:
-    """A store's chunks done / computed counts (readable while a map runs)."""
+def read_progress(path: Path) -> dict[str, Any] | None:
+    """A store's chunks done / computed counts (readable while a map runs); None while the
+    store does not exist or its arrays are still being created."""
     import zarr
 
-    root = zarr.open_group(str(path), mode="r", use_consolidated=False)
+    if not (Path(path) / "zarr.json").is_file():
+        return None
+    root: Any = zarr.open_group(str(path), mode="r", use_consolidated=False)
+    if not root.attrs.get("layout_written", False):
+        return None
     done = np.asarray(root["chunk_done"][...], dtype=bool)
     return {"chunks": int(done.size), "done": int(done.sum()), "done_mask": done,
             "computed": np.asarray(root["chunk_computed"][...]),

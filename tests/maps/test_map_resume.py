@@ -41,12 +41,10 @@ def test_killed_map_resumes_without_recomputing(tmp_path: Path, repo_root: Path)
                             stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        done = 0
         while time.monotonic() < deadline and proc.poll() is None:
-            if (out / "chunk_done" / "zarr.json").exists():
-                done = read_progress(out)["done"]
-                if done >= 3:
-                    break
+            p = read_progress(out)
+            if p is not None and p["done"] >= 3:
+                break
             time.sleep(0.01)
         assert proc.poll() is None, f"the map ended (status {proc.returncode}) before the kill"
         os.kill(proc.pid, signal.SIGKILL)
@@ -54,12 +52,13 @@ def test_killed_map_resumes_without_recomputing(tmp_path: Path, repo_root: Path)
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait(10)
         try:  # the pool's worker, in the session this test started
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
     before = read_progress(out)
-    assert not before["complete"] and 3 <= before["done"] < before["chunks"]
+    assert before is not None and not before["complete"] and 3 <= before["done"] < before["chunks"]
     finished = np.flatnonzero(before["done_mask"])  # the chunks done before the kill
     stamps = before["finished_unix_s"][finished]
 
@@ -67,7 +66,7 @@ def test_killed_map_resumes_without_recomputing(tmp_path: Path, repo_root: Path)
     s = run_map(plan, out, kind="serial")
     assert s["chunks_done_before"] >= before["done"]
     after = read_progress(out)
-    assert after["complete"] and after["done"] == after["chunks"]
+    assert after is not None and after["complete"] and after["done"] == after["chunks"]
     # the chunks finished before the kill: computed once, their time stamps untouched
     assert finished.size >= 3 and (after["computed"][finished] == 1).all()
     np.testing.assert_array_equal(after["finished_unix_s"][finished], stamps)
