@@ -93,6 +93,9 @@ SECOND_START_CHI2 = 2.0
 #: The identified stage is reported worse than the starting one above this ratio of their
 #: held-out residuals.
 WORSE_FACTOR = 1.05
+#: The stage's moving mass is known from its drawings or a balance to this relative standard
+#: uncertainty: the prior of a fitted stage_mass_kg about the starting stage file's value.
+STAGE_MASS_REL_UNCERTAINTY = 0.1
 #: Modelling choices the fit keeps fixed, with their relative standard uncertainty: not
 #: measured values (docs/model.md), so what they leave uncertain in the fitted parameters is
 #: part of the standard errors. With the stage mass fitted, the fixed forces (these, and the
@@ -105,6 +108,25 @@ CHOICE_REL_UNCERTAINTY = {
 }
 #: Leave-one-record-out refits: at most this many evaluations each (started at the full fit).
 LOO_MAX_NFEV = 8
+
+
+def identified_preload_scale(stage_path: str | Path | None) -> float:
+    """κ of an identified stage file ([identification] preload_scale), 1 for any other.
+
+    The identification fits the torque tool's estimates as κ·F_est (one nut factor for all):
+    in the identified model's own force units the preload is κ times the tool's estimate, so
+    whoever hands that model a torque-tool estimate multiplies it by κ (the live detector does).
+    """
+    import tomllib
+
+    if stage_path is None:
+        return 1.0
+    try:
+        data = tomllib.loads(Path(stage_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return 1.0
+    k = data.get("identification", {}).get("preload_scale", 1.0)
+    return float(k) if isinstance(k, (int, float)) and math.isfinite(k) and k > 0 else 1.0
 
 
 class IdentifyError(ValueError):
@@ -533,6 +555,7 @@ class _Problem:
         rels = [recs[j].preload_uncertainty_n / recs[j].preload_estimate_n for j in fit_j
                 if recs[j].preload_estimate_n > 0.5]
         self.scale_u = float(np.median(rels)) if rels else 0.15
+        self.mass_col = names.index("stage_mass_kg") if "stage_mass_kg" in names else None
         sizes = [len(r.index) for r in recs]
         self.offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
         self.n_data = int(self.offs[-1])
@@ -591,9 +614,14 @@ class _Problem:
         return out
 
     def _prior(self, x: np.ndarray) -> np.ndarray:
+        rows = []
+        if self.mass_col is not None:
+            # the moving mass is known (drawings, a balance) to STAGE_MASS_REL_UNCERTAINTY
+            rows.append((float(x[self.mass_col]) - math.log(float(self.stage.stage_mass_kg)))
+                        / STAGE_MASS_REL_UNCERTAINTY)
         if self.scale_col is None:
-            return np.zeros(0)
-        return np.asarray([float(x[self.scale_col]) / self.scale_u]
+            return np.asarray(rows)
+        return np.asarray(rows + [float(x[self.scale_col]) / self.scale_u]
                           + [float(x[c]) for c in self.pre_cols.values()])
 
     def fun(self, x: np.ndarray) -> np.ndarray:

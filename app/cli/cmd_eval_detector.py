@@ -148,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
                              progress=progress,
                              preload_error=(ev.PRELOAD_ESTIMATE_ERROR
                                             if args.preload_error is None
-                                            else args.preload_error))
+                                            else args.preload_error),
+                             tool_bias=identified["torque_tool_bias"] if identified else 1.0)
     finally:
         bar.done()
     result["quick"] = matrix == "quick"

@@ -29,6 +29,7 @@ import numpy as np
 
 from app.detection import bank_kernel as B
 from app.detection.events import DetectorContext, EventBook, SeparationEvent, check_block
+from app.identify import identified_preload_scale
 
 #: the bank's ladder never goes below this preload, N (the model's rest point at 0 N is soft)
 MIN_MEMBER_PRELOAD_N = 0.02
@@ -81,6 +82,14 @@ class BankDetector:
             self.notes.append("offset unknown: the model bank assumes Δy = 0 mm")
         est = float(context.preload_estimate_n)
         unc = context.preload_uncertainty_n
+        # An identified stage file says how the torque tool's estimates map onto its own force
+        # units (κ, app.identify): the ladder and the prior are centred on κ·F_est.
+        kappa = identified_preload_scale(cfg.stage_path)
+        if kappa != 1.0:
+            est *= kappa
+            unc = unc * kappa if unc is not None else None
+            self.notes.append(f"preload estimate × {kappa:.3f} (the identified stage's scale of "
+                              "the torque tool's estimates)")
         rel_unc = (unc / est) if (unc is not None and est > 0) else cfg.bank_prior_uncertainty
         rel_unc = max(rel_unc, 0.02)
         self.member_preloads_n = member_preloads_n(est, cfg.bank_step, cfg.bank_span,

@@ -643,7 +643,7 @@ def run_case_with_gap(case: Case, plant_factory: PlantFactory, daq: DaqView,
                       sample_rate_hz: float, block_samples: int,
                       config: DetectorConfig | None = None,
                       preload_estimate_n: float | None = None,
-                      preload_error: float = PRELOAD_ESTIMATE_ERROR
+                      preload_error: float = PRELOAD_ESTIMATE_ERROR, tool_bias: float = 1.0
                       ) -> tuple[list[SeparationEvent], np.ndarray, np.ndarray, np.ndarray | None]:
     """Drive one case through the plant and the detector (run_case, with the true gap).
 
@@ -656,7 +656,10 @@ def run_case_with_gap(case: Case, plant_factory: PlantFactory, daq: DaqView,
         # The detector gets a torque-tool ESTIMATE, not the true preload: relative error drawn
         # per case (deterministic, from the case's seed), preload_error rms.
         rng = np.random.default_rng(case.seed + 7919)
-        est = max(0.0, case.preload_n * (1.0 + preload_error * rng.standard_normal()))
+        # tool_bias: the torque tool's own systematic error (its readings / the true preload),
+        # as the rig's tool shows it (eval-detector --identify measures it on the plant)
+        est = max(0.0, case.preload_n * tool_bias
+                  * (1.0 + preload_error * rng.standard_normal()))
     else:
         est = preload_estimate_n
     ctx = case.context(daq.gain_v_per_v, est,
@@ -699,15 +702,19 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
              config: DetectorConfig | None = None, min_separation_s: float = 0.2e-3,
              merge_gap_s: float = 1.0e-3, match_tolerance_s: float = 0.5e-3,
              progress: Callable[[int, int], None] | None = None,
-             preload_error: float = PRELOAD_ESTIMATE_ERROR) -> dict[str, Any]:
-    """Run every case and return the scores, the per-case results and the matrix."""
+             preload_error: float = PRELOAD_ESTIMATE_ERROR,
+             tool_bias: float = 1.0) -> dict[str, Any]:
+    """Run every case and return the scores, the per-case results and the matrix.
+
+    tool_bias: the torque tool's systematic error in its estimates (run_case_with_gap)."""
     case_list = list(cases)
     t0 = time.perf_counter()
     results: list[CaseResult] = []
     for n, case in enumerate(case_list):
         events, contact, sat, gap = run_case_with_gap(case, plant_factory, daq, sample_rate_hz,
                                                       block_samples, config,
-                                                      preload_error=preload_error)
+                                                      preload_error=preload_error,
+                                                      tool_bias=tool_bias)
         results.append(score_case(case, events, contact, sample_rate_hz,
                                   min_separation_s=min_separation_s, merge_gap_s=merge_gap_s,
                                   match_tolerance_s=match_tolerance_s, saturated=sat,
@@ -795,6 +802,7 @@ def evaluate(cases: Iterable[Case], plant_factory: PlantFactory, daq: DaqView, *
             "deep": f"longest run >= {DEEP_SEPARATION_S * 1e3:g} ms or true output gap >= "
                     f"{DEEP_GAP_UM:g} um",
             "preload_estimate_error_rms": preload_error,
+            "torque_tool_bias": tool_bias,
             "detector_method": (config or DetectorConfig()).method,
             "latency": "true onset → end of the block in which the alarm was raised",
         },

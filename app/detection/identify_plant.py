@@ -92,14 +92,27 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
         result, f"identified on the evaluation's plant (variant {variant}, mismatch "
         f"{mismatch:g})"), encoding="utf-8")
     d = result.as_dict()
+    # the simulated torque tool's systematic error in this session (its estimates / the twin's
+    # true preload, from the records' ground truth): the evaluation's estimates carry it too,
+    # as a rig's tool's would (the detector then scales them by the identified κ)
+    bias = [rec.preload_estimate_n / _true_preload_n(rec.path) for rec in (*recs, *hold)]
     summary = {
         "stage_path": str(out),
         "records_dir": str(work / "records"),
         "reduced_chi2": result.reduced_chi2,
         "fit_s": result.fit_s,
         "preload_scale": result.preload_scale,
+        "torque_tool_bias": float(sum(bias) / len(bias)),
         "fitted": [{k: f[k] for k in ("name", "value", "std_error", "start", "change_pct")}
                    for f in d["fitted"]],
         "holdout_residual_over_noise": d["cross_validation"]["max_residual_over_noise"],
     }
     return IdentifiedPlant(out, summary)
+
+
+def _true_preload_n(path: Path) -> float:
+    """The simulated rig's true preload of a record (its /entry/sim ground truth), N."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return float(f["entry/sim/true_preload_n"][()])
