@@ -10,8 +10,13 @@ Time-domain least squares on the recorded signals (docs/identification.md):
   bandwidth) turns the command into the PZT voltage as the real one does;
 - the model's ``sensor_um`` is compared with the recorded ``displacement_um``; the residual is
   divided by the record's noise floor (the rms of its rest segments about their means, not
-  below the sensor converter's quantization q/sqrt(12)), less its mean (the sensor's zero, a
-  linear nuisance projected out per record);
+  below the sensor converter's quantization q/sqrt(12)), less the sensor's nuisances (its
+  zero, a linear drift and mains hum, projected out per record by linear least squares);
+- the amplifier's settled gain and offset are read from its recorded monitor at the dwells and
+  the drive corrected by them (the live detector is driven by the monitor);
+- the stage mass, when fitted, has a prior (±10 %): the displacements fix only the ratios of
+  the forces to it; the fixed choices' uncertainty (the stack's stiffness, the preload path's
+  Hertz term) is propagated into the standard errors;
 - the preload of each record is a nuisance parameter: an estimate 0.5 N off moves the output
   of a 100 V staircase by 0.4 µm rms, seven times the noise floor. The torque tool's estimates
   share one nut factor, so the prior is a common scale κ (log κ / u_rel joins the residuals,
@@ -908,8 +913,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     recs_fit = _records_fit(prob, x, _preload_se(prob, x, se, corr),
                             "fitted")
     notes = [f"{len(params)} parameters and {len(prob.pre_cols)} preloads fitted to "
-             f"{n_data} samples of {len(records)} records; the sensor's zero per record "
-             f"projected out; {starts} start(s)", *amp_notes, *notes_k1]
+             f"{n_data} samples of {len(records)} records; the sensor's zero, drift and "
+             f"mains hum per record projected out; {starts} start(s)", *amp_notes, *notes_k1]
     if holdout:
         kappa = math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0
         cv = predict_records(st, ch, holdout, k1_node=node, preload_scale=kappa)
@@ -1002,6 +1007,8 @@ def render_identified_toml(result: IdentificationResult, generated: str) -> str:
               f"k1_offset_mm = {_toml(result.k1_offset_mm)}",
               f"fit_s = {_toml(result.fit_s)}",
               f"preload_scale = {_toml(result.preload_scale)}",
+              "# the estimates' correlation matrix, in the order of [[identification.fitted]]",
+              f"correlation = {_toml([[round(float(c), 6) for c in row] for row in d['correlation']])}",
               f"notes = {_toml(result.notes)}"]
     for f in d["fitted"]:
         lines += ["", "[[identification.fitted]]",

@@ -9,8 +9,9 @@ sim_device.model.calibration.render_stage_toml) lists `[[calibration.fitted]]` e
 standard errors: every sample is the nominal stage, and the store says so
 (attribute `uncertainty` = "none in the stage file").
 
-Draws are independent normals about the nominal values, x_i = x̂_i + σ_i·z_i (the files carry
-no correlations); a draw the stage model refuses (e.g. a non-positive mass, k1 not increasing
+Draws are normals about the nominal values, x_i = x̂_i + σ_i·z_i, independent for a calibrated
+file and correlated as an identified one's [identification] correlation says (its estimates
+share a force scale: the mass and the stiffnesses move together); a draw the stage model refuses (e.g. a non-positive mass, k1 not increasing
 with Δy) is drawn again. Sample i's generator is numpy's default_rng((seed, i)), so sample i is
 the same whatever the number of samples.
 """
@@ -43,6 +44,9 @@ class StdError:
     field: str  # the StageParams / ChainParams field
     node: int | None  # the list element, for a list field
     std_error: float
+    #: the correlations with the other entries of the list (same order), when the stage file
+    #: carries them ([identification] correlation); empty when it does not
+    correlation: tuple[float, ...] = ()
 
 
 def resolve_stage_path(stage: str, map_dir: Path) -> Path | None:
@@ -80,7 +84,11 @@ def std_errors(path: Path) -> list[StdError]:
     cal = doc.get("calibration", {}).get("fitted", [])
     ident = doc.get("identification", {})
     k1_offset = ident.get("k1_offset_mm")
-    for entry in [*cal, *ident.get("fitted", [])]:
+    fitted_id = list(ident.get("fitted", []))
+    corr = ident.get("correlation")
+    corr_ok = (isinstance(corr, list) and len(corr) == len(fitted_id)
+               and all(isinstance(r, list) and len(r) == len(fitted_id) for r in corr))
+    for k, entry in enumerate([*cal, *fitted_id]):
         name = str(entry.get("name", ""))
         se = float(entry.get("std_error", math.nan))
         if not (math.isfinite(se) and se > 0):
@@ -99,17 +107,36 @@ def std_errors(path: Path) -> list[StdError]:
         section = ("stage" if fld in StageParams.model_fields else
                    "chain" if fld in ChainParams.model_fields else "")
         if section:
-            out.append(StdError(name, section, fld, node, se))
+            row: tuple[float, ...] = ()
+            j = k - len(cal)
+            if corr_ok and not cal and 0 <= j:
+                row = tuple(float(c) for c in corr[j])
+            out.append(StdError(name, section, fld, node, se, row))
+    if any(len(e.correlation) != len(fitted_id) for e in out) or len(out) != len(fitted_id):
+        # a correlation only where every row is there and every entry was kept
+        out = [StdError(e.name, e.section, e.field, e.node, e.std_error) for e in out]
     return out
+
+
+def _normals(errors: list[StdError], rng: np.random.Generator) -> np.ndarray:
+    """One draw of the standardised errors: independent, or correlated as the file says
+    (z = L·n, L·Lᵀ the correlation matrix with negative eigenvalues clipped)."""
+    n = rng.standard_normal(len(errors))
+    if not errors or not errors[0].correlation:
+        return n
+    c = np.asarray([e.correlation for e in errors], dtype=np.float64)
+    w, v = np.linalg.eigh(0.5 * (c + c.T))
+    return (v * np.sqrt(np.clip(w, 0.0, None))) @ (v.T @ n)
 
 
 def _perturbed(stage: Any, chain: Any, errors: list[StdError], rng: np.random.Generator
                ) -> tuple[Any, Any]:
     st = stage.model_dump()
     ch = chain.model_dump()
-    for e in errors:
+    zs = _normals(errors, rng)
+    for e, z_e in zip(errors, zs, strict=True):
         target = st if e.section == "stage" else ch
-        z = float(rng.standard_normal())
+        z = float(z_e)
         if e.node is None:
             target[e.field] = float(target[e.field]) + e.std_error * z
         else:

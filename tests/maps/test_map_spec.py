@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.cli.main import main
@@ -76,3 +77,28 @@ def test_identified_stage_std_errors(tmp_path: Path) -> None:
     got = {(e.section, e.field, e.node, e.std_error) for e in std_errors(ident)}
     assert got == {("stage", "stage_linear_stiffness_n_per_um", 1, 0.01),
                    ("chain", "hysteresis_fraction", None, 0.005)}
+
+
+def test_identified_stage_draws_follow_its_correlation(tmp_path: Path) -> None:
+    """An identified file's [identification] correlation: the mass and a stiffness that share a
+    force scale (correlation 0.99) are drawn together; without it, independently."""
+    stage, chain, path = load_stage(None)
+    text = path.read_text(encoding="utf-8").split("# Target versus model")[0]
+    fitted = ('[[identification.fitted]]\nname = "stage_mass_kg"\nvalue = 0.0934\n'
+              'std_error = 0.004\n\n[[identification.fitted]]\n'
+              'name = "mount_stiffness_n_per_um"\nvalue = 0.09\nstd_error = 0.005\n')
+
+    def relative_moves(correlation: str) -> np.ndarray:
+        f = tmp_path / "identified.toml"
+        f.write_text(text + f"\n[identification]\nk1_offset_mm = 0.0\n{correlation}\n\n"
+                     + fitted, encoding="utf-8")
+        errors = std_errors(f)
+        draws = stage_samples(stage, chain, errors, 40, seed=3)[1:]
+        return np.asarray([[(d.stage["stage_mass_kg"] - stage.stage_mass_kg) / 0.004,
+                            (d.stage["mount_stiffness_n_per_um"]
+                             - stage.mount_stiffness_n_per_um) / 0.005] for d in draws])
+
+    together = relative_moves("correlation = [[1.0, 0.99], [0.99, 1.0]]")
+    assert np.corrcoef(together.T)[0, 1] > 0.95
+    apart = relative_moves("")
+    assert abs(np.corrcoef(apart.T)[0, 1]) < 0.5
