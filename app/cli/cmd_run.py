@@ -83,7 +83,8 @@ def _dry_run(args: argparse.Namespace, exp: Any, rig_cfg: Any, preload_n: float 
     except (OSError, ValueError) as exc:
         return fail(f"stage parameters: {exc}")
     rep = check(exp.protocol, limits_from_rig_config(rig_cfg, rng.low_v, rng.high_v),
-                preload_n, model, criterion_policy=exp.run.criterion, offset_mm=offset_mm)
+                preload_n, model, criterion_policy=exp.run.criterion, offset_mm=offset_mm,
+                preload_config=rig_cfg.torque.preload)
     if args.json:
         print_json({"check": rep.as_dict()})
     else:
