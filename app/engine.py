@@ -805,6 +805,14 @@ class RunHandle:
         """After a stop: the ramp's tail the DAQ still sends, and one row read after it."""
         if rec_sink.failed is not None:
             return
+        # A sink after the recorder (the detector's abort on a separation) can stop the run
+        # once the recorder has taken the block the loop has not yet counted: the tail and the
+        # final row continue from what the record holds, or the recorder refuses them as an
+        # overlap.
+        recorded = getattr(rec_sink.rec, "next_sample_index", None)
+        if isinstance(recorded, int) and recorded > loop.acquired:
+            loop.acquired = recorded
+            loop.ctx.acquired = recorded
         loop.drain_tail(ramp_s, rec_sink.append)
         self._record_final_state(loop, rec_sink, ramp_s)
 

@@ -230,6 +230,23 @@ def test_detected_separation_is_recorded_and_aborts_by_config(policy: str, tmp_p
     assert res.status == ("aborted" if policy == "abort" else "complete")
 
 
+def test_a_separation_abort_still_records_the_state_read_back_after_the_ramp(
+        tmp_path: Path) -> None:
+    """The detector's sink stops the run after the recorder took the block: the record is then
+    ahead of the loop's count, and the final row (the state after the safe stop) must follow the
+    record, not the count (it was refused as overlapping before)."""
+    rig = make_fake_rig()
+    res = _engine(rig, tmp_path, at_sample=2100, on_separation="abort").run(PROTOCOLS["square"])
+    rec = read_run(res.file)
+    assert res.status == "aborted"
+    idx = rec.data["sample_index"]
+    assert (np.diff(idx) == 1).all()
+    final = [e for e in rec.events if e["kind"] == "other" and "read back after" in e["detail"]]
+    assert len(final) == 1
+    assert final[0]["start_s"] == pytest.approx(idx[-1] / 20_000)
+    assert rec.data["command_v"][-1] == pytest.approx(0.0, abs=1e-9)
+
+
 def test_checks_refuse_before_anything_moves(tmp_path: Path) -> None:
     rig = make_fake_rig()
     # the paper's relation with its example values (the calibrated model's verdict on a drive
