@@ -47,6 +47,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_device.model.calibration import toml_value
+
 #: Protocol kinds a record may be of (the time-domain fit works for any drive).
 KINDS = ("staircase", "sweep", "square", "triangle", "sine")
 #: Parameters the records can determine (StageParams fields; `hysteresis_fraction` is the
@@ -66,17 +68,12 @@ FITTABLE = (
     "stage_friction_n",
     "stage_mass_kg",
 )
-DEFAULT_PARAMS = (
-    "pzt_free_stroke_um_per_v",
-    "mount_stiffness_n_per_um",
-    "base_mass_kg",
-    "lever_input_stiffness_n_per_um",
-    "k1",
-    "stage_damping_ratio",
-    "mount_damping_ratio",
-    "hysteresis_fraction",
-    "stage_mass_kg",
-)
+#: Fitted unless --params says otherwise: all of FITTABLE but these (the contact's damping, the
+#: hardening and the preload path's Hertz term barely show at one offset; the friction, fitted
+#: with the mass, leaves the force scale to the stack's stiffness alone: docs/identification.md).
+NOT_FITTED_BY_DEFAULT = ("contact_damping_s_per_m", "hardening_coefficient",
+                         "preload_path_hertz_n_per_um1p5", "stage_friction_n")
+DEFAULT_PARAMS = tuple(p for p in FITTABLE if p not in NOT_FITTED_BY_DEFAULT)
 UNITS = {
     "pzt_free_stroke_um_per_v": "um/V", "mount_stiffness_n_per_um": "N/um",
     "base_mass_kg": "kg", "lever_input_stiffness_n_per_um": "N/um", "k1": "N/um",
@@ -159,6 +156,8 @@ class IdRecord:
     #: (amplifier input, recorded amplifier monitor at the PZT) means over the second half of
     #: each constant-command stretch ≥ REST_MIN_S, V; shape (k, 2), empty without a monitor
     dwell_levels_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    #: the sensor's nuisances at the fit points (_nuisance_basis), built on first use
+    nuisance_basis: np.ndarray | None = None
 
     @property
     def noise_um_rms(self) -> float:
@@ -408,13 +407,17 @@ MAINS_HZ = (50.0, 60.0)
 
 
 def _nuisance_basis(rec: IdRecord) -> np.ndarray:
-    """[1, t, sin, cos at each of MAINS_HZ] at the record's fit points (t centred, s)."""
+    """[1, t, sin, cos at each of MAINS_HZ] at the record's fit points (t centred, s); built once
+    per record (every residual evaluation of the fit uses it)."""
+    if rec.nuisance_basis is not None and rec.nuisance_basis.shape[0] == rec.index.shape[0]:
+        return rec.nuisance_basis
     t = rec.index / rec.sample_rate_hz
     t = t - t.mean()
     cols = [np.ones_like(t), t]
     for f in MAINS_HZ:
         cols += [np.sin(2.0 * np.pi * f * t), np.cos(2.0 * np.pi * f * t)]
-    return np.column_stack(cols)
+    rec.nuisance_basis = np.column_stack(cols)
+    return rec.nuisance_basis
 
 
 def _autocorr_time(r: np.ndarray, batches: int = 20) -> float:
@@ -962,16 +965,13 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
 # ----------------------------------------------------------------------------------------------
 
 
-def _toml(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else "nan"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+def render_params_toml(stage: Any, chain: Any, header: str) -> str:
+    """A plain stage file ([stage], [chain]; loadable by load_model_params), under a comment."""
+    lines = [f"# {header}", "", "[stage]"]
+    lines += [f"{n} = {toml_value(getattr(stage, n))}" for n in type(stage).model_fields]
+    lines += ["", "[chain]"]
+    lines += [f"{n} = {toml_value(getattr(chain, n))}" for n in type(chain).model_fields]
+    return "\n".join(lines) + "\n"
 
 
 def render_identified_toml(result: IdentificationResult, generated: str) -> str:
@@ -991,30 +991,30 @@ def render_identified_toml(result: IdentificationResult, generated: str) -> str:
     ]
     for name in type(result.stage).model_fields:
         tag = " (identified)" if name in fitted else ""
-        lines.append(f"{name} = {_toml(getattr(result.stage, name))}" + (
+        lines.append(f"{name} = {toml_value(getattr(result.stage, name))}" + (
             f"  #{tag}" if tag else ""))
     lines += ["", "[chain]"]
     for name in type(result.chain).model_fields:
         tag = "  # (identified)" if name in fitted else ""
-        lines.append(f"{name} = {_toml(getattr(result.chain, name))}{tag}")
+        lines.append(f"{name} = {toml_value(getattr(result.chain, name))}{tag}")
     d = result.as_dict()
     lines += ["", "# What the fit found (not read back by the model).", "[identification]",
-              f"record_files = {_toml([Path(r.path).name for r in result.records])}",
-              f"held_out_files = {_toml([Path(r.path).name for r in result.cross_validation])}",
-              f"cross_validation = {_toml(result.cross_validation_method)}",
-              f"reduced_chi2 = {_toml(result.reduced_chi2)}",
-              f"autocorrelation_time_samples = {_toml(result.autocorrelation_time)}",
-              f"k1_offset_mm = {_toml(result.k1_offset_mm)}",
-              f"fit_s = {_toml(result.fit_s)}",
-              f"preload_scale = {_toml(result.preload_scale)}",
+              f"record_files = {toml_value([Path(r.path).name for r in result.records])}",
+              f"held_out_files = {toml_value([Path(r.path).name for r in result.cross_validation])}",
+              f"cross_validation = {toml_value(result.cross_validation_method)}",
+              f"reduced_chi2 = {toml_value(result.reduced_chi2)}",
+              f"autocorrelation_time_samples = {toml_value(result.autocorrelation_time)}",
+              f"k1_offset_mm = {toml_value(result.k1_offset_mm)}",
+              f"fit_s = {toml_value(result.fit_s)}",
+              f"preload_scale = {toml_value(result.preload_scale)}",
               "# the estimates' correlation matrix, in the order of [[identification.fitted]]",
-              f"correlation = {_toml([[round(float(c), 6) for c in row] for row in d['correlation']])}",
-              f"notes = {_toml(result.notes)}"]
+              f"correlation = {toml_value([[round(float(c), 6) for c in row] for row in d['correlation']])}",
+              f"notes = {toml_value(result.notes)}"]
     for f in d["fitted"]:
         lines += ["", "[[identification.fitted]]",
-                  *(f"{k} = {_toml(v)}" for k, v in f.items() if v is not None)]
+                  *(f"{k} = {toml_value(v)}" for k, v in f.items() if v is not None)]
     for r in d["records"] + d["cross_validation"]["records"]:
         lines += ["", "[[identification.records]]",
-                  *(f"{k} = {_toml(Path(v).name if k == 'path' else v)}"
+                  *(f"{k} = {toml_value(Path(v).name if k == 'path' else v)}"
                     for k, v in r.items() if v is not None)]
     return "\n".join(lines) + "\n"

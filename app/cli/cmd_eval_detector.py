@@ -54,6 +54,9 @@ def register(subparsers: Any) -> None:
                    help="with --identify: the experiment run on the plant (default "
                    "configs/experiments/characterise.toml; its runs whose names hold 'holdout' "
                    "are held out)")
+    p.add_argument("--identify-params", default=None, metavar="A,B,...",
+                   help="with --identify: the parameters to fit (as `stagelab identify "
+                   "--params`; default its default set)")
     p.add_argument("--identify-dir", default=None, metavar="DIR",
                    help="with --identify: keep the plant's records and the identified stage "
                    "here (default a new temporary directory)")
@@ -72,6 +75,8 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return "--identify-dir: only with --identify"
     if args.characterise != "characterise" and not args.identify:
         return "--characterise: only with --identify"
+    if args.identify_params is not None and not args.identify:
+        return "--identify-params: only with --identify"
     if args.limit is not None and args.limit < 1:
         return f"--limit: Value of {args.limit} is not in range [1, inf)"
     if not (0.0 <= args.mismatch <= 0.3):
@@ -136,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
             ip = identify_plant(args.identify_dir, rig_path=args.rig, stage_path=args.stage,
                                 mismatch=args.mismatch, variant=args.variant,
                                 seed=0 if args.seed is None else args.seed,
-                                experiment=args.characterise)
+                                experiment=args.characterise,
+                                params=(tuple(x.strip() for x in args.identify_params.split(",")
+                                              if x.strip()) if args.identify_params else None))
         except (OSError, ValueError, RuntimeError, IdentifyError) as exc:
             return fail(f"--identify: {exc}")
         detector_stage, identified = str(ip.stage_path), ip.summary

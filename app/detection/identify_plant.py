@@ -31,16 +31,6 @@ class IdentifiedPlant:
     summary: dict[str, Any]  # what the identification found (for the evaluation's JSON)
 
 
-def _render_params_toml(stage: Any, chain: Any, header: str) -> str:
-    from app.identify import _toml
-
-    lines = [f"# {header}", "", "[stage]"]
-    lines += [f"{n} = {_toml(getattr(stage, n))}" for n in type(stage).model_fields]
-    lines += ["", "[chain]"]
-    lines += [f"{n} = {_toml(getattr(chain, n))}" for n in type(chain).model_fields]
-    return "\n".join(lines) + "\n"
-
-
 def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = None,
                    stage_path: str | None = None, mismatch: float = 0.0,
                    variant: str = "none", seed: int = 0, experiment: str = "characterise",
@@ -62,7 +52,7 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
     overrides = [f"sim.variant={variant!r}".replace("'", '"')]
     if mismatch:
         plant_file = work / "plant-stage.toml"
-        plant_file.write_text(_render_params_toml(
+        plant_file.write_text(ident.render_params_toml(
             mismatched_stage(model_stage, mismatch), model_chain,
             f"the evaluation's plant: the model with its parameters moved by {mismatch:g} "
             "(app.detection.evaluate.MISMATCH_SIGNS)"), encoding="utf-8")

@@ -349,7 +349,8 @@ FITTED_FIELDS = (
 )
 
 
-def _toml_value(v: Any) -> str:
+def toml_value(v: Any) -> str:
+    """One TOML value: bool, int, float (nan and ±inf as TOML spells them), str, list/tuple."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -357,7 +358,7 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     raise TypeError(f"cannot render {v!r} as TOML")
@@ -381,34 +382,34 @@ def render_stage_toml(result: CalibrationResult, chain: ChainParams, generated_b
     for name, info in StageParams.model_fields.items():
         tag = "fitted" if name in FITTED_FIELDS else "choice"
         lines.append(_comment(f"({tag}) {info.description}"))
-        lines.append(f"{name} = {_toml_value(getattr(result.stage, name))}")
+        lines.append(f"{name} = {toml_value(getattr(result.stage, name))}")
     lines += ["", "[chain]"]
     for name, info in ChainParams.model_fields.items():
         lines.append(_comment(f"{info.description}"))
-        lines.append(f"{name} = {_toml_value(getattr(chain, name))}")
+        lines.append(f"{name} = {toml_value(getattr(chain, name))}")
     lines += [
         "",
         "# Target versus model, as printed by the calibration (not read back by the model).",
         "[calibration]",
-        f"cost = {_toml_value(result.cost)}",
+        f"cost = {toml_value(result.cost)}",
         f"evaluations = {result.nfev}",
-        f"success = {_toml_value(result.success)}",
-        f"tolerance_pct = {_toml_value(100 * TOLERANCE)}",
-        f"all_within_tolerance = {_toml_value(result.all_within_tolerance)}",
-        f"criterion_mass_kg = {_toml_value(criterion_mass_kg())}",
-        f"reduced_chi2 = {_toml_value(result.reduced_chi2)}",
+        f"success = {toml_value(result.success)}",
+        f"tolerance_pct = {toml_value(100 * TOLERANCE)}",
+        f"all_within_tolerance = {toml_value(result.all_within_tolerance)}",
+        f"criterion_mass_kg = {toml_value(criterion_mass_kg())}",
+        f"reduced_chi2 = {toml_value(result.reduced_chi2)}",
     ]
     for row in result.rows:
         d = row.as_dict()
         lines += [
             "",
             "[[calibration.rows]]",
-            *(f"{k} = {_toml_value(v)}" for k, v in d.items() if v is not None),
+            *(f"{k} = {toml_value(v)}" for k, v in d.items() if v is not None),
         ]
     for fv in result.fitted:
         lines += [
             "",
             "[[calibration.fitted]]",
-            *(f"{k} = {_toml_value(v)}" for k, v in fv.as_dict().items() if v is not None),
+            *(f"{k} = {toml_value(v)}" for k, v in fv.as_dict().items() if v is not None),
         ]
     return "\n".join(lines) + "\n"

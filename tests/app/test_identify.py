@@ -45,11 +45,8 @@ def model_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def plant_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     stage, chain = load_model_params()
     st = stage.model_copy(update={k: getattr(stage, k) * f for k, f in PERTURB.items()})
-    lines = ["[stage]", *(f"{k} = {ident._toml(getattr(st, k))}" for k in type(st).model_fields),
-             "", "[chain]",
-             *(f"{k} = {ident._toml(getattr(chain, k))}" for k in type(chain).model_fields)]
     p = tmp_path_factory.mktemp("plant") / "plant.toml"
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text(ident.render_params_toml(st, chain, "the perturbed plant"))
     return p
 
 

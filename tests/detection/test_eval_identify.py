@@ -90,3 +90,5 @@ def test_identify_options_are_refused_without_identify(capsys: pytest.CaptureFix
     assert "--identify-dir: only with --identify" in capsys.readouterr().err
     assert main(["eval-detector", "--characterise", "x.toml", "--limit", "1"]) == 2
     assert "--characterise: only with --identify" in capsys.readouterr().err
+    assert main(["eval-detector", "--identify-params", "k1", "--limit", "1"]) == 2
+    assert "--identify-params: only with --identify" in capsys.readouterr().err
