@@ -29,6 +29,9 @@ Time-domain least squares on the recorded signals (docs/identification.md):
   s²·τ·(JᵀJ)⁻¹ (s² the reduced χ², τ the residual's integrated autocorrelation time by batch
   means: quantized dwells make neighbouring errors equal), or the cluster-robust sandwich over
   50 ms stretches where that is larger;
+- records at several tested offsets (0, 3.5, 7 mm): k1 is one parameter per offset that has
+  records, everything else shared; the other nodes follow from them (k1_table) and the
+  hardening from its law k2 = γ·(k1(Δy) − k1(0))^n;
 - cross-validation: each held-out record is predicted by the identified stage (its preload at
   the torque tool's estimate refined by the same prior-weighted fit of the preload alone, the
   model parameters frozen), or, without one, leave-one-record-out refits (capped).
@@ -52,7 +55,8 @@ from sim_device.model.calibration import toml_value
 #: Protocol kinds a record may be of (the time-domain fit works for any drive).
 KINDS = ("staircase", "sweep", "square", "triangle", "sine")
 #: Parameters the records can determine (StageParams fields; `hysteresis_fraction` is the
-#: chain's; `k1` is stage_linear_stiffness_n_per_um at the records' offset, a tested one).
+#: chain's; `k1` is stage_linear_stiffness_n_per_um at each tested offset the records are at,
+#: one parameter per offset: k1_node_name(i) when there are several).
 FITTABLE = (
     "pzt_free_stroke_um_per_v",
     "mount_stiffness_n_per_um",
@@ -334,15 +338,79 @@ def _k1_node(offset_mm: float) -> int | None:
     return None
 
 
+#: The stage file's field that keeps k1 per tested offset (one node of it: ``K1_FIELD[i]``).
+K1_FIELD = "stage_linear_stiffness_n_per_um"
+
+
+def k1_node_name(node: int) -> str:
+    """The name of k1 at tested offset `node` when records at several offsets fit it per node:
+    the stage file's own list element (``stage_linear_stiffness_n_per_um[2]``: app.maps reads
+    such names as one node of the list)."""
+    return f"{K1_FIELD}[{node}]"
+
+
+def _node_of(name: str) -> int | None:
+    """The node of a per-node k1 name (k1_node_name), else None."""
+    if name.startswith(K1_FIELD + "[") and name.endswith("]"):
+        return int(name[len(K1_FIELD) + 1:-1])
+    return None
+
+
+def k1_table(stage: Any, fitted: dict[int, float]) -> list[float]:
+    """k1 at every tested offset from its values at the fitted nodes: the stage file's table
+    (``stage``'s) mapped through them, keeping the table's shape.
+
+    A node between two fitted ones: the affine map of the table through them, k1 = k1_a +
+    (k1_b − k1_a)·(t − t_a)/(t_b − t_a) (t the table's values): the stiffening with the offset
+    keeps the table's shape (the quantity the hardening law k2 = γ·(k1 − k1(0))^n is written
+    in), monotone between the fitted values. A node beyond the fitted ones (or every node, with
+    one fitted): the table's value scaled by the nearest fitted node's ratio k1/t, the
+    single-offset rule (a stage whose moving mass differs is identified with every stiffness
+    scaled alike). Offsets between the nodes are then the model's own interpolation of the
+    three (PCHIP, sim_device.model.mechanics.stage_coefficients).
+    """
+    t = [float(v) for v in stage.stage_linear_stiffness_n_per_um]
+    nodes = sorted(fitted)
+    out = []
+    for i, ti in enumerate(t):
+        if i in fitted:
+            out.append(float(fitted[i]))
+            continue
+        lo = [n for n in nodes if n < i]
+        hi = [n for n in nodes if n > i]
+        if lo and hi and t[hi[0]] > t[lo[-1]]:
+            a, b = lo[-1], hi[0]
+            out.append(fitted[a] + (fitted[b] - fitted[a]) * (ti - t[a]) / (t[b] - t[a]))
+        else:
+            near = min(nodes, key=lambda n: (abs(n - i), n))
+            out.append(ti * (fitted[near] / t[near]))
+    return out
+
+
+def _k1_bounds(stage: Any, node: int, fitted_nodes: tuple[int, ...]) -> tuple[float, float]:
+    """Bounds of k1 at `node`: the table's neighbouring values (k1 rises with Δy), or, where
+    the neighbour is fitted too, the geometric mean of the two table values (two fitted
+    neighbours cannot cross)."""
+    k1 = list(stage.stage_linear_stiffness_n_per_um)
+
+    def edge(j: int) -> float:
+        return math.sqrt(k1[j] * k1[node]) if j in fitted_nodes else k1[j]
+
+    lo = edge(node - 1) if node > 0 else 1e-3
+    hi = edge(node + 1) if node < len(k1) - 1 else 1e3
+    return lo, hi
+
+
 def _specs(names: tuple[str, ...], stage: Any, k1_node: int) -> list[_Spec]:
     out = []
-    k1 = list(stage.stage_linear_stiffness_n_per_um)
+    nodes = tuple(n for n in (_node_of(m) for m in names) if n is not None)
     for name in names:
         if name == "hysteresis_fraction":
             out.append(_Spec(name, False, 0.0, 0.3))
-        elif name == "k1":
-            lo = k1[k1_node - 1] if k1_node > 0 else 1e-3
-            hi = k1[k1_node + 1] if k1_node < 2 else 1e3
+        elif name == "k1" or _node_of(name) is not None:
+            node = k1_node if name == "k1" else _node_of(name)
+            assert node is not None
+            lo, hi = _k1_bounds(stage, node, nodes)
             out.append(_Spec(name, True, math.log(lo), math.log(hi)))
         elif name in ("stage_damping_ratio", "mount_damping_ratio"):
             out.append(_Spec(name, True, math.log(1e-4), math.log(0.99)))
@@ -356,12 +424,16 @@ def _value(stage: Any, chain: Any, name: str, k1_node: int) -> float:
         return float(chain.hysteresis_fraction)
     if name == "k1":
         return float(stage.stage_linear_stiffness_n_per_um[k1_node])
+    node = _node_of(name)
+    if node is not None:
+        return float(stage.stage_linear_stiffness_n_per_um[node])
     return float(getattr(stage, name))
 
 
 def _apply(stage: Any, chain: Any, values: dict[str, float], k1_node: int) -> tuple[Any, Any]:
     st_up: dict[str, Any] = {}
     ch_up: dict[str, Any] = {}
+    nodes: dict[int, float] = {}
     for name, v in values.items():
         if name == "hysteresis_fraction":
             ch_up[name] = float(v)
@@ -369,8 +441,14 @@ def _apply(stage: Any, chain: Any, values: dict[str, float], k1_node: int) -> tu
             k1 = list(stage.stage_linear_stiffness_n_per_um)
             k1[k1_node] = float(v)
             st_up["stage_linear_stiffness_n_per_um"] = k1
+        elif _node_of(name) is not None:
+            nodes[int(_node_of(name))] = float(v)  # type: ignore[arg-type]
         else:
             st_up[name] = float(v)
+    if nodes:
+        # k1 fitted at several offsets: the other nodes follow from them during the fit too
+        # (the stage the fit evaluates is the one it reports)
+        st_up[K1_FIELD] = k1_table(stage, nodes)
     st = type(stage).model_validate({**stage.model_dump(), **st_up})
     ch = type(chain).model_validate({**chain.model_dump(), **ch_up})
     return st, ch
@@ -503,6 +581,8 @@ class IdentificationResult:
     success: bool
     fit_s: float
     k1_offset_mm: float
+    #: the tested offsets k1 was fitted at, one parameter each (empty when k1 is not fitted)
+    k1_offsets_mm: list[float] = field(default_factory=list)
     preload_scale: float = 1.0  # κ: the fit's common scale of the torque tool's estimates
     #: covariance of the fitted parameters (the order of `fitted`, their units)
     covariance: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -527,7 +607,8 @@ class IdentificationResult:
             "reduced_chi2": self.reduced_chi2,
             "autocorrelation_time_samples": self.autocorrelation_time,
             "evaluations": self.nfev, "success": self.success, "fit_s": self.fit_s,
-            "k1_offset_mm": self.k1_offset_mm, "notes": self.notes,
+            "k1_offset_mm": self.k1_offset_mm, "k1_offsets_mm": self.k1_offsets_mm,
+            "notes": self.notes,
             "correlation": (self.covariance / np.outer(
                 np.sqrt(np.diag(self.covariance)), np.sqrt(np.diag(self.covariance)))).tolist()
             if self.covariance.size else [],
@@ -812,8 +893,12 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     """Fit `params` to the records; standard errors; cross-validation (holdout, else LOO).
 
     stage, chain: where the fit starts (the stage file's StageParams and ChainParams). params:
-    names from FITTABLE. Every record (fitted and held out) must be at the same offset when
-    `k1` is fitted, a tested one (0, 3.5 or 7 mm).
+    names from FITTABLE. With `k1` fitted, every record must be at a tested offset (0, 3.5 or
+    7 mm, sim_device.model.params.TESTED_OFFSETS_MM): k1 is then fitted at each offset that has
+    records, as one parameter per node (named ``k1`` when the records are at one offset, else
+    k1_node_name(i), the stage file's list element), everything else shared; the nodes no
+    record is at follow from the fitted ones (k1_table). A held-out record must be at an offset
+    a fitted record is at.
     """
     if not records:
         raise IdentifyError("no records to fit (give at least one run record)")
@@ -822,21 +907,34 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         raise IdentifyError(f"--params {bad[0]!r} is not a parameter identification fits "
                             f"(allowed: {', '.join(FITTABLE)})")
     holdout = list(holdout or [])
+    from sim_device.model.params import OFFSET_MAX_MM, OFFSET_MIN_MM, TESTED_OFFSETS_MM
+
+    tested = ", ".join(f"{o:g}" for o in TESTED_OFFSETS_MM)
+    for r in (*records, *holdout):
+        if not (OFFSET_MIN_MM <= r.offset_mm <= OFFSET_MAX_MM):
+            raise IdentifyError(f"{r.path}: offset {r.offset_mm:g} mm is outside the bolt's "
+                                f"range (allowed: {OFFSET_MIN_MM:g}–{OFFSET_MAX_MM:g} mm)")
     offsets = sorted({r.offset_mm for r in records})
-    k1_node = _k1_node(offsets[0]) if len(offsets) == 1 else None
+    k1_nodes: tuple[int, ...] = ()
     if "k1" in params:
-        if len(offsets) != 1:
-            raise IdentifyError(f"records at offsets {offsets} mm: k1 is fitted at one offset "
-                                "(give records of one offset, or leave k1 out of --params)")
-        if k1_node is None:
-            raise IdentifyError(f"offset {offsets[0]:g} mm is not a tested offset (0, 3.5, 7 "
-                                "mm) where k1 is a parameter; leave k1 out of --params")
+        for r in records:
+            if _k1_node(r.offset_mm) is None:
+                raise IdentifyError(
+                    f"{r.path}: offset {r.offset_mm:g} mm is not a tested offset where k1 is "
+                    f"a parameter (allowed with k1 fitted: {tested} mm; or leave k1 out of "
+                    "--params)")
+        k1_nodes = tuple(sorted({int(_k1_node(o)) for o in offsets}))  # type: ignore[arg-type]
     for h in holdout:
         if h.offset_mm not in offsets:
             raise IdentifyError(f"{h.path}: held out at offset {h.offset_mm:g} mm, but no "
                                 f"fitted record is (fitted at {offsets} mm): no overlap to "
                                 "predict it from")
+    k1_node = k1_nodes[0] if len(k1_nodes) == 1 else None
     node = k1_node if k1_node is not None else 0
+    if len(k1_nodes) > 1:
+        # one k1 per node that has records, in the place of `k1` (everything else shared)
+        i = params.index("k1")
+        params = (*params[:i], *(k1_node_name(n) for n in k1_nodes), *params[i + 1:])
     amp_notes: list[str] = []
     corr = amplifier_correction([*records, *holdout])
     if corr is not None:
@@ -886,8 +984,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         # by M/M_rig (docs/identification.md): leaving the other offsets unscaled would make
         # the stage inconsistent between offsets.
         ratio = st.stage_linear_stiffness_n_per_um[node] / stage.stage_linear_stiffness_n_per_um[node]
-        k1_all = [v * ratio for v in stage.stage_linear_stiffness_n_per_um]
-        k1_all[node] = st.stage_linear_stiffness_n_per_um[node]
+        k1_all = k1_table(stage, {node: st.stage_linear_stiffness_n_per_um[node]})
         # k2(Δy) = γ·(k1(Δy) − k1(0))^n (StageParams.hardening_coefficient): scaling every k1
         # by r scales k2 by r^n; γ·r^(1−n) makes it scale by r too, as every stiffness does.
         n_h = st.hardening_exponent
@@ -898,6 +995,20 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                                           else ratio ** (1.0 - n_h))})
         notes_k1.append(f"k1 at the other offsets and the hardening scaled by {ratio:.4f} (the "
                         "records' offset's change; the tables' shape kept)")
+    elif len(k1_nodes) > 1:
+        # Records at several offsets: k1 fitted at each of them; the nodes between or beyond
+        # them followed from them during the fit (k1_table), and the hardening
+        # k2(Δy) = γ·(k1(Δy) − k1(0))^n follows the fitted k1 through its law (γ the stage
+        # file's unless fitted): the stage the fit evaluated is the one reported.
+        others = [i for i in range(len(TESTED_OFFSETS_MM)) if i not in k1_nodes]
+        k1v = st.stage_linear_stiffness_n_per_um
+        notes_k1.append(
+            "k1 fitted at " + ", ".join(f"{TESTED_OFFSETS_MM[i]:g}" for i in k1_nodes)
+            + " mm" + ("; at " + ", ".join(f"{TESTED_OFFSETS_MM[i]:g} mm = {k1v[i]:.4g} N/um"
+                                           for i in others)
+                       + " from them with the table's shape" if others else "")
+            + "; the hardening " + ("fitted" if "hardening_coefficient" in params else
+                                    "by its law from the fitted k1 (γ the starting stage's)"))
     start = {n: _value(stage, chain, n, node) for n in params}
     shifts = _choice_shifts(prob, x, J_cov, stage, chain, records, tuple(params), node)
     fitted = []
@@ -906,7 +1017,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         s_stat = se[i] * scale
         s_choice = float(np.sqrt(np.sum(shifts[:, i] ** 2))) * scale
         fitted.append(FittedValue(name, v, float(math.hypot(s_stat, s_choice)), start[name],
-                                  UNITS[name], s_choice))
+                                  UNITS["k1" if _node_of(name) is not None else name],
+                                  s_choice))
     k = prob.n_glob
     sd_stat = np.asarray([se[i] * (f.value if prob.specs[i].log else 1.0)
                           for i, f in enumerate(fitted)])
@@ -956,6 +1068,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         fitted=fitted, records=recs_fit, cross_validation=cv, cross_validation_method=cv_method,
         reduced_chi2=chi2, autocorrelation_time=tau, nfev=prob.nfev, success=bool(sol.success),
         fit_s=fit_s, k1_offset_mm=offsets[0],
+        k1_offsets_mm=[float(TESTED_OFFSETS_MM[i]) for i in k1_nodes],
         preload_scale=math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0,
         covariance=covariance, notes=notes)
 
@@ -977,8 +1090,8 @@ def render_params_toml(stage: Any, chain: Any, header: str) -> str:
 def render_identified_toml(result: IdentificationResult, generated: str) -> str:
     """The identified stage file: [stage], [chain] and an [identification] report."""
     fitted = {f.name for f in result.fitted}
-    if "k1" in fitted:
-        fitted.add("stage_linear_stiffness_n_per_um")
+    if "k1" in fitted or any(_node_of(n) is not None for n in fitted):
+        fitted.add(K1_FIELD)
     names = ", ".join(Path(r.path).name for r in result.records)
     lines = [
         "# The lumped model's parameters IDENTIFIED FROM THIS RIG'S RECORDS by `stagelab "
@@ -1004,7 +1117,11 @@ def render_identified_toml(result: IdentificationResult, generated: str) -> str:
               f"cross_validation = {toml_value(result.cross_validation_method)}",
               f"reduced_chi2 = {toml_value(result.reduced_chi2)}",
               f"autocorrelation_time_samples = {toml_value(result.autocorrelation_time)}",
-              f"k1_offset_mm = {toml_value(result.k1_offset_mm)}",
+              # k1 of [[identification.fitted]]: `k1` at k1_offset_mm, or one per node
+              # (stage_linear_stiffness_n_per_um[i]) at k1_offsets_mm
+              (f"k1_offsets_mm = {toml_value(result.k1_offsets_mm)}"
+               if len(result.k1_offsets_mm) > 1 else
+               f"k1_offset_mm = {toml_value(result.k1_offset_mm)}"),
               f"fit_s = {toml_value(result.fit_s)}",
               f"preload_scale = {toml_value(result.preload_scale)}",
               "# the estimates' correlation matrix, in the order of [[identification.fitted]]",

@@ -32,7 +32,8 @@ def register(sub: Any) -> None:
                         "rig.toml, else configs/stage.toml)")
     p.add_argument("--params", default=None, metavar="A,B,...",
                    help="parameters to fit (default: the stroke per volt, mount, base mass, "
-                        "lever input, k1 at the records' offset, both damping ratios, hysteresis)")
+                        "lever input, k1 at each tested offset (0, 3.5, 7 mm) the records are "
+                        "at, both damping ratios, hysteresis)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="use at most this much of each record, s (default 5)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
