@@ -32,7 +32,8 @@ def _characterise(out: Path, extra: list[str]) -> dict[str, Path]:
     assert rc == 0
     files = {p.name.split("characterise-")[1].removesuffix(".h5"): p for p in out.glob("*.h5")}
     assert set(files) == {"staircase-2N", "staircase-10N", "sweep-10N", "ringdown-10N",
-                          "holdout-10N"}
+                          "holdout-10N", "staircase-10N-7mm", "sweep-10N-7mm",
+                          "ringdown-10N-7mm", "staircase-2N-7mm"}
     return files
 
 
@@ -172,9 +173,87 @@ def test_bad_input_gives_one_line_errors(model_runs: dict[str, Path], tmp_path: 
         ident.load_record(model_runs["sweep-10N"], chain, max_seconds=0.001)
 
 
+def test_two_offsets_fit_k1_at_each_node(model_runs: dict[str, Path], tmp_path: Path) -> None:
+    """Records at 0 and 7 mm: k1 is one parameter per node, recovered at both (the records are
+    the model's own, the fit starts 8–10 % off), 3.5 mm follows with the table's shape, and
+    the stage file keeps them in stage_linear_stiffness_n_per_um with their standard errors."""
+    from app.maps.sampling import std_errors
+
+    stage, chain = load_model_params()
+    table = list(stage.stage_linear_stiffness_n_per_um)
+    start = stage.model_copy(update={"stage_linear_stiffness_n_per_um": [
+        table[0] * 1.10, table[1], table[2] * 0.92]})
+    recs = [ident.load_record(model_runs[k], chain, max_seconds=0.4)
+            for k in ("staircase-10N", "sweep-10N", "staircase-10N-7mm", "sweep-10N-7mm")]
+    hold = [ident.load_record(model_runs["holdout-10N"], chain, max_seconds=0.1)]
+    res = ident.identify(recs, start, chain, params=("k1",), holdout=hold, max_nfev=10)
+    got = {f.name: f for f in res.fitted}
+    assert list(got) == [ident.k1_node_name(0), ident.k1_node_name(2)]
+    for node in (0, 2):
+        f = got[ident.k1_node_name(node)]
+        assert f.std_error > 0 and f.unit == "N/um"
+        assert abs(f.value - table[node]) <= 2.0 * f.std_error, (node, f)
+        assert res.stage.stage_linear_stiffness_n_per_um[node] == f.value
+    assert res.k1_offsets_mm == [0.0, 7.0]
+    # 3.5 mm: the table's stiffening shape through the fitted nodes (ident.k1_table)
+    k1 = res.stage.stage_linear_stiffness_n_per_um
+    share = (table[1] - start.stage_linear_stiffness_n_per_um[0]) / (
+        start.stage_linear_stiffness_n_per_um[2] - start.stage_linear_stiffness_n_per_um[0])
+    assert k1[1] == pytest.approx(k1[0] + share * (k1[2] - k1[0]), rel=1e-12)
+    assert res.stage.hardening_coefficient == start.hardening_coefficient
+    assert res.covariance.shape == (2, 2)
+    # the file: k1 where the stage file keeps it, each node's standard error readable as such
+    out = tmp_path / "two-offsets.toml"
+    out.write_text(ident.render_identified_toml(res, "test"))
+    assert load_stage_params(out).stage_linear_stiffness_n_per_um == k1
+    doc = tomllib.loads(out.read_text())
+    assert doc["identification"]["k1_offsets_mm"] == [0.0, 7.0]
+    errs = std_errors(out)
+    assert [(e.field, e.node) for e in errs] == [("stage_linear_stiffness_n_per_um", 0),
+                                                 ("stage_linear_stiffness_n_per_um", 2)]
+    assert all(len(e.correlation) == 2 for e in errs)
+
+
+def test_k1_table_keeps_the_single_offset_scaling() -> None:
+    stage = load_stage_params()
+    t = stage.stage_linear_stiffness_n_per_um
+    for node in range(3):
+        got = ident.k1_table(stage, {node: t[node] * 1.1})
+        assert got == pytest.approx([v * 1.1 for v in t], rel=1e-12)
+        assert got[node] == t[node] * 1.1
+    # beyond the fitted nodes: the nearest one's ratio; between them: the table's shape
+    got = ident.k1_table(stage, {1: t[1] * 1.2, 2: t[2] * 0.9})
+    assert got[0] == pytest.approx(t[0] * 1.2)
+    got = ident.k1_table(stage, {0: t[0] * 1.2, 2: t[2] * 0.9})
+    assert got[0] < got[1] < got[2]
+    assert (got[1] - got[0]) / (got[2] - got[0]) == pytest.approx((t[1] - t[0]) / (t[2] - t[0]))
+
+
+def test_offsets_k1_cannot_be_fitted_at_are_refused(model_runs: dict[str, Path]) -> None:
+    stage, chain = load_model_params()
+    at0 = ident.load_record(model_runs["staircase-10N"], chain, max_seconds=0.05)
+    at7 = ident.load_record(model_runs["staircase-10N-7mm"], chain, max_seconds=0.05)
+    assert (at0.offset_mm, at7.offset_mm) == (0.0, 7.0)
+    odd = ident.load_record(model_runs["sweep-10N"], chain, max_seconds=0.05)
+    odd.offset_mm = 2.0
+    # k1 fitted: every record at a tested offset, named in the error with what is allowed
+    with pytest.raises(ident.IdentifyError,
+                       match=r"sweep-10N\.h5: offset 2 mm is not a tested offset.*0, 3\.5, 7 mm"):
+        ident.identify([at0, at7, odd], stage, chain, params=("k1",))
+    far = ident.load_record(model_runs["sweep-10N"], chain, max_seconds=0.05)
+    far.offset_mm = 8.0
+    with pytest.raises(ident.IdentifyError, match=r"offset 8 mm is outside.*0–7 mm"):
+        ident.identify([at0, far], stage, chain, params=("pzt_free_stroke_um_per_v",))
+    # held out at 3.5 mm while the fit has records at 0 and 7 mm only: nothing to predict from
+    mid = ident.load_record(model_runs["holdout-10N"], chain, max_seconds=0.05)
+    mid.offset_mm = 3.5
+    with pytest.raises(ident.IdentifyError, match=r"held out at offset 3\.5 mm.*no overlap"):
+        ident.identify([at0, at7], stage, chain, holdout=[mid])
+
+
 def test_the_console_offers_characterise_this_rig(tmp_path: Path) -> None:
     """The console's picker: "characterise this rig" loads configs/experiments/characterise.toml
-    as the experiment file to run (the campaign of five runs the fit above uses)."""
+    as the experiment file to run (the campaign whose runs the fits above use)."""
     import asyncio
 
     from textual.widgets import Input, Select
