@@ -35,6 +35,34 @@ from app.identify import identified_preload_scale
 MIN_MEMBER_PRELOAD_N = 0.02
 #: the lead-in the members are primed with when the run does not start at 0 V, s
 PRIME_S = 0.02
+#: How much the bank leans on the model's own dynamics, by where its stage file comes from
+#: (DetectorConfig.bank_observer_tau_s / bank_correlation_max_s = None). A stage identified on
+#: this rig predicts its runs at the sensor's noise (docs/identification.md): a weak observer
+#: (5 ms) leaves every edge's dynamics to the model, and what it still misses is slow, so the
+#: likelihoods are deflated by the innovations' correlation time (up to 10 ms). A stage
+#: calibrated to the paper's tables only is a few per cent off any real one — at 5 % its free
+#: stroke alone puts the prediction 7 µm rms off a 100 V run, which the preload fit would absorb
+#: (the fit doubles) — so a strong observer (0.1 ms) keeps every member on the measured path and
+#: the members are weighed on how they move from there. Chosen on the tuning matrices
+#: (eval-detector --quick, plant = model and --mismatch 0.05 / 0.1, and the identified plants),
+#: docs/detection.md.
+BANK_OBSERVER_TAU_S = {"identified": 5e-3, "tables": 1e-4}
+BANK_CORRELATION_MAX_S = {"identified": 1e-2, "tables": 0.0}
+
+
+def stage_provenance(stage_path: str | None) -> str:
+    """'identified' for a stage file written by `stagelab identify` (it has [identification]),
+    'tables' for any other (the shipped stage, calibrated to the paper's tables)."""
+    import tomllib
+    from pathlib import Path
+
+    if stage_path is None:
+        return "tables"
+    try:
+        data = tomllib.loads(Path(stage_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "tables"
+    return "identified" if isinstance(data.get("identification"), dict) else "tables"
 
 
 def member_preloads_n(estimate_n: float, step: float, span: float, max_n: float) -> np.ndarray:
@@ -152,8 +180,14 @@ class BankDetector:
         c[B.C_ASENS] = mp0[MK.P_ASENS]
         c[B.C_BSENS] = mp0[MK.P_BSENS]
         c[B.C_LAMBDA] = math.exp(-1.0 / (cfg.bank_memory_s * fs_d))
-        c[B.C_GAIN] = (0.0 if cfg.bank_observer_tau_s <= 0.0
-                       else min(1.0, 1.0 / (cfg.bank_observer_tau_s * fs_d)))
+        provenance = stage_provenance(cfg.stage_path)
+        tau_obs = (BANK_OBSERVER_TAU_S[provenance] if cfg.bank_observer_tau_s is None
+                   else cfg.bank_observer_tau_s)
+        corr_max = (BANK_CORRELATION_MAX_S[provenance] if cfg.bank_correlation_max_s is None
+                    else cfg.bank_correlation_max_s)
+        self.observer_tau_s, self.correlation_max_s = tau_obs, corr_max
+        c[B.C_GAIN] = 0.0 if tau_obs <= 0.0 else min(1.0, 1.0 / (tau_obs * fs_d))
+        c[B.C_TAU_MAX] = corr_max * fs_d
         c[B.C_S2_ALPHA] = min(1.0, 1.0 / (cfg.stats_tau_s * fs_d))
         c[B.C_S2_FLOOR] = cfg.noise_floor_um ** 2
         c[B.C_ON] = cfg.bank_onset_probability
@@ -176,6 +210,7 @@ class BankDetector:
         st[B.S_FIT2] = 0.1 ** 2
         st[B.S_LO], st[B.S_HI] = 0.0, float(n_m - 1)
         st[B.S_MOVED_K] = -1.0
+        st[B.S_TAU] = 1.0
         self._st = st
         self.evidence = "calibrated two-body model bank (preload fitted on the run)"
         self._primed = False

@@ -47,14 +47,18 @@ C_D, C_DLIN, C_HREF, C_ASENS, C_BSENS, C_LAMBDA, C_GAIN, C_S2_ALPHA, C_S2_FLOOR 
 C_ON, C_QUIET, C_WARM, C_MAX_EVENT, C_Y_LOW, C_Y_HIGH, C_LIN, C_ZERO_DV = (
     9, 10, 11, 12, 13, 14, 15, 16)
 C_WINDOW, C_PRUNE_K, C_MIN_GAP = 17, 18, 19
-N_CFG = 20
+C_TAU_MAX = 20  # the largest correlation time the likelihood is deflated by, steps (<= 1: off)
+N_CFG = 21
 # Shared state
 S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_ALARM = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
 S_EV_LAST, S_EV_PEAK, S_EV_GAP, S_EV_FIT, S_PSEP, S_BEST, S_FIT2, S_VALID_STEPS = (
     9, 10, 11, 12, 13, 14, 15, 16)
 S_ZEROING, S_ZERO_N, S_V_START, S_LO, S_HI, S_MOVED_K = 17, 18, 19, 20, 21, 22
-N_ST = 23
+# the best member's last innovation and the running lag-1 product of its innovations (their
+# correlation time, which deflates the members' log-likelihoods)
+S_E_PREV, S_C1, S_TAU = 23, 24, 25
+N_ST = 26
 # Output rows: one per onset (kind 1) or completion (kind 2)
 O_KIND, O_START_K, O_END_K, O_ALARM_K, O_PEAK, O_GAP, O_BEST, O_FIT = 0, 1, 2, 3, 4, 5, 6, 7
 N_OUT = 8
@@ -111,7 +115,10 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     lo = int(st[S_LO])
     hi = int(st[S_HI])
     s2 = st[S_S2]
-    inv2s2 = 0.5 / s2
+    # Innovations correlated over τ steps carry one sample's worth of evidence per τ steps: the
+    # members' log-likelihoods grow by e²/(2σ²τ), not e²/(2σ²) (what the model misses is slow,
+    # and counted sample by sample it would outweigh the preload's prior many times over).
+    inv2s2 = 0.5 / (s2 * st[S_TAU])
     lam = cfg[C_LAMBDA]
     g = cfg[C_GAIN]
     # Zeroing: while the drive still rests at its starting voltage, each member's output is
@@ -183,6 +190,14 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
             s2 = cfg[C_S2_FLOOR]
         st[S_S2] = s2
         st[S_FIT2] = (1.0 - a2) * st[S_FIT2] + a2 * best_e * best_e
+        if cfg[C_TAU_MAX] > 1.0:
+            # AR(1) estimate of the innovation's integrated correlation time, (1+ρ)/(1−ρ)
+            st[S_C1] = (1.0 - a2) * st[S_C1] + a2 * best_e * st[S_E_PREV]
+            rho = st[S_C1] / st[S_FIT2] if st[S_FIT2] > 0.0 else 0.0
+            rho = 0.0 if rho < 0.0 else rho
+            tau = (1.0 + rho) / (1.0 - rho) if rho < 1.0 else cfg[C_TAU_MAX]
+            st[S_TAU] = tau if tau < cfg[C_TAU_MAX] else cfg[C_TAU_MAX]
+        st[S_E_PREV] = best_e
         st[S_VALID_STEPS] += 1.0
     st[S_PSEP] = psep
     st[S_BEST] = best

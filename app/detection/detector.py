@@ -168,10 +168,17 @@ class DetectorConfig(BaseModel):
         default=0.2, ge=1e-3, le=100.0,
         description="forgetting time of the members' log-likelihoods, s",
     )
-    bank_observer_tau_s: float = Field(
-        default=5e-3, ge=0.0, le=100.0,
+    bank_observer_tau_s: float | None = Field(
+        default=None, ge=0.0, le=100.0,
         description="time constant of the observer keeping each member on the measured path, s "
-        "(0: none)",
+        "(0: none; None: BANK_OBSERVER_TAU_S by the stage file's provenance — weak for a stage "
+        "identified on this rig, strong for one calibrated to the paper's tables only)",
+    )
+    bank_correlation_max_s: float | None = Field(
+        default=None, ge=0.0, le=1.0,
+        description="the members' log-likelihoods are deflated by the best member's innovation "
+        "correlation time, up to this, s (0: off, innovations taken as independent; None: "
+        "BANK_CORRELATION_MAX_S by the stage file's provenance)",
     )
     bank_zero_dv: float = Field(
         default=0.0, ge=0.0, le=20.0,
