@@ -99,6 +99,10 @@ SECOND_START_CHI2 = 2.0
 #: The identified stage is reported worse than the starting one above this ratio of their
 #: held-out residuals.
 WORSE_FACTOR = 1.05
+#: A stage the model's structure describes predicts a run it did not fit within this many times
+#: the sensor's noise floor (docs/identification.md: 1.03–1.56× on the plants it describes,
+#: 2.6–37× on those it does not); above it the identification says so.
+ADEQUATE_RESIDUAL_OVER_NOISE = 2.0
 #: The stage's moving mass is known from its drawings or a balance to this relative standard
 #: uncertainty: the prior of a fitted stage_mass_kg about the starting stage file's value.
 STAGE_MASS_REL_UNCERTAINTY = 0.1
@@ -535,6 +539,27 @@ class FittedValue:
                 "start": self.start, "unit": self.unit,
                 "change_pct": 100.0 * (self.value - self.start) / self.start
                 if self.start else None}
+
+
+def adequacy_warning(cross_validation: list[RecordFit]) -> str | None:
+    """A warning when a run the fit did not use is predicted above ADEQUATE_RESIDUAL_OVER_NOISE
+    times the sensor's noise floor (None when every one is within it, or there is none).
+
+    Identification fits the model's parameters, not its structure: a rig with physics the model
+    lacks (an unmodelled mode, creep, another contact or friction law: docs/plants.md) is fitted
+    into a compromise whose residual is not the sensor's noise, and the live detector keeping
+    that stage raises false alarms or misses separations (docs/detection.md).
+    """
+    over = [r for r in cross_validation
+            if r.noise_um_rms > 0.0
+            and r.residual_um_rms > ADEQUATE_RESIDUAL_OVER_NOISE * r.noise_um_rms]
+    if not over:
+        return None
+    return ("WARNING: the identified stage predicts " + ", ".join(
+        f"{Path(r.path).name} at {r.residual_um_rms / r.noise_um_rms:.2f}x the sensor's noise"
+        for r in over) + f" (a stage the model describes: within "
+        f"{ADEQUATE_RESIDUAL_OVER_NOISE:g}x): this rig has something the model lacks; check "
+        "the detector's events against the record (fit_rms_um) before trusting them")
 
 
 @dataclass
@@ -1062,6 +1087,9 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     else:
         cv, cv_method = [], "none (one record and no --holdout)"
         notes.append("no cross-validation: give --holdout RUN.h5 or more than one record")
+    inadequate = adequacy_warning(cv)
+    if inadequate:
+        notes.append(inadequate)
     return IdentificationResult(
         stage=st, chain=type(chain).model_validate(
             {**chain.model_dump(), "hysteresis_fraction": ch.hysteresis_fraction}),

@@ -189,6 +189,8 @@ def _print_summary(r: dict[str, Any]) -> None:
         print(f"  detector's model identified on the plant: reduced chi2 "
               f"{i['reduced_chi2']:.2f}, held-out run at {i['holdout_residual_over_noise']:.2f}x "
               f"the noise floor ({i['stage_path']})")
+        for w in i.get("warnings", []):
+            print(f"  identify: {w}")
     print(f"  recall (separations >= {rules['min_separation_ms']:g} ms): {_fmt(r['recall'])}"
           f"  ({r['matched_separations']}/{r['scorable_separations']})")
     print(f"    deep (>= 0.5 ms or >= 1 um gap): {_fmt(r['recall_deep'])}  "

@@ -96,6 +96,9 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
         "fitted": [{k: f[k] for k in ("name", "value", "std_error", "start", "change_pct")}
                    for f in d["fitted"]],
         "holdout_residual_over_noise": d["cross_validation"]["max_residual_over_noise"],
+        # what `stagelab identify` warns of (a worse stage than the start, a held-out run
+        # predicted above twice the noise: the model lacks something the plant has)
+        "warnings": [n for n in result.notes if n.startswith("WARNING")],
     }
     return IdentifiedPlant(out, summary)
 

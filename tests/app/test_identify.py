@@ -92,6 +92,7 @@ def test_identify_on_the_model_itself_recovers_its_parameters(
     for r in d["records"] + d["cross_validation"]["records"]:
         assert r["residual_over_noise"] < 1.4, r
     assert d["cross_validation"]["method"] == "held-out records"
+    assert not [n for n in d["notes"] if n.startswith("WARNING")], d["notes"]
     assert d["fit_s"] < 60
     # the file: loadable as a stage file, says which records it was identified from
     st = load_stage_params(out)
@@ -140,6 +141,22 @@ def test_identify_on_a_perturbed_plant_predicts_a_run_it_did_not_fit(
             value, want = value / m_fit, want / m_true
         tol = 0.1 if name == "stage_friction_n" else 0.015  # 0.02 N: a weak effect
         assert abs(value - want) < tol * abs(want), (name, value, want)
+
+
+def test_a_held_out_run_predicted_above_twice_the_noise_is_warned_about() -> None:
+    def row(name: str, residual_um: float) -> ident.RecordFit:
+        return ident.RecordFit(path=f"runs/{name}.h5", kind="triangle", offset_mm=0.0,
+                               preload_estimate_n=10.0, preload_fit_n=10.0,
+                               preload_std_error_n=0.1, sensor_offset_um=0.0,
+                               residual_um_rms=residual_um, noise_um_rms=0.05,
+                               rest_noise_um_rms=0.05, quantization_um_rms=0.02,
+                               seconds_used=1.0, role="held out")
+
+    assert ident.adequacy_warning([]) is None
+    assert ident.adequacy_warning([row("a", 0.099)]) is None  # 1.98x: within
+    text = ident.adequacy_warning([row("a", 0.06), row("b", 0.135)])
+    assert text is not None and text.startswith("WARNING")
+    assert "b.h5 at 2.70x" in text and "a.h5" not in text
 
 
 def test_bad_input_gives_one_line_errors(model_runs: dict[str, Path], tmp_path: Path,

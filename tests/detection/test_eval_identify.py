@@ -81,6 +81,9 @@ def test_identify_characterises_the_plant_and_the_detector_keeps_the_identified_
     assert ratios[1] == pytest.approx(ratios[0], rel=1e-9)
     assert ratios[2] == pytest.approx(ratios[0], rel=1e-9)
     assert got["holdout_residual_over_noise"] < 5.0
+    # identify's warning of a held-out run above twice the noise reaches the evaluation
+    assert (got["holdout_residual_over_noise"] > 2.0) == any(
+        "the sensor's noise" in w for w in got["warnings"]), got["warnings"]
     assert out["matrix"]["cases"] == 1 and out["plant_mismatch"] == 0.1
 
 
