@@ -9,8 +9,11 @@ hysteresis and the contact sub-step are the model kernel's own functions (`pi_fr
     (u_b, v_b, u_s, v_s, F_c) ← n_sub × contact_substep(x0, …)    (base, stage; unilateral)
     x = lever·(u_s − x_ref)·1e6 + c_j;  y += (x_prev − y)·a + (x − x_prev)·b   (sensor filter)
     ŷ = y − (y − y_prev)·(d − 1)/(2d)                             (mean over the d raw samples)
-    e_j = ȳ − ŷ;  L_j ← L0_j + λ·(L_j − L0_j) − e_j²/(2σ²)        (log-likelihood, forgetting
-                                                                 towards the prior L0_j)
+    e_j = ȳ − ŷ;  L_j ← L0_j + λ·(L_j − L0_j) − e_j²/(2σ²τ)       (log-likelihood, forgetting
+                                                                 towards the prior L0_j; τ the
+                                                                 best member's innovation
+                                                                 correlation time, AR(1), when
+                                                                 C_TAU_MAX > 1, else 1)
     observer: u_s, y, x_prev += g·e_j (and the base u_b with them while in contact)
     zeroing: while V̄ stays within C_ZERO_DV of the run's first voltage, c_j is the running mean
     of the innovation (the sensor's zero), and nothing is learned

@@ -262,3 +262,49 @@ def test_a_badly_low_estimate_at_rest_raises_nothing(factory) -> None:  # type: 
     det = make_detector(FS, _context(case, 0.42 * true_n))
     assert _feed(det, ao, y, amp, 100) == []
     assert abs(det.preload_fit_n / true_n - 1.0) < 0.05
+
+
+def test_the_observer_follows_the_stage_files_provenance(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # The shipped stage (calibrated to the paper's tables): a strong observer, no deflation; the
+    # same stage written by `stagelab identify` (it has [identification]): the weak observer and
+    # the likelihoods deflated by the innovations' correlation time; an explicit value wins.
+    from pathlib import Path
+
+    from app.detection.bank import BANK_CORRELATION_MAX_S, BANK_OBSERVER_TAU_S, stage_provenance
+
+    shipped = Path(__file__).resolve().parents[2] / "configs" / "stage.toml"
+    identified = tmp_path / "identified.toml"
+    identified.write_text(shipped.read_text(encoding="utf-8")
+                          + "\n[identification]\npreload_scale = 1.0\n", encoding="utf-8")
+    assert stage_provenance(None) == stage_provenance(str(shipped)) == "tables"
+    assert stage_provenance(str(identified)) == "identified"
+    assert stage_provenance(str(tmp_path / "missing.toml")) == "tables"
+    case = Case("square", 100.0, 20.0, 20.0, 5.0, 0.0, 0.02, 2, 3, "t")
+    for path, kind in ((None, "tables"), (str(identified), "identified")):
+        det = make_detector(FS, _context(case, 5.0), DetectorConfig(stage_path=path))
+        assert isinstance(det, BankDetector)
+        assert det.observer_tau_s == BANK_OBSERVER_TAU_S[kind]
+        assert det.correlation_max_s == BANK_CORRELATION_MAX_S[kind]
+        assert det._cfg[B.C_GAIN] == pytest.approx(min(1.0, 1.0 / (det.observer_tau_s * FS)))
+    det = make_detector(FS, _context(case, 5.0), DetectorConfig(
+        stage_path=str(identified), bank_observer_tau_s=2e-3, bank_correlation_max_s=0.0))
+    assert isinstance(det, BankDetector)
+    assert (det.observer_tau_s, det.correlation_max_s) == (2e-3, 0.0)
+    assert BANK_OBSERVER_TAU_S["tables"] < BANK_OBSERVER_TAU_S["identified"]
+
+
+def test_correlated_innovations_deflate_the_likelihood() -> None:
+    # A 100 Hz square in contact, 0.02 µm noise: on the plant that is the model the best
+    # member's innovation is the noise (correlation time ~1 step); on a plant 5 % off, what the
+    # model misses is slow and the correlation time reaches its cap (10 ms = 1000 steps).
+    daq = daq_view_from_rig()
+    case = Case("square", 100.0, 20.0, 20.0, 5.0, 0.0, 0.02, 6, 3, "t")
+    taus = []
+    for mismatch in (0.0, 0.05):
+        ao = daq.ao(waveform_v(case, FS))
+        out = model_plant_factory(mismatch=mismatch)(case, FS).advance(ao)
+        det = make_detector(FS, _context(case, 5.0), DetectorConfig(
+            bank_observer_tau_s=5e-3, bank_correlation_max_s=0.01))
+        _feed(det, ao, daq.displacement_um(out.sensor_um), daq.amplifier_v(out.amplifier_v), 100)
+        taus.append(float(det._st[B.S_TAU]))
+    assert taus[0] < 1.5 and taus[1] == pytest.approx(1000.0), taus
