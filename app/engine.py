@@ -762,6 +762,10 @@ class RunHandle:
                     reason = reason + (f"; {safety}" if reason else safety)
                 if status != "complete" and loop.started and not link_lost:
                     self._record_stop_tail(loop, rec_sink, sup.ramp_s(last_v))
+                if rec_sink.event_error is not None and rec_sink.failed is not rec_sink.event_error:
+                    # an event the record refused where no later block raised it (the tail)
+                    ctx.faults.append(f"recorder: event not recorded: "
+                                      f"{describe(rec_sink.event_error)}")
             truth = simrig.truth_after(session, scenario, link_lost)
             ctx.status, ctx.reason, ctx.truth = status, reason, truth
             sinkset.finish(skip=("recorder",))
@@ -803,8 +807,8 @@ class RunHandle:
     def _record_stop_tail(self, loop: AcquisitionLoop, rec_sink: RecorderSink,
                           ramp_s: float) -> None:
         """After a stop: the ramp's tail the DAQ still sends, and one row read after it."""
-        if rec_sink.failed is not None:
-            return
+        if rec_sink.failed is not None and rec_sink.failed is not rec_sink.event_error:
+            return  # the record's writes failed (an event it refused leaves them working)
         # A sink after the recorder (the detector's abort on a separation) can stop the run
         # once the recorder has taken the block the loop has not yet counted: the tail and the
         # final row continue from what the record holds, or the recorder refuses them as an

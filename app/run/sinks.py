@@ -157,6 +157,8 @@ class RecorderSink:
         #: on the simulated rig the truth comes later (SimTruthSink): rows start unknown
         self.sim = sim
         self.failed: BaseException | None = None
+        #: the first event the record refused (see add_event)
+        self.event_error: BaseException | None = None
 
     def start(self, ctx: RunContext) -> None:
         ctx.record_event = self.add_event
@@ -172,6 +174,10 @@ class RecorderSink:
 
     def block(self, b: Block) -> None:
         try:
+            if self.event_error is not None:
+                # an event (a detected separation) the record could not take: a record that
+                # goes on without it would say less than the run saw, so the run stops here
+                raise self.event_error
             self.append(b)
             # a write that failed for another writer of this record (the truth) shows here
             earlier = getattr(self.rec, "write_error", None)
@@ -187,8 +193,13 @@ class RecorderSink:
             return
         try:
             self.rec.add_event(kind, start_s, end_s, severity, detail)
-        except Exception as exc:  # an event that cannot be recorded is logged
+        except Exception as exc:
+            # not raised into the caller (the detector's sink, the safe stop's tail): the next
+            # block raises it as the recorder's own failure, and the engine lists it in the
+            # run's faults when no block follows
             log.error("event not recorded (%s %s): %s", kind, detail[:80], exc)
+            if self.event_error is None:
+                self.event_error = exc
 
     def poll(self) -> None:
         if self.failed is None:

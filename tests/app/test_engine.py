@@ -318,3 +318,46 @@ def test_running_dry_at_the_intended_end_is_not_an_underflow(tmp_path: Path) -> 
     assert "append" in rig.daq.calls
     assert res.status == "complete", res.abort_reason
     assert not [e for e in read_run(res.file).events if e["kind"] == "gap"]
+
+
+def _refusing_recorder(fail_on_call: int):  # type: ignore[no-untyped-def]
+    """A recorder factory whose add_event raises on its fail_on_call-th call."""
+    from app.recorder import RunRecorder
+
+    def factory(path: Path, **kw: Any) -> Any:
+        rec = RunRecorder(path, **kw)
+        real, calls = rec.add_event, itertools.count(1)
+
+        def add_event(*a: Any, **k: Any) -> None:
+            if next(calls) == fail_on_call:
+                raise RuntimeError("event table refused")
+            real(*a, **k)
+        rec.add_event = add_event  # type: ignore[method-assign]
+        return rec
+    return factory
+
+
+def test_a_detected_separation_the_record_refuses_stops_the_run(tmp_path: Path) -> None:
+    # on_separation = warn: the run would go on, but a record that silently lacks a detected
+    # separation would say less than the run saw: the next block stops it as the recorder's
+    # failure, at 0 V, the reason naming it, the record readable and aborted
+    rig = make_fake_rig()
+    res = _engine(rig, tmp_path, at_sample=2100, on_separation="warn",
+                  recorder_factory=_refusing_recorder(1)).run(PROTOCOLS["square"])
+    assert res.status == "aborted" and "event table refused" in res.abort_reason, res.abort_reason
+    rec = read_run(res.file)
+    assert rec.status == "aborted"
+    assert rec.data["command_v"][-1] == pytest.approx(0.0, abs=1e-9)
+    assert not [e for e in rec.events if e["kind"] == "separation"]
+
+
+def test_an_event_refused_in_the_safe_stops_tail_is_a_fault_of_the_run(tmp_path: Path) -> None:
+    # the separation aborts the run; the tail's own event (the state read back at 0 V) is
+    # refused: no block follows to raise it, so the run's faults say so
+    rig = make_fake_rig()
+    res = _engine(rig, tmp_path, at_sample=2100, on_separation="abort",
+                  recorder_factory=_refusing_recorder(2)).run(PROTOCOLS["square"])
+    assert res.status == "aborted"
+    assert any("event not recorded" in f and "event table refused" in f
+               for f in res.results.get("faults", [])), res.results.get("faults")
+    assert read_run(res.file).data["command_v"][-1] == pytest.approx(0.0, abs=1e-9)
