@@ -12,6 +12,12 @@ Time-domain least squares on the recorded signals (docs/identification.md):
   divided by the record's noise floor (the rms of its rest segments about their means, not
   below the sensor converter's quantization q/sqrt(12)), less the sensor's nuisances (its
   zero, a linear drift and mains hum, projected out per record by linear least squares);
+- optionally (band_hz, e.g. BAND_HZ = 1.2 kHz, above the model's modes and the chirps'; off
+  by default: DEFAULT_BAND_HZ) the fit in a band: the residual is that of the measured and
+  predicted displacement both low-passed by one zero-phase Butterworth, against each record's
+  noise floor in that band (its quantization and sensor noise through the same filter on the
+  record's own trajectory), so that dynamics above it are not fitted. The cross-validation
+  stays in the whole band;
 - the amplifier's settled gain and offset are read from its recorded monitor at the dwells and
   the drive corrected by them (the live detector is driven by the monitor);
 - the stage mass, when fitted, has a prior (±10 %): the displacements fix only the ratios of
@@ -42,6 +48,7 @@ the value and what is allowed.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -118,6 +125,32 @@ CHOICE_REL_UNCERTAINTY = {
 }
 #: Leave-one-record-out refits: at most this many evaluations each (started at the full fit).
 LOO_MAX_NFEV = 8
+#: The fit's band, Hz: the least squares minimises the residual of the measured and the
+#: predicted displacement both passed through one zero-phase low-pass at this corner
+#: (docs/identification.md). The model's dynamics end at its second mode: the zero at 166 Hz,
+#: the first mode at 214 Hz and the anti-phase second mode at 367 Hz at Δy = 0, 255 and 552 Hz
+#: at 7 mm; the characterisation's chirps reach 1 kHz. Above that the records hold what the
+#: model cannot have (a resonance of the output at 1.5 kHz on the `second_mode` plant, excited
+#: by the squares' 0.2 ms edges), whose ring a whole-band fit would compensate. At 1.2 kHz
+#: (BAND_ORDER 8, run forwards and backwards: |H|² of an 8th-order Butterworth) the chirp's top
+#: keeps 0.95 of its amplitude, 552 Hz 1.000, 1.5 kHz 0.027.
+BAND_HZ = 1200.0
+#: The band `identify` fits in unless told (None: the whole band). Off: measured on the
+#: simulated plants (docs/identification.md), the band at BAND_HZ did not free the `second_mode`
+#: plant's parameters (the resonance pulls them through its in-band effect: the sensor looks at
+#: the resonator, whose motion is the stage's times 1/(1 − (f/1.5 kHz)²), 1.8 at the chirp's
+#: 1 kHz), it cost recall on `creep` and the mismatched plants (0.98 → 0.91, 0.97 → 0.86 at 5 %,
+#: 0.995 → 0.77 at 10 %), and on the model itself its standard errors, half the whole band's,
+#: no longer covered the force scale's deviation jointly (the test's χ² at 99 %: 21.8 > 21.7).
+DEFAULT_BAND_HZ: float | None = None
+#: Order of the band's Butterworth low-pass (second-order sections, applied by sosfiltfilt).
+BAND_ORDER = 8
+#: Corners allowed, Hz: above the model's highest mode (552 Hz at 7 mm), at most 0.4 of a
+#: record's sample rate (the filter's design) and BAND_MAX_HZ.
+BAND_MIN_HZ = 600.0
+BAND_MAX_HZ = 20_000.0
+#: Draws of the measurement's noise the in-band noise floor is averaged over (_band_noise_ratio).
+BAND_NOISE_DRAWS = 8
 
 
 def identified_preload_scale(stage_path: str | Path | None) -> float:
@@ -166,6 +199,14 @@ class IdRecord:
     dwell_levels_v: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     #: the sensor's nuisances at the fit points (_nuisance_basis), built on first use
     nuisance_basis: np.ndarray | None = None
+    #: the sensor's own white noise, µm rms: the starting stage file's sensor_noise_um_rms
+    #: (device data; the rest stretches measure it only where it is well above a count)
+    sensor_noise_um_rms: float = 0.0
+    #: the band its residual is taken in, Hz (None: the whole band); set by `identify` on the
+    #: records it fits, never on the held-out ones (their prediction stays full-band)
+    band_hz: float | None = None
+    #: the noise floor in that band, µm rms (noise_um_rms times _band_noise_ratio)
+    band_noise_um_rms: float = math.nan
 
     @property
     def noise_um_rms(self) -> float:
@@ -277,7 +318,8 @@ def load_record(path: str | Path, stage_chain: Any, max_seconds: float = DEFAULT
         preload_scatter_n=scatter_n, amp_input_v=amp_in, measured_um=y, chain=chain,
         rest_noise_um_rms=_rest_noise_um(cmd, y, rate),
         quantization_um_rms=lsb_um / math.sqrt(12.0), trimmed_s=n / rate,
-        index=np.arange(0, n, stride, dtype=np.int64), dwell_levels_v=dwell)
+        index=np.arange(0, n, stride, dtype=np.int64), dwell_levels_v=dwell,
+        sensor_noise_um_rms=float(getattr(stage_chain, "sensor_noise_um_rms", 0.0) or 0.0))
 
 
 def _dwell_levels(amp_in_v: np.ndarray, monitor_v: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -468,20 +510,104 @@ def simulate_um(stage: Any, rec: IdRecord, preload_n: float, hysteresis_fraction
     return np.asarray(m.advance(rec.amp_input_v).sensor_um)
 
 
-def _record_residual(stage: Any, hyst: float, rec: IdRecord, preload_n: float
-                     ) -> tuple[np.ndarray, float]:
+def _record_residual(stage: Any, hyst: float, rec: IdRecord, preload_n: float,
+                     full_band: bool = False) -> tuple[np.ndarray, float]:
     """(residual at the fit points, in units of the noise floor, less the sensor's nuisances;
     their mean, µm).
 
     The nuisances of a displacement sensor, projected out per record by linear least squares:
     its zero (the mean), a zero that drifts through the record (a linear trend) and mains hum
     (sine and cosine at MAINS_HZ). None of them is the stage's.
+
+    A record with a band (``rec.band_hz``, the records `identify` fits) has the residual of its
+    measured and predicted displacement both low-passed by band_sos (one linear filter: the
+    filtered difference is the difference of the filtered), divided by its in-band noise floor
+    ``rec.band_noise_um_rms``; full_band: the whole band against noise_um_rms regardless.
     """
-    r = (simulate_um(stage, rec, preload_n, hyst) - rec.measured_um)[rec.index]
-    mean = float(r.mean())
+    raw = simulate_um(stage, rec, preload_n, hyst) - rec.measured_um
+    mean = float(raw[rec.index].mean())
+    if rec.band_hz and not full_band:
+        return _project(rec, _band_limit(raw, rec)) / rec.band_noise_um_rms, mean
+    return _project(rec, raw[rec.index]) / rec.noise_um_rms, mean
+
+
+def _project(rec: IdRecord, r: np.ndarray) -> np.ndarray:
+    """r (at the record's fit points) less its least-squares fit by the sensor's nuisances."""
     basis = _nuisance_basis(rec)
     coef, *_ = np.linalg.lstsq(basis, r, rcond=None)
-    return (r - basis @ coef) / rec.noise_um_rms, mean
+    return r - basis @ coef
+
+
+def band_sos(sample_rate_hz: float, band_hz: float) -> np.ndarray:
+    """The band's low-pass: Butterworth of BAND_ORDER at band_hz, second-order sections."""
+    return _band_sos(float(sample_rate_hz), float(band_hz))
+
+
+@functools.lru_cache(maxsize=16)
+def _band_sos(sample_rate_hz: float, band_hz: float) -> np.ndarray:
+    from scipy.signal import butter
+
+    return np.asarray(butter(BAND_ORDER, band_hz, btype="low", fs=sample_rate_hz, output="sos"))
+
+
+def _band_limit(x: np.ndarray, rec: IdRecord) -> np.ndarray:
+    """x (every sample of the record) low-passed in the record's band, zero phase
+    (sosfiltfilt: forwards and backwards, |H|²), at the fit points."""
+    from scipy.signal import sosfiltfilt
+
+    assert rec.band_hz
+    return sosfiltfilt(band_sos(rec.sample_rate_hz, rec.band_hz), x)[rec.index]
+
+
+def _band_noise_ratio(rec: IdRecord, clean_um: np.ndarray, band_hz: float) -> float:
+    """The share of the record's noise floor left in the band (rms in band / rms full band).
+
+    The floor is the converter's quantization (q/sqrt(12)) with the sensor's white noise under
+    it, and how much of the quantization error a low-pass keeps depends on the drive: in a
+    dwell it is one value for the whole dwell (all of it in band), on a moving signal it is
+    white (cut by the low-pass like the sensor's noise). So it is measured on the record's own
+    trajectory: clean_um (a noise-free prediction of the record, every sample) plus the sensor's
+    white noise and a random offset against the codes, quantized with the record's step q, less
+    clean_um; projected like the residual, full band and in band (the same filter), power
+    averaged over BAND_NOISE_DRAWS draws (seeded: the fit is deterministic). The white noise is
+    the record's sensor_noise_um_rms (the stage file's), or its rest stretches' where those are
+    above twice the quantization's q/sqrt(12): below that the rest stretches' second
+    differences measure the converter's flicker between two codes, not the sensor's noise (on
+    the twin 0.035–0.06 µm against its 0.015 µm, which would put the in-band floor at half of
+    what the model's own records show).
+    """
+    q = rec.quantization_um_rms * math.sqrt(12.0)
+    rest = rec.rest_noise_um_rms if math.isfinite(rec.rest_noise_um_rms) else 0.0
+    sigma = rest if rest > 2.0 * rec.quantization_um_rms else rec.sensor_noise_um_rms
+    rng = np.random.default_rng(0)
+    band_rec = replace(rec, band_hz=band_hz)
+    p_full = p_band = 0.0
+    for _ in range(BAND_NOISE_DRAWS):
+        y = clean_um + rng.uniform(0.0, q) + rng.normal(0.0, sigma, len(clean_um))
+        e = (q * np.round(y / q) if q > 0 else y) - clean_um
+        p_full += float(np.mean(_project(rec, e[rec.index]) ** 2))
+        p_band += float(np.mean(_project(rec, _band_limit(e, band_rec)) ** 2))
+    return math.sqrt(p_band / p_full) if p_full > 0 else 1.0
+
+
+def check_band_hz(band_hz: float | None, records: list[IdRecord] | None = None
+                  ) -> float | None:
+    """The fit's band corner, Hz, validated (None for the whole band: None or 0); IdentifyError
+    in one line otherwise."""
+    if band_hz is None or band_hz == 0:
+        return None
+    b = float(band_hz)
+    if not (math.isfinite(b) and BAND_MIN_HZ <= b <= BAND_MAX_HZ):
+        raise IdentifyError(
+            f"--band-hz {band_hz:g}: Value of {band_hz:g} Hz is not in range "
+            f"[{BAND_MIN_HZ:g}, {BAND_MAX_HZ:g}] Hz (0 = the whole band; the corner must be "
+            "above the model's highest mode, 552 Hz)")
+    for r in records or []:
+        if b > 0.4 * r.sample_rate_hz:
+            raise IdentifyError(
+                f"{r.path}: --band-hz {b:g} is above 0.4 of the record's sample rate "
+                f"({r.sample_rate_hz:g} Hz; allowed: up to {0.4 * r.sample_rate_hz:g} Hz, or 0)")
+    return b
 
 
 #: Mains frequencies whose hum a sensor may pick up (projected out of every record), Hz.
@@ -582,11 +708,16 @@ class RecordFit:
     residual_at_estimate_um_rms: float = math.nan
     #: held out: the same prediction by the stage the fit started from, µm rms
     start_residual_um_rms: float = math.nan
+    #: fitted in a band: the residual the fit minimised (in the band) and the noise floor in
+    #: that band, µm rms (residual_um_rms and noise_um_rms are the whole band's, always)
+    band_residual_um_rms: float = math.nan
+    band_noise_um_rms: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
         d["residual_over_noise"] = self.residual_um_rms / self.noise_um_rms
-        for k in ("residual_at_estimate_um_rms", "start_residual_um_rms"):
+        for k in ("residual_at_estimate_um_rms", "start_residual_um_rms",
+                  "band_residual_um_rms", "band_noise_um_rms"):
             if math.isnan(d[k]):
                 del d[k]
         return d
@@ -612,6 +743,8 @@ class IdentificationResult:
     #: covariance of the fitted parameters (the order of `fitted`, their units)
     covariance: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     notes: list[str] = field(default_factory=list)
+    #: the band the fit was in, Hz (None: the whole band); the cross-validation's is whole
+    band_hz: float | None = None
 
     def mahalanobis2(self, truth: dict[str, float]) -> float:
         """(θ − θ_true)ᵀ·C⁻¹·(θ − θ_true) over the fitted parameters: χ² with len(fitted)
@@ -630,6 +763,7 @@ class IdentificationResult:
                 "max_residual_over_noise": max((c["residual_over_noise"] for c in cv),
                                                default=None)},
             "reduced_chi2": self.reduced_chi2,
+            "band_hz": self.band_hz,
             "autocorrelation_time_samples": self.autocorrelation_time,
             "evaluations": self.nfev, "success": self.success, "fit_s": self.fit_s,
             "k1_offset_mm": self.k1_offset_mm, "k1_offsets_mm": self.k1_offsets_mm,
@@ -815,7 +949,15 @@ def _records_fit(prob: _Problem, x: np.ndarray, se_pre: dict[int, float], role: 
     stage, chain = prob.params(x)
     out = []
     for j, rec in enumerate(prob.recs):
-        r, mean = _record_residual(stage, chain.hysteresis_fraction, rec, prob.preload(x, j))
+        # the whole band's residual against the whole band's noise floor, whatever the band
+        # the fit was in (the rows of fitted and held-out records mean the same)
+        r, mean = _record_residual(stage, chain.hysteresis_fraction, rec, prob.preload(x, j),
+                                   full_band=True)
+        band_r = band_n = math.nan
+        if rec.band_hz:
+            rb, _ = _record_residual(stage, chain.hysteresis_fraction, rec, prob.preload(x, j))
+            band_n = rec.band_noise_um_rms
+            band_r = float(np.sqrt(np.mean(rb ** 2))) * band_n
         out.append(RecordFit(
             path=str(rec.path), kind=rec.kind, offset_mm=rec.offset_mm,
             preload_estimate_n=rec.preload_estimate_n, preload_fit_n=prob.preload(x, j),
@@ -823,7 +965,7 @@ def _records_fit(prob: _Problem, x: np.ndarray, se_pre: dict[int, float], role: 
             residual_um_rms=float(np.sqrt(np.mean(r ** 2))) * rec.noise_um_rms,
             noise_um_rms=rec.noise_um_rms, rest_noise_um_rms=rec.rest_noise_um_rms,
             quantization_um_rms=rec.quantization_um_rms, seconds_used=rec.trimmed_s,
-            role=role))
+            role=role, band_residual_um_rms=band_r, band_noise_um_rms=band_n))
     return out
 
 
@@ -840,9 +982,12 @@ def predict_records(stage: Any, chain: Any, recs: list[IdRecord], role: str = "h
                     k1_node: int = 0, preload_scale: float = 1.0) -> list[RecordFit]:
     """Predict records with the parameters frozen; only each record's preload is refined from
     the torque tool's estimate (prior-weighted, as in the fit). Each row also carries the
-    prediction without any refit, at preload_scale·F_est (residual_at_estimate_um_rms)."""
+    prediction without any refit, at preload_scale·F_est (residual_at_estimate_um_rms).
+
+    Always in the whole band (a record's band, if it has one, is dropped): the prediction of a
+    run the fit did not use is judged against the sensor's whole noise floor."""
     out = []
-    for rec in recs:
+    for rec in (replace(r, band_hz=None) if r.band_hz else r for r in recs):
         r_est, _ = _record_residual(stage, chain.hysteresis_fraction, rec,
                                     min(preload_scale * rec.preload_estimate_n,
                                         float(stage.max_preload_n)))
@@ -914,8 +1059,14 @@ def _std_errors(J: np.ndarray, r: np.ndarray, n: int, inflate: float) -> np.ndar
 
 def identify(records: list[IdRecord], stage: Any, chain: Any,
              params: tuple[str, ...] = DEFAULT_PARAMS, holdout: list[IdRecord] | None = None,
-             max_nfev: int | None = 30, loo: bool = True) -> IdentificationResult:
+             max_nfev: int | None = 30, loo: bool = True,
+             band_hz: float | None = DEFAULT_BAND_HZ) -> IdentificationResult:
     """Fit `params` to the records; standard errors; cross-validation (holdout, else LOO).
+
+    band_hz: the fit's band corner, Hz (DEFAULT_BAND_HZ: None, the whole band; BAND_HZ the
+    one the method is designed at; None or 0: the whole band): the fitted residual
+    is that of the measured and predicted displacement low-passed at this corner, against the
+    noise floor in that band; the cross-validation is always in the whole band.
 
     stage, chain: where the fit starts (the stage file's StageParams and ChainParams). params:
     names from FITTABLE. With `k1` fitted, every record must be at a tested offset (0, 3.5 or
@@ -970,6 +1121,22 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         g = float(records[0].chain.gain_v_per_v)
         amp_notes.append(f"the amplifier's settled gain read from its monitor: {a:.4f} x "
                          f"nominal, offset {b * g:+.3f} V at the PZT (the drive corrected)")
+    band = check_band_hz(band_hz, records)
+    if band is not None:
+        # the fitted records' residual in the band, against their noise floor in it (measured
+        # on each record's trajectory as the stage the fit starts from predicts it)
+        banded = []
+        for r in records:
+            clean = simulate_um(stage, r, min(r.preload_estimate_n, float(stage.max_preload_n)),
+                                chain.hysteresis_fraction)
+            ratio = _band_noise_ratio(r, clean, band)
+            banded.append(replace(r, band_hz=band, band_noise_um_rms=r.noise_um_rms * ratio))
+        records = banded
+        amp_notes.append(
+            f"fitted in the band below {band:g} Hz (Butterworth order {BAND_ORDER}, zero phase, "
+            "on the measured and predicted displacement); the noise floor in it "
+            + ", ".join(f"{r.band_noise_um_rms / r.noise_um_rms:.2f}" for r in records)
+            + " of each record's whole-band floor; the cross-validation in the whole band")
     t0 = time.monotonic()
     prob = _Problem(stage, chain, records, tuple(params), node)
     sol = _solve(prob, prob.x0(), max_nfev)
@@ -1098,7 +1265,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         fit_s=fit_s, k1_offset_mm=offsets[0],
         k1_offsets_mm=[float(TESTED_OFFSETS_MM[i]) for i in k1_nodes],
         preload_scale=math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0,
-        covariance=covariance, notes=notes)
+        covariance=covariance, notes=notes, band_hz=band)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1144,6 +1311,8 @@ def render_identified_toml(result: IdentificationResult, generated: str) -> str:
               f"held_out_files = {toml_value([Path(r.path).name for r in result.cross_validation])}",
               f"cross_validation = {toml_value(result.cross_validation_method)}",
               f"reduced_chi2 = {toml_value(result.reduced_chi2)}",
+              # the fit's band, Hz (0: the whole band); the cross-validation is the whole band's
+              f"band_hz = {toml_value(float(result.band_hz or 0.0))}",
               f"autocorrelation_time_samples = {toml_value(result.autocorrelation_time)}",
               # k1 of [[identification.fitted]]: `k1` at k1_offset_mm, or one per node
               # (stage_linear_stiffness_n_per_um[i]) at k1_offsets_mm

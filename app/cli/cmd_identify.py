@@ -17,6 +17,8 @@ from app.cli.common import fail, print_json
 
 
 def register(sub: Any) -> None:
+    from app.identify import BAND_HZ, BAND_MAX_HZ, BAND_MIN_HZ, DEFAULT_BAND_HZ
+
     p = sub.add_parser("identify", help="fit the model's parameters to this rig's run records",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("records", nargs="+", metavar="RUN.h5", help="run records to fit (read only)")
@@ -36,6 +38,14 @@ def register(sub: Any) -> None:
                         "at, both damping ratios, hysteresis)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="use at most this much of each record, s (default 5)")
+    p.add_argument("--band-hz", type=float, default=None, metavar="HZ",
+                   help="fit in the band below this corner, Hz: the measured and predicted "
+                        "displacement both low-passed (zero phase) before the least squares, "
+                        "so dynamics above the model's modes do not pull its parameters "
+                        f"(e.g. {BAND_HZ:g}: above the model's modes, up to 552 Hz, and the "
+                        f"chirps' 1 kHz; default {DEFAULT_BAND_HZ or 0:g}; 0 = the whole band; "
+                        f"allowed {BAND_MIN_HZ:g}-{BAND_MAX_HZ:g}). The cross-validation is "
+                        "always in the whole band")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_identify)
 
@@ -68,6 +78,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if not (0.01 <= max_s <= 600.0):
         return fail(f"--max-seconds {max_s:g}: Value of {max_s:g} s is not in range "
                     "[0.01, 600] s")
+    band = ident.DEFAULT_BAND_HZ if args.band_hz is None else args.band_hz
+    try:
+        band = ident.check_band_hz(band)
+    except ident.IdentifyError as exc:
+        return fail(str(exc))
     start = _start_stage(args.stage)
     try:
         stage, chain = load_model_params(start)
@@ -83,7 +98,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
                     return fail(f"{path}: given twice (a held-out record must not be fitted)")
                 seen.add(rp)
                 group.append(ident.load_record(path, chain, max_seconds=max_s))
-        result = ident.identify(recs, stage, chain, params=params, holdout=hold)
+        result = ident.identify(recs, stage, chain, params=params, holdout=hold, band_hz=band)
     except ident.IdentifyError as exc:
         return fail(str(exc))
     stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")

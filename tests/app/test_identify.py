@@ -11,7 +11,9 @@ noise floor of the records (the sensor's converter: q/sqrt(12)).
 from __future__ import annotations
 
 import json
+import math
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -306,3 +308,74 @@ def test_the_console_offers_characterise_this_rig(tmp_path: Path) -> None:
         asyncio.run(go())
     finally:
         backend.close()
+
+
+def test_the_band_option_is_validated_in_one_line(model_runs: dict[str, Path], tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "s.toml")
+    for bad in ("100", "50000", "nan"):
+        assert main(["identify", str(model_runs["sweep-10N"]), "--band-hz", bad,
+                     "--out", out]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "--band-hz" in err and "[600, 20000] Hz" in err and "0 = the whole band" in err
+        assert "\n" not in err
+    assert not Path(out).exists()
+    assert ident.check_band_hz(None) is None and ident.check_band_hz(0) is None
+    assert ident.check_band_hz(1200) == 1200.0
+    # and not above 0.4 of a record's sample rate (the filter's design)
+    _, chain = load_model_params()
+    rec = ident.load_record(model_runs["sweep-10N"], chain, max_seconds=0.05)
+    slow = replace(rec, sample_rate_hz=10_000.0)
+    with pytest.raises(ident.IdentifyError, match=r"sweep-10N\.h5: --band-hz 5000 is above 0\.4"):
+        ident.check_band_hz(5000, [slow])
+
+
+def test_the_band_limited_fit_on_the_model_itself(model_runs: dict[str, Path]) -> None:
+    """In the band (BAND_HZ, `--band-hz 1200`), the model's own records: the parameters recovered
+    within two standard errors from a start 5–8 % off, every fitted record at its in-band
+    noise floor and the held-out one judged in the whole band; a ring at 1.5 kHz added to a
+    record moves its whole-band residual, not its in-band one."""
+    stage, chain = load_model_params()
+    truth = {"pzt_free_stroke_um_per_v": stage.pzt_free_stroke_um_per_v,
+             "k1": stage.stage_linear_stiffness_n_per_um[0],
+             "stage_damping_ratio": stage.stage_damping_ratio}
+    k1 = list(stage.stage_linear_stiffness_n_per_um)
+    start = stage.model_copy(update={
+        "pzt_free_stroke_um_per_v": truth["pzt_free_stroke_um_per_v"] * 1.05,
+        "stage_linear_stiffness_n_per_um": [k1[0] * 0.92, *k1[1:]],
+        "stage_damping_ratio": truth["stage_damping_ratio"] * 1.08})
+    recs = [ident.load_record(model_runs[k], chain, max_seconds=0.4)
+            for k in ("staircase-10N", "sweep-10N", "ringdown-10N")]
+    hold = [ident.load_record(model_runs["holdout-10N"], chain, max_seconds=0.1)]
+    band = ident.BAND_HZ
+    res = ident.identify(recs, start, chain, params=tuple(truth), holdout=hold, max_nfev=12,
+                         band_hz=band)
+    assert res.band_hz == band and res.as_dict()["band_hz"] == band
+    for f in res.fitted:
+        assert f.std_error > 0
+        assert abs(f.value - truth[f.name]) <= 2.0 * f.std_error, (f, truth[f.name])
+    for r in res.records:
+        # the noise floor in the band is below the whole band's (the converter's white part
+        # of the quantization is cut), and the fit is at it, in the band and in the whole band
+        assert 0.0 < r.band_noise_um_rms < r.noise_um_rms
+        assert r.band_residual_um_rms < 1.4 * r.band_noise_um_rms, r
+        assert r.residual_um_rms < 1.4 * r.noise_um_rms, r
+    cv = res.cross_validation[0]
+    # the held-out run: judged in the whole band, against the whole band's noise floor
+    assert math.isnan(cv.band_residual_um_rms) and "band_residual_um_rms" not in cv.as_dict()
+    assert cv.noise_um_rms == hold[0].noise_um_rms and cv.residual_um_rms < 1.4 * cv.noise_um_rms
+    # what the band is for: an out-of-band ring (a resonance at 1.5 kHz, as `second_mode`'s)
+    ring = res.records[2]
+    rec = next(r for r in recs if str(r.path) == ring.path)
+    t = np.arange(len(rec.measured_um)) / rec.sample_rate_hz
+    rung = replace(rec, measured_um=rec.measured_um + 1.0 * np.sin(2 * np.pi * 1500.0 * t)
+                   * np.exp(-(t % 0.05) / 0.01))
+    ratio = res.records[2].band_noise_um_rms / rec.noise_um_rms
+    full, _ = ident._record_residual(res.stage, res.chain.hysteresis_fraction, rung,
+                                     ring.preload_fit_n)
+    inband, _ = ident._record_residual(
+        res.stage, res.chain.hysteresis_fraction,
+        replace(rung, band_hz=band, band_noise_um_rms=rec.noise_um_rms * ratio),
+        ring.preload_fit_n)
+    assert float(np.sqrt(np.mean(full ** 2))) > 3.0
+    assert float(np.sqrt(np.mean(inband ** 2))) < 1.4
