@@ -1222,6 +1222,11 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     notes = [f"{len(params)} parameters and {len(prob.pre_cols)} preloads fitted to "
              f"{n_data} samples of {len(records)} records; the sensor's zero, drift and "
              f"mains hum per record projected out; {starts} start(s)", *amp_notes, *notes_k1]
+    if band_hz:
+        notes.append(f"WARNING: fitted in the band below {band_hz:g} Hz (--band-hz): its "
+                     "standard errors came out about half the whole band's and failed the "
+                     "model-itself coverage check (docs/identification.md); prefer the whole "
+                     "band unless the rig has dynamics above the model's band only")
     if holdout:
         kappa = math.exp(float(x[prob.scale_col])) if prob.scale_col is not None else 1.0
         cv = predict_records(st, ch, holdout, k1_node=node, preload_scale=kappa)

@@ -45,7 +45,8 @@ def register(sub: Any) -> None:
                         f"(e.g. {BAND_HZ:g}: above the model's modes, up to 552 Hz, and the "
                         f"chirps' 1 kHz; default {DEFAULT_BAND_HZ or 0:g}; 0 = the whole band; "
                         f"allowed {BAND_MIN_HZ:g}-{BAND_MAX_HZ:g}). The cross-validation is "
-                        "always in the whole band")
+                        "always in the whole band. Experimental: the band's standard "
+                        "errors undercover (docs/identification.md)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=cmd_identify)
 
