@@ -763,9 +763,13 @@ class RunHandle:
                 if status != "complete" and loop.started and not link_lost:
                     self._record_stop_tail(loop, rec_sink, sup.ramp_s(last_v))
                 if rec_sink.event_error is not None and rec_sink.failed is not rec_sink.event_error:
-                    # an event the record refused where no later block raised it (the tail)
-                    ctx.faults.append(f"recorder: event not recorded: "
-                                      f"{describe(rec_sink.event_error)}")
+                    # an event the record refused where no later block raised it (the tail, or
+                    # the last block of a run): a fault of the run, and a record without it is
+                    # not a complete one
+                    lost = f"recorder: event not recorded: {describe(rec_sink.event_error)}"
+                    ctx.faults.append(lost)
+                    if status == "complete":
+                        status, reason = "aborted", lost
             truth = simrig.truth_after(session, scenario, link_lost)
             ctx.status, ctx.reason, ctx.truth = status, reason, truth
             sinkset.finish(skip=("recorder",))

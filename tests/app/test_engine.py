@@ -361,3 +361,18 @@ def test_an_event_refused_in_the_safe_stops_tail_is_a_fault_of_the_run(tmp_path:
     assert any("event not recorded" in f and "event table refused" in f
                for f in res.results.get("faults", [])), res.results.get("faults")
     assert read_run(res.file).data["command_v"][-1] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_an_event_refused_in_the_last_block_leaves_no_complete_record(tmp_path: Path) -> None:
+    # the event comes with the run's last block: no block follows to stop the run, so the run
+    # ends aborted with the refusal as its reason and fault (a record lacking an event the run
+    # saw is not a complete one), at 0 V
+    rig = make_fake_rig()
+    proto = PROTOCOLS["square"]
+    n = proto.compile(proto.sample_rate_hz).n_samples
+    res = _engine(rig, tmp_path, at_sample=n - 10, on_separation="warn",
+                  recorder_factory=_refusing_recorder(1)).run(proto)
+    assert res.status == "aborted" and "event not recorded" in res.abort_reason, res.abort_reason
+    assert any("event table refused" in f for f in res.results.get("faults", []))
+    assert read_run(res.file).status == "aborted"
+    assert rig.daq.held_ao_v == 0.0
