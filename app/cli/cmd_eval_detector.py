@@ -57,6 +57,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--identify-params", default=None, metavar="A,B,...",
                    help="with --identify: the parameters to fit (as `stagelab identify "
                    "--params`; default its default set)")
+    p.add_argument("--identify-band-hz", type=float, default=None, metavar="HZ",
+                   help="with --identify: fit in the model's band below this corner, Hz "
+                   "(stagelab identify --band-hz; default the whole band)")
     p.add_argument("--identify-dir", default=None, metavar="DIR",
                    help="with --identify: keep the plant's records and the identified stage "
                    "here (default a new temporary directory)")
@@ -77,6 +80,15 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return "--characterise: only with --identify"
     if args.identify_params is not None and not args.identify:
         return "--identify-params: only with --identify"
+    if args.identify_band_hz is not None and not args.identify:
+        return "--identify-band-hz: only with --identify"
+    if args.identify_band_hz is not None:
+        from app.identify import IdentifyError, check_band_hz
+
+        try:
+            check_band_hz(args.identify_band_hz)
+        except IdentifyError as exc:
+            return str(exc).replace("--band-hz", "--identify-band-hz", 1)
     if args.limit is not None and args.limit < 1:
         return f"--limit: Value of {args.limit} is not in range [1, inf)"
     if not (0.0 <= args.mismatch <= 0.3):
@@ -141,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
             ip = identify_plant(args.identify_dir, rig_path=args.rig, stage_path=args.stage,
                                 mismatch=args.mismatch, variant=args.variant,
                                 seed=0 if args.seed is None else args.seed,
-                                experiment=args.characterise,
+                                experiment=args.characterise, band_hz=args.identify_band_hz,
                                 params=(tuple(x.strip() for x in args.identify_params.split(",")
                                               if x.strip()) if args.identify_params else None))
         except (OSError, ValueError, RuntimeError, IdentifyError) as exc:

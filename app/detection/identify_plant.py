@@ -34,7 +34,8 @@ class IdentifiedPlant:
 def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = None,
                    stage_path: str | None = None, mismatch: float = 0.0,
                    variant: str = "none", seed: int = 0, experiment: str = "characterise",
-                   params: tuple[str, ...] | None = None) -> IdentifiedPlant:
+                   params: tuple[str, ...] | None = None,
+                   band_hz: float | None = None) -> IdentifiedPlant:
     """Run characterise on the plant, identify the detector's model from the records.
 
     workdir: where the plant's stage file, the records and the identified stage go (a new
@@ -76,7 +77,8 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
     recs = [ident.load_record(by_name[n], model_chain) for n in fit_names]
     hold = [ident.load_record(by_name[n], model_chain) for n in hold_names]
     result = ident.identify(recs, model_stage, model_chain, holdout=hold,
-                            params=params or ident.DEFAULT_PARAMS)
+                            params=params or ident.DEFAULT_PARAMS,
+                            band_hz=band_hz if band_hz is not None else ident.DEFAULT_BAND_HZ)
     out = work / "identified-stage.toml"
     out.write_text(ident.render_identified_toml(
         result, f"identified on the evaluation's plant (variant {variant}, mismatch "

@@ -95,3 +95,7 @@ def test_identify_options_are_refused_without_identify(capsys: pytest.CaptureFix
     assert "--characterise: only with --identify" in capsys.readouterr().err
     assert main(["eval-detector", "--identify-params", "k1", "--limit", "1"]) == 2
     assert "--identify-params: only with --identify" in capsys.readouterr().err
+    assert main(["eval-detector", "--identify-band-hz", "1200", "--limit", "1"]) == 2
+    assert "--identify-band-hz: only with --identify" in capsys.readouterr().err
+    assert main(["eval-detector", "--identify", "--identify-band-hz", "100", "--limit", "1"]) == 2
+    assert "--identify-band-hz 100: Value of 100 Hz is not in range" in capsys.readouterr().err
