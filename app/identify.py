@@ -153,6 +153,21 @@ BAND_MAX_HZ = 20_000.0
 BAND_NOISE_DRAWS = 8
 
 
+def identification_table(stage_path: str | Path | None) -> dict[str, Any] | None:
+    """The [identification] table of a stage file `identify` wrote; None for any other file
+    (the shipped stage, calibrated to the paper's tables), a missing or unreadable one."""
+    import tomllib
+
+    if stage_path is None:
+        return None
+    try:
+        data = tomllib.loads(Path(stage_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    table = data.get("identification")
+    return table if isinstance(table, dict) else None
+
+
 def identified_preload_scale(stage_path: str | Path | None) -> float:
     """κ of an identified stage file ([identification] preload_scale), 1 for any other.
 
@@ -160,15 +175,7 @@ def identified_preload_scale(stage_path: str | Path | None) -> float:
     in the identified model's own force units the preload is κ times the tool's estimate, so
     whoever hands that model a torque-tool estimate multiplies it by κ (the live detector does).
     """
-    import tomllib
-
-    if stage_path is None:
-        return 1.0
-    try:
-        data = tomllib.loads(Path(stage_path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return 1.0
-    k = data.get("identification", {}).get("preload_scale", 1.0)
+    k = (identification_table(stage_path) or {}).get("preload_scale", 1.0)
     return float(k) if isinstance(k, (int, float)) and math.isfinite(k) and k > 0 else 1.0
 
 

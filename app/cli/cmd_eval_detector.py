@@ -45,6 +45,9 @@ def register(subparsers: Any) -> None:
                    "[0, 0.5] (default 0.1; the torque tool's nut factor scatters by ±0.25)")
     p.add_argument("--method", choices=("bank", "held_reference"), default="bank",
                    help="detector method (default bank; held_reference is the first method)")
+    p.add_argument("--detector-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="set one DetectorConfig field for this evaluation (repeatable; e.g. "
+                   "bank_observer_tau_s=0.005): how a tuning choice is measured")
     p.add_argument("--identify", action="store_true",
                    help="first characterise the plant (configs/experiments/characterise.toml on "
                    "the simulated rig whose plant it is), identify the detector's model from "
@@ -66,6 +69,26 @@ def register(subparsers: Any) -> None:
     p.add_argument("--limit", type=int, default=None,
                    help="run only the first N cases of the matrix (for smoke tests)")
     p.set_defaults(func=run)
+
+
+def _detector_overrides(items: list[str]) -> dict[str, Any]:
+    """FIELD=VALUE pairs as DetectorConfig keyword arguments (VALUE a TOML value, as rig.toml
+    overrides take it); ValueError naming the item otherwise."""
+    from app.detection.detector import DetectorConfig
+    from drivers.config import _parse_value
+
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"{item!r} is not FIELD=VALUE")
+        if name in ("method", "stage_path"):
+            raise ValueError(f"{name}: set by --method / --stage, not here")
+        if name not in DetectorConfig.model_fields:
+            raise ValueError(f"{name}: not a DetectorConfig field (app/detection/detector.py)")
+        out[name] = _parse_value(raw.strip())
+    return out
 
 
 def _check_args(args: argparse.Namespace) -> str | None:
@@ -160,7 +183,17 @@ def run(args: argparse.Namespace) -> int:
             return fail(f"--identify: {exc}")
         detector_stage, identified = str(ip.stage_path), ip.summary
         t0 = time.monotonic()
-    config = DetectorConfig(method=args.method, stage_path=detector_stage)
+    from pydantic import ValidationError
+
+    from drivers.config import format_validation_error
+
+    try:
+        config = DetectorConfig(method=args.method, stage_path=detector_stage,
+                                **_detector_overrides(args.detector_set))
+    except ValidationError as exc:
+        return fail(format_validation_error(exc, DetectorConfig, "--detector-set"))
+    except ValueError as exc:
+        return fail(f"--detector-set: {exc}")
     try:
         result = ev.evaluate(cases, factory, daq, sample_rate_hz=args.sample_rate_hz,
                              block_samples=args.block_samples, config=config,

@@ -29,7 +29,7 @@ import numpy as np
 
 from app.detection import bank_kernel as B
 from app.detection.events import DetectorContext, EventBook, SeparationEvent, check_block
-from app.identify import identified_preload_scale
+from app.identify import identification_table, identified_preload_scale
 
 #: the bank's ladder never goes below this preload, N (the model's rest point at 0 N is soft)
 MIN_MEMBER_PRELOAD_N = 0.02
@@ -53,16 +53,7 @@ BANK_CORRELATION_MAX_S = {"identified": 1e-2, "tables": 0.0}
 def stage_provenance(stage_path: str | None) -> str:
     """'identified' for a stage file written by `stagelab identify` (it has [identification]),
     'tables' for any other (the shipped stage, calibrated to the paper's tables)."""
-    import tomllib
-    from pathlib import Path
-
-    if stage_path is None:
-        return "tables"
-    try:
-        data = tomllib.loads(Path(stage_path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return "tables"
-    return "identified" if isinstance(data.get("identification"), dict) else "tables"
+    return "identified" if identification_table(stage_path) is not None else "tables"
 
 
 def member_preloads_n(estimate_n: float, step: float, span: float, max_n: float) -> np.ndarray:

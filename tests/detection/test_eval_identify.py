@@ -99,3 +99,7 @@ def test_identify_options_are_refused_without_identify(capsys: pytest.CaptureFix
     assert "--identify-band-hz: only with --identify" in capsys.readouterr().err
     assert main(["eval-detector", "--identify", "--identify-band-hz", "100", "--limit", "1"]) == 2
     assert "--identify-band-hz 100: Value of 100 Hz is not in range" in capsys.readouterr().err
+    assert main(["eval-detector", "--detector-set", "nosuch=1", "--limit", "1"]) == 2
+    assert "--detector-set: nosuch: not a DetectorConfig field" in capsys.readouterr().err
+    assert main(["eval-detector", "--detector-set", "bank_observer_tau_s=-1", "--limit", "1"]) == 2
+    assert "bank_observer_tau_s: Value of -1 is not in range [0, 100]" in capsys.readouterr().err
