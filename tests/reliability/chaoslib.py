@@ -201,6 +201,15 @@ class AoWatcher:
             except DeviceError:
                 continue
 
+    def look_after(self, t0: float, timeout_s: float = 1.0) -> None:
+        """Wait until the watcher has taken a sample whose request started at or after t0 (a
+        look at the twin after that moment), or timeout_s has passed."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.samples and self.samples[-1][0] >= t0:
+                return
+            time.sleep(self.period_s / 4)
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
@@ -291,7 +300,7 @@ class ChaosRig:
         finally:
             for u in undo:
                 u()
-            time.sleep(0.05)  # one more watcher look after the end
+            self.watcher.look_after(time.monotonic())  # one more watcher look after the end
             self.watcher.stop()
         assert not isinstance(result, list)
         zero_s, peak = (self.watcher.zero_after(trig.t_fault) if trig.t_fault is not None
