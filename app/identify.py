@@ -78,19 +78,33 @@ FITTABLE = (
     "preload_path_hertz_n_per_um1p5",
     "stage_friction_n",
     "stage_mass_kg",
+    "contact_exponent",
+    "stage_stiction_n",
+    "stribeck_velocity_um_per_s",
+    "output_mode_mass_ratio",
+    "output_mode_frequency_hz",
+    "output_mode_damping_ratio",
+    "pzt_creep_fraction",
+    "pzt_creep_time_s",
 )
 #: Fitted unless --params says otherwise: all of FITTABLE but these (the contact's damping, the
 #: hardening and the preload path's Hertz term barely show at one offset; the friction, fitted
 #: with the mass, leaves the force scale to the stack's stiffness alone: docs/identification.md).
 NOT_FITTED_BY_DEFAULT = ("contact_damping_s_per_m", "hardening_coefficient",
-                         "preload_path_hertz_n_per_um1p5", "stage_friction_n")
+                         "preload_path_hertz_n_per_um1p5", "stage_friction_n",
+                         "contact_exponent", "stage_stiction_n", "stribeck_velocity_um_per_s",
+                         "output_mode_mass_ratio", "output_mode_frequency_hz",
+                         "output_mode_damping_ratio", "pzt_creep_fraction", "pzt_creep_time_s")
 DEFAULT_PARAMS = tuple(p for p in FITTABLE if p not in NOT_FITTED_BY_DEFAULT)
 UNITS = {
     "pzt_free_stroke_um_per_v": "um/V", "mount_stiffness_n_per_um": "N/um",
     "base_mass_kg": "kg", "lever_input_stiffness_n_per_um": "N/um", "k1": "N/um",
     "stage_damping_ratio": "1", "mount_damping_ratio": "1", "hysteresis_fraction": "1",
     "contact_damping_s_per_m": "s/m", "hardening_coefficient": "N/um^2 per (N/um)^n",
-    "preload_path_hertz_n_per_um1p5": "N/um^1.5", "stage_friction_n": "N", "stage_mass_kg": "kg",
+    "preload_path_hertz_n_per_um1p5": "N/um^1.5", "stage_friction_n": "N", "stage_mass_kg": "kg", "contact_exponent": "1",
+    "stage_stiction_n": "N", "stribeck_velocity_um_per_s": "um/s",
+    "output_mode_mass_ratio": "1", "output_mode_frequency_hz": "Hz",
+    "output_mode_damping_ratio": "1", "pzt_creep_fraction": "1", "pzt_creep_time_s": "s",
 }
 #: Records longer than this are trimmed (s): a fit then takes seconds, not minutes.
 DEFAULT_MAX_SECONDS = 5.0
@@ -123,6 +137,33 @@ CHOICE_REL_UNCERTAINTY = {
     "stack_stiffness_n_per_um": 0.5,
     "preload_path_hertz_n_per_um1p5": 0.5,
 }
+#: Structure the model can be given when its default one does not describe the records: each
+#: name, the parameters it adds to the fit and where each starts (None: the starting stage
+#: file's value; docs/identification.md). A power-law contact starts at n = 2, above Hertz's
+#: 1.5: from the linear law's n = 1 (the bound) the fit slides into a valley where the preloads
+#: absorb the law (measured: n 1.09, reduced χ² 163 on a Hertz plant; from 2, n 1.43 and χ²
+#: 3.8). Friction: the Coulomb level alone, or with stiction fading above a Stribeck velocity.
+#: An output mode: its frequency starts where the default fit's residual peaks above the
+#: model's modes (NaN here: residual_peak_hz), its mass at a few per cent of the stage's.
+#: The stack's creep: a few per cent of the stroke through a lag of 0.1 s (records last 1–5 s).
+STRUCTURES: dict[str, dict[str, float | None]] = {
+    "output_mode": {"output_mode_mass_ratio": 0.03, "output_mode_frequency_hz": math.nan,
+                    "output_mode_damping_ratio": 0.05},
+    "pzt_creep": {"pzt_creep_fraction": 0.03, "pzt_creep_time_s": 0.1},
+    "contact_exponent": {"contact_exponent": 2.0},
+    "coulomb_friction": {"stage_friction_n": None},
+    "stribeck_friction": {"stage_friction_n": None, "stage_stiction_n": 0.1,
+                          "stribeck_velocity_um_per_s": 100.0},
+}
+#: A fit whose reduced χ² is above this tries each structure in STRUCTURES (the records hold
+#: more than the sensor's noise about the model: SECOND_START_CHI2's test).
+STRUCTURE_CHI2 = 2.0
+#: A structure is adopted when it brings the fitted records' reduced χ² to at most this
+#: fraction of the default structure's (the fitted records decide; the held-out run stays the
+#: check): a parameter the records need halves it at least, one they do not need moves it by
+#: about its share of the degrees of freedom.
+STRUCTURE_GAIN = 0.5
+
 #: Leave-one-record-out refits: at most this many evaluations each (started at the full fit).
 LOO_MAX_NFEV = 8
 #: The fit's band, Hz: the least squares minimises the residual of the measured and the
@@ -460,6 +501,22 @@ def _specs(names: tuple[str, ...], stage: Any, k1_node: int) -> list[_Spec]:
     for name in names:
         if name == "hysteresis_fraction":
             out.append(_Spec(name, False, 0.0, 0.3))
+        elif name == "contact_exponent":
+            out.append(_Spec(name, False, 1.0, 3.0))  # StageParams' range: linear to n = 3
+        elif name in ("stage_friction_n", "stage_stiction_n"):
+            out.append(_Spec(name, False, 0.0, 5.0))  # StageParams' range
+        elif name == "stribeck_velocity_um_per_s":
+            out.append(_Spec(name, True, math.log(1.0), math.log(1e5)))
+        elif name == "output_mode_mass_ratio":
+            out.append(_Spec(name, True, math.log(1e-3), math.log(1.0)))
+        elif name == "output_mode_frequency_hz":
+            out.append(_Spec(name, True, math.log(50.0), math.log(20_000.0)))
+        elif name == "output_mode_damping_ratio":
+            out.append(_Spec(name, True, math.log(1e-3), math.log(0.5)))
+        elif name == "pzt_creep_fraction":
+            out.append(_Spec(name, True, math.log(1e-4), math.log(0.5)))
+        elif name == "pzt_creep_time_s":
+            out.append(_Spec(name, True, math.log(1e-3), math.log(10.0)))
         elif name == "k1" or _node_of(name) is not None:
             node = k1_node if name == "k1" else _node_of(name)
             assert node is not None
@@ -752,6 +809,8 @@ class IdentificationResult:
     notes: list[str] = field(default_factory=list)
     #: the band the fit was in, Hz (None: the whole band); the cross-validation's is whole
     band_hz: float | None = None
+    #: the structures (STRUCTURES) added to the model's default one ([]: none)
+    structure: list[str] = field(default_factory=list)
 
     def mahalanobis2(self, truth: dict[str, float]) -> float:
         """(θ − θ_true)ᵀ·C⁻¹·(θ − θ_true) over the fitted parameters: χ² with len(fitted)
@@ -770,6 +829,7 @@ class IdentificationResult:
                 "max_residual_over_noise": max((c["residual_over_noise"] for c in cv),
                                                default=None)},
             "reduced_chi2": self.reduced_chi2,
+            "structure": list(self.structure),
             "band_hz": self.band_hz,
             "autocorrelation_time_samples": self.autocorrelation_time,
             "evaluations": self.nfev, "success": self.success, "fit_s": self.fit_s,
@@ -1064,11 +1124,102 @@ def _std_errors(J: np.ndarray, r: np.ndarray, n: int, inflate: float) -> np.ndar
     return np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
+#: Where an output mode's starting frequency is looked for in the default fit's residual, Hz:
+#: above the model's own modes (up to 552 Hz) and below the sensor's band.
+MODE_SEARCH_MIN_HZ = 600.0
+MODE_SEARCH_MAX_HZ = 10_000.0
+
+
+def residual_peak_hz(result: IdentificationResult, records: list[IdRecord]) -> float | None:
+    """The frequency at which the fitted stage's residual on the records peaks above
+    MODE_SEARCH_MIN_HZ (Welch periodogram of measured − predicted per record; the record whose
+    peak stands highest above its median decides), Hz; None when no record has the band."""
+    from scipy.signal import welch
+
+    best, best_ratio = None, 0.0
+    by_path = {str(r.path): r for r in result.records}
+    for rec in records:
+        row = by_path.get(str(rec.path))
+        pre = row.preload_fit_n if row is not None else rec.preload_estimate_n
+        raw = simulate_um(result.stage, rec, min(pre, float(result.stage.max_preload_n)),
+                          result.chain.hysteresis_fraction) - rec.measured_um
+        f, pxx = welch(raw - raw.mean(), fs=rec.sample_rate_hz,
+                       nperseg=min(4096, raw.shape[0]))
+        band = (f >= MODE_SEARCH_MIN_HZ) & (f <= min(MODE_SEARCH_MAX_HZ, 0.4 * rec.sample_rate_hz))
+        if band.sum() < 4:
+            continue
+        i = int(np.argmax(pxx[band]))
+        ratio = float(pxx[band][i] / max(np.median(pxx[band]), 1e-300))
+        if ratio > best_ratio:
+            best, best_ratio = float(f[band][i]), ratio
+    return best
+
+
+def check_structures(names: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The structures identification may try (None: all of STRUCTURES); unknown names refused."""
+    if names is None:
+        return tuple(STRUCTURES)
+    bad = [n for n in names if n not in STRUCTURES]
+    if bad:
+        raise IdentifyError(f"--structure {bad[0]!r} is not a structure identification knows "
+                            f"(allowed: {', '.join(STRUCTURES)}, all, none)")
+    return tuple(names)
+
+
 def identify(records: list[IdRecord], stage: Any, chain: Any,
              params: tuple[str, ...] = DEFAULT_PARAMS, holdout: list[IdRecord] | None = None,
              max_nfev: int | None = 30, loo: bool = True,
-             band_hz: float | None = DEFAULT_BAND_HZ) -> IdentificationResult:
+             band_hz: float | None = DEFAULT_BAND_HZ,
+             structures: tuple[str, ...] | None = None) -> IdentificationResult:
     """Fit `params` to the records; standard errors; cross-validation (holdout, else LOO).
+
+    structures: what the model may be given beyond `params` when they do not describe the
+    records (names from STRUCTURES; None: all, (): none). When the fit's reduced χ² is above
+    STRUCTURE_CHI2 each is fitted in turn (its parameters added, from its start) and the one
+    with the lowest reduced χ² is kept if that is at most STRUCTURE_GAIN of the default's;
+    the result's notes say what was tried and what was kept. Everything else as _identify_one.
+    """
+    names = check_structures(structures)
+    base = _identify_one(records, stage, chain, params, holdout, max_nfev, loo, band_hz)
+    if base.reduced_chi2 <= STRUCTURE_CHI2 or not names:
+        return base
+    best, best_name, tried = base, "", []
+    for name in names:
+        extra = {p: (getattr(stage, p) if v is None else v)
+                 for p, v in STRUCTURES[name].items() if p not in params}
+        if not extra:
+            continue
+        if "output_mode_frequency_hz" in extra and math.isnan(extra["output_mode_frequency_hz"]):
+            peak = residual_peak_hz(base, records)
+            if peak is None:
+                tried.append(f"{name} (no residual peak above {MODE_SEARCH_MIN_HZ:g} Hz)")
+                continue
+            extra["output_mode_frequency_hz"] = peak
+        start = type(stage).model_validate({**stage.model_dump(), **extra})
+        res = _identify_one(records, start, chain, (*params, *extra), holdout, max_nfev, loo,
+                            band_hz, origin=stage)
+        tried.append(f"{name} {res.reduced_chi2:.3g}")
+        if res.reduced_chi2 < best.reduced_chi2:
+            best, best_name = res, name
+    summary = (f"reduced chi2 {base.reduced_chi2:.3g} with the default structure; tried "
+               + ", ".join(tried))
+    if best is base or best.reduced_chi2 > STRUCTURE_GAIN * base.reduced_chi2:
+        base.notes.append(f"structure: default kept ({summary}; a structure is kept at "
+                          f"<= {STRUCTURE_GAIN:g} of the default's)")
+        return base
+    best.notes.insert(1, f"structure: {best_name} added ({summary})")
+    best.structure = [best_name]
+    return best
+
+
+def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple[str, ...],
+                  holdout: list[IdRecord] | None, max_nfev: int | None, loo: bool,
+                  band_hz: float | None, origin: Any = None) -> IdentificationResult:
+    """One fit of `params` to the records; standard errors; cross-validation (holdout, else LOO).
+
+    origin: the stage file the identification started from when `stage` is it with a
+    structure's start values (its values are the fitted ones' `start` and its held-out
+    prediction the one the identified stage must beat); None: `stage` itself.
 
     band_hz: the fit's band corner, Hz (DEFAULT_BAND_HZ: None, the whole band; BAND_HZ the
     one the method is designed at; None or 0: the whole band): the fitted residual
@@ -1208,7 +1359,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                        + " from them with the table's shape" if others else "")
             + "; the hardening " + ("fitted" if "hardening_coefficient" in params else
                                     "by its law from the fitted k1 (γ the starting stage's)"))
-    start = {n: _value(stage, chain, n, node) for n in params}
+    start = {n: _value(origin if origin is not None else stage, chain, n, node) for n in params}
     shifts = _choice_shifts(prob, x, J_cov, stage, chain, records, tuple(params), node)
     fitted = []
     for i, (name, v) in enumerate(prob.values(x).items()):
@@ -1241,7 +1392,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         # the same records predicted by the stage the fit started from: identification must
         # earn its place (a plant the model's structure cannot describe can be fitted into a
         # worse stage than the one it started from)
-        before = predict_records(stage, chain, holdout, k1_node=node)
+        before = predict_records(origin if origin is not None else stage, chain, holdout,
+                                 k1_node=node)
         for row, b in zip(cv, before, strict=True):
             row.start_residual_um_rms = b.residual_um_rms
         worse = [r for r in cv if r.residual_um_rms > WORSE_FACTOR * r.start_residual_um_rms]
@@ -1323,6 +1475,8 @@ def render_identified_toml(result: IdentificationResult, generated: str) -> str:
               f"held_out_files = {toml_value([Path(r.path).name for r in result.cross_validation])}",
               f"cross_validation = {toml_value(result.cross_validation_method)}",
               f"reduced_chi2 = {toml_value(result.reduced_chi2)}",
+              # the structures added to the model's default one (STRUCTURES; [] none)
+              f"structure = {toml_value(list(result.structure))}",
               # the fit's band, Hz (0: the whole band); the cross-validation is the whole band's
               f"band_hz = {toml_value(float(result.band_hz or 0.0))}",
               f"autocorrelation_time_samples = {toml_value(result.autocorrelation_time)}",

@@ -267,12 +267,24 @@ class KernelVariant(TimeDomainModel):
 
     def __init__(self, stage: StageParams, chain: ChainParams, sample_rate_hz: float,
                  offset_mm: float, preload_n: float, seed: int = 0) -> None:
+        if (stage.stage_stiction_n > 0.0 or stage.output_mode_mass_ratio > 0.0
+                or stage.pzt_creep_fraction > 0.0):
+            # the variant kernel's law 0 is the Coulomb one; its output mode and creep its own
+            raise ValueError(f"stage_stiction_n {stage.stage_stiction_n:g} N, "
+                             f"output_mode_mass_ratio {stage.output_mode_mass_ratio:g}, "
+                             f"pzt_creep_fraction {stage.pzt_creep_fraction:g}: a variant "
+                             "plant starts from a stage with the Coulomb friction law, no "
+                             "output mode and no creep (allowed: 0, 0 and 0)")
         self._q = np.zeros(N_Q)
         self._t = np.zeros(N_T)
         self._q[Q_CONTACT_N] = 1.0
         self._base_shift_m = 0.0
         super().__init__(stage, chain, sample_rate_hz, offset_mm, preload_n, seed)
-        self._q[Q_CONTACT_K] = self._p[K.P_KC]
+        # the model's contact law (k_n = F_r^(1−n)·k_c^n: laws.contact_force_n) unless the variant's
+        n_model = self._p[K.P_NC]
+        self._q[Q_CONTACT_N] = n_model
+        self._q[Q_CONTACT_K] = (K.CONTACT_REFERENCE_FORCE_N ** (1.0 - n_model)
+                                * self._p[K.P_KC] ** n_model)
         self._configure()
         # the operating point again, now that the variant's contact law is known
         self._op = self._apply_operating_point()
@@ -293,8 +305,8 @@ class KernelVariant(TimeDomainModel):
             return op
         # The screw sets the preload force: the contact compresses by the variant's law, so the
         # stack's end and the mount's rest sit that much further out than the model's.
-        linear_m = op.preload_n / self._p[K.P_KC] if op.preload_n > 0.0 else 0.0
-        self._base_shift_m = self._contact_compression_m(op.preload_n) - linear_m
+        model_m = op.contact_compression_um * 1e-6  # the model's law's compression
+        self._base_shift_m = self._contact_compression_m(op.preload_n) - model_m
         self._p[K.P_BASE] += self._base_shift_m
         self._p[K.P_UPREF] += self._base_shift_m
         return op

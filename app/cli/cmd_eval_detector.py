@@ -63,6 +63,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--identify-band-hz", type=float, default=None, metavar="HZ",
                    help="with --identify: fit in the model's band below this corner, Hz "
                    "(stagelab identify --band-hz; default the whole band)")
+    p.add_argument("--identify-structure", default=None, metavar="NAME,...",
+                   help="with --identify: the structures the identification may add (as "
+                   "`stagelab identify --structure`; default all)")
     p.add_argument("--identify-dir", default=None, metavar="DIR",
                    help="with --identify: keep the plant's records and the identified stage "
                    "here (default a new temporary directory)")
@@ -105,6 +108,16 @@ def _check_args(args: argparse.Namespace) -> str | None:
         return "--identify-params: only with --identify"
     if args.identify_band_hz is not None and not args.identify:
         return "--identify-band-hz: only with --identify"
+    if args.identify_structure is not None:
+        if not args.identify:
+            return "--identify-structure: only with --identify"
+        from app.cli.cmd_identify import parse_structures
+        from app.identify import IdentifyError
+
+        try:
+            parse_structures(args.identify_structure)
+        except IdentifyError as exc:
+            return str(exc).replace("--structure", "--identify-structure", 1)
     if args.identify_band_hz is not None:
         from app.identify import IdentifyError, check_band_hz
 
@@ -166,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
     detector_stage = args.stage
     identified: dict[str, Any] | None = None
     if args.identify:
+        from app.cli.cmd_identify import parse_structures
         from app.detection.identify_plant import identify_plant
         from app.identify import IdentifyError
 
@@ -177,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
                                 mismatch=args.mismatch, variant=args.variant,
                                 seed=0 if args.seed is None else args.seed,
                                 experiment=args.characterise, band_hz=args.identify_band_hz,
+                                structures=(parse_structures(args.identify_structure)
+                                            if args.identify_structure is not None else None),
                                 params=(tuple(x.strip() for x in args.identify_params.split(",")
                                               if x.strip()) if args.identify_params else None))
         except (OSError, ValueError, RuntimeError, IdentifyError) as exc:

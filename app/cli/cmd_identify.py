@@ -17,7 +17,7 @@ from app.cli.common import fail, print_json
 
 
 def register(sub: Any) -> None:
-    from app.identify import BAND_HZ, BAND_MAX_HZ, BAND_MIN_HZ, DEFAULT_BAND_HZ
+    from app.identify import BAND_HZ, BAND_MAX_HZ, BAND_MIN_HZ, DEFAULT_BAND_HZ, STRUCTURES
 
     p = sub.add_parser("identify", help="fit the model's parameters to this rig's run records",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -36,6 +36,11 @@ def register(sub: Any) -> None:
                    help="parameters to fit (default: the stroke per volt, mount, base mass, "
                         "lever input, k1 at each tested offset (0, 3.5, 7 mm) the records are "
                         "at, both damping ratios, hysteresis)")
+    p.add_argument("--structure", default="all", metavar="NAME,...",
+                   help="structures the model may be given when the default one does not "
+                        "describe the records (reduced chi2 above 2): each is fitted and the "
+                        "best kept if it halves the chi2 at least (allowed: "
+                        f"{', '.join(STRUCTURES)}; all (default); none)")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S",
                    help="use at most this much of each record, s (default 5)")
     p.add_argument("--band-hz", type=float, default=None, metavar="HZ",
@@ -63,6 +68,18 @@ def _start_stage(arg: str | None) -> Path | None:
     return Path(cfg.model.stage_params) if cfg.model.stage_params else None
 
 
+def parse_structures(text: str) -> tuple[str, ...]:
+    """--structure: "all", "none" or names from app.identify.STRUCTURES (checked)."""
+    from app import identify as ident
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if names == ("all",):
+        return ident.check_structures(None)
+    if names == ("none",):
+        return ()
+    return ident.check_structures(names)
+
+
 def cmd_identify(args: argparse.Namespace) -> int:
     from app import identify as ident
     from sim_device.model.params import ModelConfigError, load_model_params
@@ -82,6 +99,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
     band = ident.DEFAULT_BAND_HZ if args.band_hz is None else args.band_hz
     try:
         band = ident.check_band_hz(band)
+        structures = parse_structures(args.structure)
     except ident.IdentifyError as exc:
         return fail(str(exc))
     start = _start_stage(args.stage)
@@ -99,7 +117,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
                     return fail(f"{path}: given twice (a held-out record must not be fitted)")
                 seen.add(rp)
                 group.append(ident.load_record(path, chain, max_seconds=max_s))
-        result = ident.identify(recs, stage, chain, params=params, holdout=hold, band_hz=band)
+        result = ident.identify(recs, stage, chain, params=params, holdout=hold, band_hz=band,
+                                structures=structures)
     except ident.IdentifyError as exc:
         return fail(str(exc))
     stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")

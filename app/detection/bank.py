@@ -131,6 +131,7 @@ class BankDetector:
             mp[B.M_INVB] = 1.0 / (p[MK.P_MB] / dt + p[MK.P_CH])
             mp[B.M_KC] = p[MK.P_KC]
             mp[B.M_ALPHA] = p[MK.P_ALPHA]
+            mp[B.M_NC] = p[MK.P_NC]
             mp[B.M_MSDT] = p[MK.P_M] / dt
             mp[B.M_CS] = p[MK.P_CS]
             mp[B.M_K1] = p[MK.P_K1]
@@ -138,6 +139,11 @@ class BankDetector:
             mp[B.M_KS] = p[MK.P_KS]
             mp[B.M_FF] = p[MK.P_FF]
             mp[B.M_VF] = p[MK.P_VF]
+            mp[B.M_FST] = p[MK.P_FST]
+            mp[B.M_IVST] = p[MK.P_IVST]
+            mp[B.M_MODE_DT_M] = dt / p[MK.P_MR] if p[MK.P_MR] > 0.0 else 0.0
+            mp[B.M_KR] = p[MK.P_KR]
+            mp[B.M_CR] = p[MK.P_CR]
             mp[B.M_BASE] = p[MK.P_BASE]
             mp[B.M_LEVER] = p[MK.P_LEVER]
             mp[B.M_XREF] = p[MK.P_XREF]
@@ -152,6 +158,8 @@ class BankDetector:
             q[B.Q_X0] = s[MK.S_X0]
             q[B.Q_US] = s[MK.S_US]
             q[B.Q_VS] = s[MK.S_VS]
+            q[B.Q_UR] = s[MK.S_UR]
+            q[B.Q_VR] = s[MK.S_VR]
             q[B.Q_Y] = q[B.Q_XPREV] = 0.0
             q[B.Q_FC] = 1.0
             q[B.Q_SEP_SINCE] = -1.0
@@ -168,6 +176,9 @@ class BankDetector:
         c[B.C_DLIN] = mp0[MK.P_D]
         c[B.C_LIN] = mp0[MK.P_LIN]
         c[B.C_HREF] = mp0[MK.P_HREF]
+        # the stack's creep: its fraction and its lag's coefficient per bank step, 1 − e^(−T/τ)
+        c[B.C_GCR] = stage.pzt_creep_fraction
+        c[B.C_ACR] = 1.0 - math.exp(-1.0 / (fs_d * stage.pzt_creep_time_s))
         c[B.C_ASENS] = mp0[MK.P_ASENS]
         c[B.C_BSENS] = mp0[MK.P_BSENS]
         c[B.C_LAMBDA] = math.exp(-1.0 / (cfg.bank_memory_s * fs_d))

@@ -32,18 +32,23 @@ from contextlib import contextmanager
 import numpy as np
 from numba import njit
 
-from sim_device.model.kernel import contact_substep, pi_free_stroke
+from sim_device.model.kernel import _crept_stroke, _mode_force, contact_substep, pi_free_stroke
 
 # Member parameters (per row of the (n_members, N_MP) array)
 M_DT, M_NSUB, M_KH, M_MBDT, M_INVB, M_KC, M_ALPHA, M_MSDT, M_CS = 0, 1, 2, 3, 4, 5, 6, 7, 8
 M_K1, M_K2, M_KS, M_FF, M_VF, M_BASE, M_LEVER, M_XREF, M_PRELOAD, M_PRIOR, M_UPREF = (
     9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19)
-N_MP = 20
+M_NC = 20  # the contact law's exponent (1: linear)
+M_FST, M_IVST = 21, 22  # the friction's stiction excess, N; 1/(Stribeck velocity), s/m
+# the output mode: dt/m_r (0: no mode), its spring k_r (N/m) and damper c_r (N·s/m)
+M_MODE_DT_M, M_KR, M_CR = 23, 24, 25
+N_MP = 26
 # Member state (per row of the (n_members, N_MS) array)
 Q_UB, Q_VB, Q_US, Q_VS, Q_Y, Q_XPREV, Q_FC, Q_OFFSET, Q_SEP_SINCE, Q_LL, Q_ACTIVE = (
     0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 Q_X0 = 11  # the free stroke of the member's last step, m (its rate enters the contact damping)
-N_MS = 12
+Q_UR, Q_VR = 12, 13  # the output mode's mass (position in the stage's coordinate, velocity)
+N_MS = 14
 # Shared configuration
 C_D, C_DLIN, C_HREF, C_ASENS, C_BSENS, C_LAMBDA, C_GAIN, C_S2_ALPHA, C_S2_FLOOR = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
@@ -51,7 +56,8 @@ C_ON, C_QUIET, C_WARM, C_MAX_EVENT, C_Y_LOW, C_Y_HIGH, C_LIN, C_ZERO_DV = (
     9, 10, 11, 12, 13, 14, 15, 16)
 C_WINDOW, C_PRUNE_K, C_MIN_GAP = 17, 18, 19
 C_TAU_MAX = 20  # the largest correlation time the likelihood is deflated by, steps (<= 1: off)
-N_CFG = 21
+C_GCR, C_ACR = 21, 22  # the stack's creep: its fraction G, its lag's coefficient per step
+N_CFG = 23
 # Shared state
 S_K, S_ACC_N, S_ACC_Y, S_ACC_V, S_ACC_SAT, S_S2, S_IN_EVENT, S_EV_START, S_EV_ALARM = (
     0, 1, 2, 3, 4, 5, 6, 7, 8)
@@ -61,7 +67,8 @@ S_ZEROING, S_ZERO_N, S_V_START, S_LO, S_HI, S_MOVED_K = 17, 18, 19, 20, 21, 22
 # the best member's last innovation and the running lag-1 product of its innovations (their
 # correlation time, which deflates the members' log-likelihoods)
 S_E_PREV, S_C1, S_TAU = 23, 24, 25
-N_ST = 26
+S_CREEP = 26  # the creep lag's state (the lagged free stroke), m
+N_ST = 27
 # Output rows: one per onset (kind 1) or completion (kind 2)
 O_KIND, O_START_K, O_END_K, O_ALARM_K, O_PEAK, O_GAP, O_BEST, O_FIT = 0, 1, 2, 3, 4, 5, 6, 7
 N_OUT = 8
@@ -86,13 +93,26 @@ def _member_step(x0: float, mps: np.ndarray, qs: np.ndarray, j: int, a_s: float,
     # x0 is held over the step; its rate over the step enters the contact damping, as in the
     # model (where x0 moves with the amplifier within the step)
     dx0 = (x0 - qs[j, Q_X0]) / (dt * n_sub)
+    # the output mode, as the model's step_block has it (the sensor then looks at its mass)
+    dt_m = mps[j, M_MODE_DT_M]
+    mode_on = dt_m > 0.0
+    u_r = qs[j, Q_UR]
+    v_r = qs[j, Q_VR]
     for _ in range(n_sub):
+        f_r = _mode_force(u_s, v_s, u_r, v_r, mps[j, M_KR], mps[j, M_CR]) if mode_on else 0.0
         u_b, v_b, u_s, v_s, fc = contact_substep(
             x0, dx0, u_b, v_b, u_s, v_s, dt, mps[j, M_KH], mps[j, M_MBDT], mps[j, M_INVB],
-            mps[j, M_KC], mps[j, M_ALPHA], mps[j, M_MSDT], mps[j, M_CS], mps[j, M_K1],
-            mps[j, M_K2], mps[j, M_KS], mps[j, M_FF], mps[j, M_VF], mps[j, M_BASE], False)
+            mps[j, M_KC], mps[j, M_ALPHA], mps[j, M_NC], mps[j, M_MSDT], mps[j, M_CS],
+            mps[j, M_K1], mps[j, M_K2], mps[j, M_KS], mps[j, M_FF], mps[j, M_VF],
+            mps[j, M_FST], mps[j, M_IVST], mps[j, M_BASE], f_r, False)
+        if mode_on:
+            v_r -= f_r * dt_m
+            u_r += v_r * dt
     qs[j, Q_X0] = x0
-    x_out = mps[j, M_LEVER] * (u_s - mps[j, M_XREF]) * 1e6 + qs[j, Q_OFFSET]
+    qs[j, Q_UR] = u_r
+    qs[j, Q_VR] = v_r
+    x_out = (mps[j, M_LEVER] * ((u_r if mode_on else u_s) - mps[j, M_XREF]) * 1e6
+             + qs[j, Q_OFFSET])
     y_old = qs[j, Q_Y]
     y_new = y_old + (qs[j, Q_XPREV] - y_old) * a_s + (x_out - qs[j, Q_XPREV]) * b_s
     qs[j, Q_UB] = u_b
@@ -113,6 +133,12 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
     d = cfg[C_D]
     mid = (d - 1.0) / (2.0 * d)
     x0 = pi_free_stroke(vbar, z, r, w, cfg[C_LIN], cfg[C_HREF], cfg[C_DLIN])
+    if cfg[C_GCR] > 0.0:
+        # the stack's creep, as the model's (shared by every member, as the hysteresis is);
+        # its lag starts settled at the first step's stroke
+        if k == 0:
+            st[S_CREEP] = x0
+        x0, st[S_CREEP] = _crept_stroke(x0, st[S_CREEP], cfg[C_GCR], cfg[C_ACR])
     n_m = mps.shape[0]
     # the active members lie in [lo, hi] (all of them until the window applies)
     lo = int(st[S_LO])
@@ -155,6 +181,7 @@ def _bank_step(ybar: float, vbar: float, valid: bool, cfg: np.ndarray, mps: np.n
             corr = g * e
             du = corr / (mps[j, M_LEVER] * 1e6)
             qs[j, Q_US] += du
+            qs[j, Q_UR] += du  # the output mode with it (its deflection kept)
             if qs[j, Q_FC] > 0.0:
                 qs[j, Q_UB] += du
             qs[j, Q_Y] += corr

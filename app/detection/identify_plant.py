@@ -35,7 +35,8 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
                    stage_path: str | None = None, mismatch: float = 0.0,
                    variant: str = "none", seed: int = 0, experiment: str = "characterise",
                    params: tuple[str, ...] | None = None,
-                   band_hz: float | None = None) -> IdentifiedPlant:
+                   band_hz: float | None = None,
+                   structures: tuple[str, ...] | None = None) -> IdentifiedPlant:
     """Run characterise on the plant, identify the detector's model from the records.
 
     workdir: where the plant's stage file, the records and the identified stage go (a new
@@ -78,7 +79,8 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
     hold = [ident.load_record(by_name[n], model_chain) for n in hold_names]
     result = ident.identify(recs, model_stage, model_chain, holdout=hold,
                             params=params or ident.DEFAULT_PARAMS,
-                            band_hz=band_hz if band_hz is not None else ident.DEFAULT_BAND_HZ)
+                            band_hz=band_hz if band_hz is not None else ident.DEFAULT_BAND_HZ,
+                            structures=structures)
     out = work / "identified-stage.toml"
     out.write_text(ident.render_identified_toml(
         result, f"identified on the evaluation's plant (variant {variant}, mismatch "
@@ -92,6 +94,7 @@ def identify_plant(workdir: str | Path | None = None, *, rig_path: str | None = 
         "stage_path": str(out),
         "records_dir": str(work / "records"),
         "reduced_chi2": result.reduced_chi2,
+        "structure": list(result.structure),
         "fit_s": result.fit_s,
         "preload_scale": result.preload_scale,
         "torque_tool_bias": float(sum(bias) / len(bias)),

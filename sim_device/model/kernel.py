@@ -19,7 +19,8 @@ Base behind the stack (mass m_b on the preload path's mount k_h, rest b set by t
     m_b·ü_b = k_h·(b − u_b) − c_h·u̇_b − F_c.
 The stack: stiff and massless, it imposes x0 between the base and its end, u_e = u_b + x0.
 Contact spring (the stack, its tip and the lever's input compliance in series, unilateral),
-    δ = u_b + x0 − u_s: F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (it cannot pull).
+    δ = u_b + x0 − u_s: F_c = k_c·δ·(1 + α·δ̇) if δ > 0, clipped at 0 (it cannot pull); with a
+    contact exponent n ≠ 1 the elastic part is F_r·(k_c·δ/F_r)^n (laws.contact_force_n).
 Stage (mass M): M·ü_s = F_c − F_s(u_s) − c_s·u̇_s − F_f·u̇_s/(|u̇_s| + v_f),
     F_s(u) = k1·u + k2·u·|u| + κ_s·max(u, 0)^1.5 (NSM plus the preload path).
 Integrator: semi-implicit (symplectic) Euler — velocities first, with the linear damping and the
@@ -42,6 +43,7 @@ from numba import njit
 
 from sim_device.model import laws
 from sim_device.model.layout import (  # noqa: F401  (re-exported: the kernel's array layout)
+    CONTACT_REFERENCE_FORCE_N,
     MODE_FREE_STROKE,
     MODE_VOLTAGE,
     N_OUT,
@@ -54,29 +56,37 @@ from sim_device.model.layout import (  # noqa: F401  (re-exported: the kernel's 
     O_PZT,
     O_SENS,
     P_ABW,
+    P_ACR,
     P_ALPHA,
     P_ASENS,
     P_BASE,
     P_BSENS,
     P_CAP,
     P_CH,
+    P_CR,
     P_CS,
     P_D,
     P_DT,
     P_ENABLED,
     P_FF,
+    P_FST,
     P_GAIN,
+    P_GCR,
     P_HREF,
+    P_IVST,
     P_K1,
     P_K2,
     P_KC,
     P_KH,
+    P_KR,
     P_KS,
     P_LEVER,
     P_LIN,
     P_M,
     P_MB,
     P_MODE,
+    P_MR,
+    P_NC,
     P_NSUB,
     P_SIGMA,
     P_SLEW,
@@ -86,10 +96,13 @@ from sim_device.model.layout import (  # noqa: F401  (re-exported: the kernel's 
     P_VHI,
     P_VLO,
     P_XREF,
+    S_CREEP,
     S_UB,
+    S_UR,
     S_US,
     S_VAMP,
     S_VB,
+    S_VR,
     S_VS,
     S_X0,
     S_XPREV,
@@ -118,6 +131,9 @@ def _mix_scalar(x: np.uint64) -> np.uint64:
 _spring = njit(cache=True, inline="always")(laws.stage_spring_n)
 _contact_force = njit(cache=True, inline="always")(laws.contact_force_n)
 _damped_velocity = njit(cache=True, inline="always")(laws.damped_velocity)
+_friction_magnitude = njit(cache=True, inline="always")(laws.friction_magnitude_n)
+_mode_force = njit(cache=True, inline="always")(laws.mode_coupling_force_n)
+_crept_stroke = njit(cache=True, inline="always")(laws.crept_stroke)
 _viscous_velocity = njit(cache=True, inline="always")(laws.viscous_velocity)
 _pi_step = njit(cache=True, inline="always")(laws.pi_step)
 _amplifier_target = njit(cache=True, inline="always")(laws.amplifier_target_v)
@@ -138,8 +154,9 @@ def pi_free_stroke(v_amp: float, z: np.ndarray, r: np.ndarray, w: np.ndarray, li
 @njit(cache=True, inline="always")
 def contact_substep(x0: float, dx0: float, u_b: float, v_b: float, u_s: float, v_s: float,
                     dt: float, kh: float, mb_dt: float, inv_b: float, kc: float, alpha: float,
-                    ms_dt: float, cs: float, k1: float, k2: float, ks: float, ff: float,
-                    vf: float, base: float, held: bool) -> tuple[float, float, float, float, float]:
+                    n_exp: float, ms_dt: float, cs: float, k1: float, k2: float, ks: float,
+                    ff: float, vf: float, fst: float, ivst: float, base: float,
+                    f_ext: float, held: bool) -> tuple[float, float, float, float, float]:
     """One sub-step dt of the base and the stage; returns (u_b, v_b, u_s, v_s, F_c).
 
     x0: the stack's free stroke, dx0 its rate; the base at u_b behind the stack, its end at
@@ -148,11 +165,15 @@ def contact_substep(x0: float, dx0: float, u_b: float, v_b: float, u_s: float, v
     own (the detector's free-PZT shadow). The one copy of the mechanics: step_block and the
     detector's model bank and reference (app/detection/) call it.
     """
-    fc = _contact_force(u_b + x0 - u_s, v_b + dx0 - v_s, kc, alpha, held)
+    fc = _contact_force(u_b + x0 - u_s, v_b + dx0 - v_s, kc, alpha, held, n_exp,
+                         CONTACT_REFERENCE_FORCE_N)
     # Base on its mount: implicit viscous damping, no friction.
     v_b = _viscous_velocity(v_b, kh * (base - u_b) - fc, mb_dt, inv_b)
     # Stage: hardening spring explicit; damping and linearised friction implicit.
-    v_s = _damped_velocity(v_s, fc - _spring(u_s, k1, k2, ks), ms_dt, cs, ff, vf)
+    # (friction's magnitude at the step's start velocity: Stribeck's curve, F_f when fst = 0)
+    # (f_ext: a force from outside the chain on the stage, the output mode's F_r, or 0)
+    v_s = _damped_velocity(v_s, fc - _spring(u_s, k1, k2, ks) + f_ext, ms_dt, cs,
+                           _friction_magnitude(v_s, ff, fst, ivst), vf)
     u_b += v_b * dt
     u_s += v_s * dt
     return u_b, v_b, u_s, v_s, fc
@@ -192,6 +213,7 @@ def step_block(
     ch = p[P_CH]
     kc = p[P_KC]
     alpha = p[P_ALPHA]
+    n_exp = p[P_NC]
     m_s = p[P_M]
     cs = p[P_CS]
     k1 = p[P_K1]
@@ -199,6 +221,18 @@ def step_block(
     ks = p[P_KS]
     ff = p[P_FF]
     vf = p[P_VF]
+    fst = p[P_FST]
+    ivst = p[P_IVST]
+    # the output mode (a mass on a spring and damper to the stage that the sensor looks at)
+    mode_on = p[P_MR] > 0.0
+    k_r = p[P_KR]
+    c_r = p[P_CR]
+    inv_mr_dt = dt / p[P_MR] if mode_on else 0.0
+    # the stack's creep (a lag of the free stroke, G of it)
+    g_creep = p[P_GCR]
+    a_creep = p[P_ACR]
+    creep_on = g_creep > 0.0
+    c_creep = s[S_CREEP]
     base = p[P_BASE]
     lever = p[P_LEVER]
     x_ref = p[P_XREF]
@@ -225,6 +259,8 @@ def step_block(
     u_s = s[S_US]
     v_s = s[S_VS]
     y_sens = s[S_YSENS]
+    u_r = s[S_UR]
+    v_r = s[S_VR]
     x_prev = s[S_XPREV]
     fc = 0.0
     for k in range(drive.shape[0]):
@@ -242,10 +278,16 @@ def step_block(
                 v_amp = _amplifier_step(v_amp, target, a_bw, slew)
                 # Prandtl–Ishlinskii plays on the amplifier output.
                 x0 = pi_free_stroke(v_amp, z, r, w, lin, h_ref, d_eff)
+                if creep_on:
+                    x0, c_creep = _crept_stroke(x0, c_creep, g_creep, a_creep)
+            f_r = _mode_force(u_s, v_s, u_r, v_r, k_r, c_r) if mode_on else 0.0
             u_b, v_b, u_s, v_s, fc = contact_substep(
                 x0, (x0 - x0_prev) * inv_dt, u_b, v_b, u_s, v_s, dt, kh, mb_dt, inv_b, kc, alpha,
-                ms_dt, cs, k1, k2, ks, ff, vf, base, False)
-        x_out = lever * (u_s - x_ref) * 1e6
+                n_exp, ms_dt, cs, k1, k2, ks, ff, vf, fst, ivst, base, f_r, False)
+            if mode_on:
+                v_r -= f_r * inv_mr_dt
+                u_r += v_r * dt
+        x_out = lever * ((u_r if mode_on else u_s) - x_ref) * 1e6
         # Sensor: exact discretisation of the first-order low-pass for an input varying
         # linearly between samples (first-order hold), so a ramp lags by exactly 1/(2π·f_c).
         y_sens = _sensor_step(y_sens, x_prev, x_out, a_sens, b_sens)
@@ -266,6 +308,9 @@ def step_block(
     s[S_US] = u_s
     s[S_VS] = v_s
     s[S_YSENS] = y_sens
+    s[S_UR] = u_r
+    s[S_VR] = v_r
+    s[S_CREEP] = c_creep
     s[S_XPREV] = x_prev
 
 
@@ -278,7 +323,7 @@ def interpreted() -> Iterator[None]:
     """
     g = globals()
     names = ("step_block", "pi_free_stroke", "contact_substep", "_spring", "_contact_force",
-             "_damped_velocity", "_viscous_velocity", "_pi_step", "_amplifier_target",
+             "_damped_velocity", "_friction_magnitude", "_mode_force", "_crept_stroke", "_viscous_velocity", "_pi_step", "_amplifier_target",
              "_amplifier_step", "_sensor_step")
     saved = {n: g[n] for n in names}
     try:
@@ -331,6 +376,6 @@ def flush_stale_cache(functions: tuple[object, ...], sources: tuple[str, ...],
 #: The sources this module's compiled functions inline (laws.py): a change there drops the cache.
 LAW_SOURCES = (laws.__file__,)
 flush_stale_cache((step_block, pi_free_stroke, contact_substep, _spring, _contact_force,
-                   _damped_velocity, _viscous_velocity, _pi_step, _amplifier_target,
+                   _damped_velocity, _friction_magnitude, _mode_force, _crept_stroke, _viscous_velocity, _pi_step, _amplifier_target,
                    _amplifier_step, _sensor_step), LAW_SOURCES,
                   "kernel.laws.sha256")

@@ -59,20 +59,73 @@ def stage_tangent_n_per_m(u, k1, k2, ks):  # type: ignore[no-untyped-def]
 
 
 def contact_force_n(delta: float, delta_rate: float, k: float, alpha: float,
-                    held: bool) -> float:
+                    held: bool, n_exp: float, f_ref: float) -> float:
     """Force in the unilateral spring between the stack's end and the stage, N.
 
-    F_c = k·δ·(1 + α·δ̇) for δ > 0 (Hunt–Crossley-type impact damping), clipped at 0: the
-    contact cannot pull. With `held` the contact is made bilateral (the detector's held-contact
-    reference: what the stage would do if it never left): F_c = k·δ + k·α·|δ|·δ̇, which may be
-    negative and whose damping stays dissipative when pulling.
+    The spring's elastic law: F_e(δ) = k·δ for n = 1 (linear), else the power law
+    F_e = F_r·(k·δ/F_r)^n (n = 1.5 is Hertz's, a curved tip on a flat), whose secant stiffness at
+    the reference force F_r = f_ref is k. F_c = F_e(δ)·(1 + α·δ̇) for δ > 0 (Hunt–Crossley-type
+    impact damping), clipped at 0: the contact cannot pull. With `held` the contact is made
+    bilateral (the detector's held-contact reference: what the stage would do if it never left):
+    F_c = sgn(δ)·F_e(|δ|) + α·F_e(|δ|)·δ̇ (for n = 1: k·δ + k·α·|δ|·δ̇), which may be negative
+    and whose damping stays dissipative when pulling. The n = 1 branches keep the linear law's
+    rounding. (Inverse: contact_compression, the static compression at a force.)
     """
     if held:
-        return k * delta + k * alpha * abs(delta) * delta_rate
+        if n_exp == 1.0:
+            return k * delta + k * alpha * abs(delta) * delta_rate
+        e = f_ref * (k * abs(delta) / f_ref) ** n_exp
+        return (e if delta >= 0.0 else -e) + alpha * e * delta_rate
     if delta <= 0.0:
         return 0.0
-    f = k * delta * (1.0 + alpha * delta_rate)
+    e = k * delta if n_exp == 1.0 else f_ref * (k * delta / f_ref) ** n_exp
+    f = e * (1.0 + alpha * delta_rate)
     return f if f > 0.0 else 0.0
+
+
+def contact_compression(force: float, k: float, n_exp: float, f_ref: float) -> float:
+    """The contact's static compression at an elastic force F >= 0 (contact_force_n's inverse):
+    δ = F/k for n = 1, else δ = (F_r/k)·(F/F_r)^(1/n); 0 for F <= 0."""
+    if force <= 0.0:
+        return 0.0
+    if n_exp == 1.0:
+        return force / k
+    return f_ref / k * (force / f_ref) ** (1.0 / n_exp)
+
+
+def contact_tangent(force: float, k: float, n_exp: float, f_ref: float) -> float:
+    """The contact's tangent stiffness dF_e/dδ at an elastic force F >= 0: k for n = 1, else
+    n·k·(F/F_r)^((n−1)/n) (= n·F/δ; 0 at F = 0 for n > 1)."""
+    if n_exp == 1.0:
+        return k
+    return n_exp * k * (max(force, 0.0) / f_ref) ** ((n_exp - 1.0) / n_exp)
+
+
+def friction_magnitude_n(v: float, ff: float, f_st: float, inv_v_st: float) -> float:
+    """The magnitude of the stage's sliding friction at velocity v, N.
+
+    F(v) = F_f + F_st/(1 + (v/v_St)²): the Coulomb level F_f plus a stiction excess F_st that
+    fades above the Stribeck velocity v_St (a Lorentzian Stribeck curve, Hess–Soom's form;
+    inv_v_st = 1/v_St). F_st = 0 is the smoothed Coulomb law's F_f exactly.
+    """
+    x = v * inv_v_st
+    return ff + f_st / (1.0 + x * x)
+
+
+def crept_stroke(x0: float, c: float, g: float, a: float) -> tuple[float, float]:
+    """The stack's creep on its free stroke: one first-order lag c of the rate-independent
+    stroke x0, c' = c + a·(x0 − c) (a = 1 − e^(−dt/τ)), and the stroke (1 − G)·x0 + G·c'
+    (G: the fraction that creeps; settled, the stroke is x0, the static tables' one).
+    Returns (stroke, c')."""
+    c = c + a * (x0 - c)
+    return x0 - g * (x0 - c), c
+
+
+def mode_coupling_force_n(u_s: float, v_s: float, u_r: float, v_r: float, k_r: float,
+                          c_r: float) -> float:
+    """The output mode's spring and damper on the stage, F_r = k_r·(u_r − u_s) + c_r·(v_r − v_s)
+    (−F_r on the mode's mass m_r: m_r·ü_r = −F_r)."""
+    return k_r * (u_r - u_s) + c_r * (v_r - v_s)
 
 
 def damped_velocity(v: float, force: float, m_dt: float, c: float, ff: float,

@@ -14,7 +14,19 @@ P_D, P_LIN, P_KH, P_MB, P_CH, P_KC, P_ALPHA = 8, 9, 10, 11, 12, 13, 14
 P_M, P_CS, P_K1, P_K2, P_FF, P_VF, P_BASE = 15, 16, 17, 18, 19, 20, 21
 P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25, 26, 27, 28, 29
 P_KS, P_BSENS, P_SIGMA = 30, 31, 32
-N_PARAMS = 33
+# P_NC: the contact law's exponent n (1: linear; laws.contact_force_n)
+P_NC = 33
+# P_FST, P_IVST: the friction's stiction excess (N) and 1/(its Stribeck velocity) (s/m)
+P_FST, P_IVST = 34, 35
+# P_MR, P_KR, P_CR: the output mode's mass (kg; 0: no mode), spring (N/m) and damper (N·s/m)
+P_MR, P_KR, P_CR = 36, 37, 38
+# P_GCR, P_ACR: the stack's creep, its fraction G (0: none) and per-sub-step filter coefficient
+# a = 1 − e^(−dt/τ)
+P_GCR, P_ACR = 39, 40
+N_PARAMS = 41
+#: The contact law's reference force, N (params.CONTACT_REFERENCE_FORCE_N: this module imports
+#: nothing; a test checks the two agree).
+CONTACT_REFERENCE_FORCE_N = 5.0
 # Rows of the output array `out` (float64, shape (6, n)); `contact` is a separate bool array.
 O_AMP, O_PZT, O_DISP, O_SENS, O_FORCE, O_CURRENT = 0, 1, 2, 3, 4, 5
 N_OUT = 6
@@ -22,7 +34,11 @@ N_OUT = 6
 # S_UB, S_VB: the base (behind the stack); S_US, S_VS: the stage; S_X0: the stack's free stroke
 # at the end of the last sub-step (its rate enters the contact damping).
 S_VAMP, S_UB, S_VB, S_US, S_VS, S_YSENS, S_XPREV, S_X0 = 0, 1, 2, 3, 4, 5, 6, 7
-N_STATE = 8
+# S_UR, S_VR: the output mode's mass (position in the stage's coordinate, velocity)
+S_UR, S_VR = 8, 9
+# S_CREEP: the creep filter's state (the lagged free stroke, m)
+S_CREEP = 10
+N_STATE = 11
 #: P_MODE values: the input is the amplifier's input voltage (the rig), or the PZT free stroke in
 #: µm directly (ideal drive: no amplifier, no hysteresis; used by the separation threshold).
 MODE_VOLTAGE = 0.0

@@ -31,6 +31,7 @@ import numpy as np
 
 from sim_device.model import laws
 from sim_device.model.params import (
+    CONTACT_REFERENCE_FORCE_N,
     OFFSET_MAX_MM,
     OFFSET_MIN_MM,
     TESTED_OFFSETS_MM,
@@ -136,10 +137,17 @@ def contact_stiffness_n_per_um(stage: StageParams) -> float:
 
 
 def contact_compression_um(stage: StageParams, force_n: float) -> float:
-    """δ = F/k_c, µm (0 for F <= 0)."""
-    if force_n <= 0.0:
-        return 0.0
-    return float(force_n / stage.contact_stiffness_n_per_um)
+    """δ at a static contact force: F/k_c for the linear law, else the power law's inverse
+    (laws.contact_compression), µm (0 for F <= 0)."""
+    return float(laws.contact_compression(force_n, stage.contact_stiffness_n_per_um,
+                                          stage.contact_exponent,
+                                          CONTACT_REFERENCE_FORCE_N))
+
+
+def contact_tangent_n_per_um(stage: StageParams, force_n: float) -> float:
+    """The contact's tangent stiffness at a static contact force, N/µm (k_c for the linear law)."""
+    return float(laws.contact_tangent(force_n, stage.contact_stiffness_n_per_um,
+                                      stage.contact_exponent, CONTACT_REFERENCE_FORCE_N))
 
 
 def stage_damping_n_s_per_m(stage: StageParams) -> float:

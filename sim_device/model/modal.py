@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_device.model.mechanics import (
-    contact_stiffness_n_per_um,
+    contact_tangent_n_per_um,
     mount_damping_n_s_per_m,
     stage_coefficients,
     stage_damping_n_s_per_m,
@@ -70,7 +70,7 @@ def modal(
     st = static_state(stage, chain, offset_mm, preload_n, voltage_v)
     coeff = stage_coefficients(stage, offset_mm)
     kt = coeff.tangent_n_per_um(st.stage_um)
-    kc = contact_stiffness_n_per_um(stage)
+    kc = contact_tangent_n_per_um(stage, st.contact_force_n)  # k_c for the linear law
     f1, f2 = coupled_frequencies_hz(
         stage.base_mass_kg, stage.stage_mass_kg, stage.mount_stiffness_n_per_um, kc, kt
     )
@@ -108,12 +108,13 @@ def free_stroke_gain(
     """
     op = operating_point(stage, offset_mm, preload_n)
     kt = stage_coefficients(stage, offset_mm).tangent_n_per_um(op.stage_um) * 1e6
-    return _transfer(stage, kt, drive_hz)
+    return _transfer(stage, kt, drive_hz,
+                     contact_tangent_n_per_um(stage, op.preload_n) * 1e6)
 
 
-def _transfer(stage: StageParams, kt: float, drive_hz: float) -> complex:
-    """u_s/x0 at drive_hz for a stage tangent stiffness kt (N/m): free_stroke_gain's algebra."""
-    kc = contact_stiffness_n_per_um(stage) * 1e6
+def _transfer(stage: StageParams, kt: float, drive_hz: float, kc: float) -> complex:
+    """u_s/x0 at drive_hz for a stage tangent stiffness kt and a contact tangent kc (N/m):
+    free_stroke_gain's algebra."""
     kh = stage.mount_stiffness_n_per_um * 1e6
     mb, ms = stage.base_mass_kg, stage.stage_mass_kg
     ch, cs = mount_damping_n_s_per_m(stage), stage_damping_n_s_per_m(stage)
@@ -132,9 +133,10 @@ def frf_fnf_hz(stage: StageParams, chain: ChainParams, offset_mm: float,
     m = modal(stage, chain, offset_mm, preload_n, voltage_v)
     lo, hi = 0.7 * m.fnf_hz, math.sqrt(m.fnf_hz * m.second_hz)
     kt = m.tangent_stiffness_n_per_um * 1e6
+    kc = m.contact_stiffness_n_per_um * 1e6
 
     def neg_gain(f_hz: float) -> float:
-        return -abs(_transfer(stage, kt, f_hz))
+        return -abs(_transfer(stage, kt, f_hz, kc))
 
     # coarse scan for the bracket, then golden section
     grid = np.linspace(lo, hi, 60)

@@ -5,6 +5,8 @@ numpy only (the kernel does the same lookup in its loop; kernel.py re-exports th
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 _GOLDEN = 0x9E3779B97F4A7C15
@@ -17,8 +19,18 @@ NOISE_TABLE_SIZE = 1 << 16
 
 
 def noise_table(seed: int) -> np.ndarray:
-    """The seed's table of standard normal deviates (numpy PCG64, deterministic)."""
-    return np.random.Generator(np.random.PCG64(seed)).standard_normal(NOISE_TABLE_SIZE)
+    """The seed's table of standard normal deviates (numpy PCG64, deterministic).
+
+    A fresh, writeable copy of the seed's table, drawn once per process (every model a detector
+    bank or an identification builds draws the same seed's: a copy is ~30× cheaper)."""
+    return _drawn_table(int(seed)).copy()
+
+
+@lru_cache(maxsize=64)
+def _drawn_table(seed: int) -> np.ndarray:
+    table = np.random.Generator(np.random.PCG64(seed)).standard_normal(NOISE_TABLE_SIZE)
+    table.flags.writeable = False  # the cached original is never handed out
+    return table
 
 
 def noise_key(seed: int) -> int:

@@ -41,6 +41,12 @@ OFFSET_MIN_MM = 0.0
 OFFSET_MAX_MM = 7.0
 
 
+#: The reference force F_r of a nonlinear contact law (StageParams.contact_exponent), N: where
+#: the law's secant stiffness is k_c (a choice of scale, the middle of the 0–10 N preloads the
+#: rig is run at, so that k_c and n are little correlated; with n = 1 it drops out).
+CONTACT_REFERENCE_FORCE_N = 5.0
+
+
 def default_stage_config_path() -> Path:
     """Return configs/stage.toml at the repository root."""
     from stagelab_configs import config_path  # the packaged configs, or $STAGELAB_CONFIGS
@@ -122,6 +128,45 @@ class StageParams(BaseModel):
         "and the clearance it makes the stage lag the PZT near the bottom of a slow fall at "
         "zero preload, spec modelling notes).",
     )
+    pzt_creep_fraction: float = Field(
+        default=0.0, ge=0.0, le=0.5,
+        description="The stack's creep: the fraction G of its free stroke that follows the "
+        "drive through a first-order lag of pzt_creep_time_s, x0 = (1 − G)·x0_PI + G·lag(x0_PI) "
+        "(settled, the stroke the static tables hold); 0: none, the calibrated model. "
+        "Identified from records when the model without it does not describe them "
+        "(docs/identification.md).",
+    )
+    pzt_creep_time_s: float = Field(
+        default=0.1, ge=1e-4, le=100.0,
+        description="The creep lag's time constant τ, s (no effect at pzt_creep_fraction 0).",
+    )
+    output_mode_mass_ratio: float = Field(
+        default=0.0, ge=0.0, le=2.0,
+        description="An output mode: a mass μ·M on a spring and damper to the stage, which the "
+        "sensor looks at (what carries the target, a bracket); μ = 0: none, the calibrated "
+        "model. Identified from records when the model without it does not describe them "
+        "(docs/identification.md). The modal analysis (relation 4) leaves it out.",
+    )
+    output_mode_frequency_hz: float = Field(
+        default=1000.0, ge=50.0, le=20_000.0,
+        description="The output mode's own frequency sqrt(k_r/m_r)/2π, Hz (no effect at μ = 0).",
+    )
+    output_mode_damping_ratio: float = Field(
+        default=0.02, ge=0.0, le=0.5,
+        description="The output mode's damping ratio, c_r = 2ζ_r·m_r·ω_r (no effect at μ = 0).",
+    )
+    stage_stiction_n: float = Field(
+        default=0.0, ge=0.0, le=5.0,
+        description="Stiction: the friction's excess over stage_friction_n at rest, fading above "
+        "the Stribeck velocity, F(v) = F_f + F_st/(1 + (v/v_St)²) (0: the Coulomb law, the "
+        "calibrated model). Identified from records when the Coulomb law does not describe "
+        "them (docs/identification.md).",
+    )
+    stribeck_velocity_um_per_s: float = Field(
+        default=100.0, gt=0.0, le=1e6,
+        description="Stribeck velocity v_St of the stiction's fade, interface µm/s (no effect "
+        "with stage_stiction_n = 0).",
+    )
     assembly_clearance_um: float = Field(
         default=0.3, ge=0.0, le=10.0,
         description="Clearance between the stack's end and the stage at zero preload, interface "
@@ -165,6 +210,13 @@ class StageParams(BaseModel):
         description="Compliance of the bridge+lever between its input (where the stack pushes) "
         "and the stage mass, as a stiffness at the interface, k_l; fitted (sets how little the "
         "FNF grows with Δy).",
+    )
+    contact_exponent: float = Field(
+        default=1.0, ge=1.0, le=3.0,
+        description="Exponent n of the contact spring's law F = F_r·(k_c·δ/F_r)^n, F_r = "
+        "CONTACT_REFERENCE_FORCE_N (1: linear, the calibrated model; 1.5: a Hertz tip on a "
+        "flat); k_c is then the contact's secant stiffness at F_r. Identified from records "
+        "when the linear law does not describe them (docs/identification.md).",
     )
     contact_damping_s_per_m: float = Field(
         default=0.5, ge=0.0, le=100.0,

@@ -117,6 +117,7 @@ class TimeDomainModel:
         self._op = self._apply_operating_point()
         # Start at rest at the 0 V operating point.
         self._s[K.S_US] = self._op.stage_um * 1e-6
+        self._s[K.S_UR] = self._s[K.S_US]  # the output mode at rest on the stage
         self._s[K.S_UB] = self._op.pzt_end_um * 1e-6  # the base; x0 = 0 at 0 V
 
     # ------------------------------------------------------------------------------------------
@@ -146,6 +147,17 @@ class TimeDomainModel:
         p[K.P_CS] = stage_damping_n_s_per_m(st)
         p[K.P_FF] = st.stage_friction_n
         p[K.P_VF] = st.friction_smoothing_um_per_s * 1e-6
+        p[K.P_FST] = st.stage_stiction_n
+        p[K.P_IVST] = 1.0 / (st.stribeck_velocity_um_per_s * 1e-6)
+        # the output mode: m_r = μ·M on k_r = m_r·ω_r² and c_r = 2ζ_r·m_r·ω_r (μ = 0: none)
+        m_r = st.output_mode_mass_ratio * st.stage_mass_kg
+        w_r = 2.0 * math.pi * st.output_mode_frequency_hz
+        p[K.P_MR] = m_r
+        p[K.P_KR] = m_r * w_r * w_r
+        p[K.P_CR] = 2.0 * st.output_mode_damping_ratio * m_r * w_r
+        # the stack's creep: G of the stroke through a lag of τ, a = 1 − e^(−dt/τ) per sub-step
+        p[K.P_GCR] = st.pzt_creep_fraction
+        p[K.P_ACR] = 1.0 - math.exp(-dt / st.pzt_creep_time_s)
         p[K.P_LEVER] = st.lever_ratio
         a_sens = 1.0 - math.exp(-2.0 * math.pi * ch.sensor_bandwidth_hz * ts)
         tau_sens = 1.0 / (2.0 * math.pi * ch.sensor_bandwidth_hz)
@@ -163,6 +175,7 @@ class TimeDomainModel:
         # κ_s in N/µm^1.5 -> N/m^1.5: κ·(u_m·1e6)^1.5 = κ·1e9·u_m^1.5.
         p[K.P_KS] = op.coefficients.ks_n_per_um1p5 * 1e9
         p[K.P_KC] = contact_stiffness_n_per_um(self.stage) * 1e6
+        p[K.P_NC] = self.stage.contact_exponent  # the contact law's exponent (1: linear)
         p[K.P_BASE] = op.base_um * 1e-6
         p[K.P_XREF] = op.stage_um * 1e-6
         p[K.P_UPREF] = op.pzt_end_um * 1e-6

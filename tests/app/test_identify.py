@@ -95,6 +95,8 @@ def test_identify_on_the_model_itself_recovers_its_parameters(
         assert r["residual_over_noise"] < 1.4, r
     assert d["cross_validation"]["method"] == "held-out records"
     assert not [n for n in d["notes"] if n.startswith("WARNING")], d["notes"]
+    # the model describes its own records: no structure is tried, none added
+    assert d["structure"] == [] and not [n for n in d["notes"] if n.startswith("structure")]
     assert d["fit_s"] < 60
     # the file: loadable as a stage file, says which records it was identified from
     st = load_stage_params(out)
@@ -379,3 +381,77 @@ def test_the_band_limited_fit_on_the_model_itself(model_runs: dict[str, Path]) -
         ring.preload_fit_n)
     assert float(np.sqrt(np.mean(full ** 2))) > 3.0
     assert float(np.sqrt(np.mean(inband ** 2))) < 1.4
+
+
+HERTZ_CHARACTERISE = """
+[protocol]
+kind = "campaign"
+name = "characterise-hertz"
+stop_on_failure = true
+
+[run]
+on_separation = "warn"
+criterion = "warn"
+
+[[protocol.items]]
+kind = "set_offset"
+offset_mm = 0.0
+""" + "".join(f"""
+[[protocol.items]]
+kind = "set_preload"
+preload_n = {pre}
+
+[[protocol.items]]
+kind = "staircase"
+name = "{name}"
+sample_rate_hz = 20000.0
+v_start_v = 0.0
+v_max_v = 100.0
+step_v = 20.0
+dwell_s = 0.03
+step_ramp_s = 0.005
+""" for pre, name in ((2.0, "staircase-2N"), (10.0, "staircase-10N"), (5.0, "holdout-5N")))
+
+
+def test_a_hertz_contact_is_given_its_structure_and_then_predicts_the_held_out_run(
+        tmp_path: Path) -> None:
+    """A plant whose contact is Hertz-like (the contact_exponent variant: its own kernel):
+    the default structure does not describe its records (reduced χ² far above 2); the
+    contact-exponent structure is tried, kept, and predicts a staircase at a preload it did not
+    fit better than the starting stage does; n lands near the plant's 1.5."""
+    exp = tmp_path / "hertz.toml"
+    exp.write_text(HERTZ_CHARACTERISE)
+    out = tmp_path / "runs"
+    assert main(["run", str(exp), "--sim", "--out", str(out),
+                 "--set", 'sim.variant="contact_exponent"']) == 0
+    files = {p.name.split("_", 1)[1].removesuffix(".h5"): p for p in out.glob("*.h5")}
+    stage, chain = load_model_params()
+    fit = [ident.load_record(files[k], chain) for k in ("staircase-2N", "staircase-10N")]
+    hold = [ident.load_record(files["holdout-5N"], chain)]
+    got = ident.identify(fit, stage, chain, holdout=hold, structures=("contact_exponent",))
+    assert got.structure == ["contact_exponent"], got.notes
+    # the default structure's fit, as the note reports it: far above the noise floor
+    note = next(n for n in got.notes if n.startswith("structure: contact_exponent added"))
+    base_chi2 = float(note.split("reduced chi2 ")[1].split(" ")[0])
+    assert base_chi2 > ident.STRUCTURE_CHI2 and "tried contact_exponent" in note
+    assert got.reduced_chi2 <= ident.STRUCTURE_GAIN * base_chi2
+    n = next(f for f in got.fitted if f.name == "contact_exponent")
+    assert 1.3 < n.value < 1.7 and n.std_error > 0
+    assert got.stage.contact_exponent == n.value
+    # the held-out staircase at a preload it did not fit: better than the starting stage
+    cv = got.cross_validation[0]
+    assert cv.residual_um_rms < 0.5 * cv.start_residual_um_rms
+    # the structure reaches the stage file, read back by the model
+    text = ident.render_identified_toml(got, "test")
+    assert tomllib.loads(text)["identification"]["structure"] == ["contact_exponent"]
+    assert tomllib.loads(text)["stage"]["contact_exponent"] == pytest.approx(n.value)
+
+
+def test_an_unknown_structure_is_refused_in_one_line(model_runs: dict[str, Path], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["identify", *_fit_args(model_runs), "--out", str(tmp_path / "x.toml"),
+                 "--structure", "second_mode_x"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--structure 'second_mode_x' is not a structure" in err and "contact_exponent" in err
+    assert len(err.splitlines()) == 1
+    assert not (tmp_path / "x.toml").exists()
