@@ -81,6 +81,7 @@ FITTABLE = (
     "contact_exponent",
     "stage_stiction_n",
     "stribeck_velocity_um_per_s",
+    "stribeck_shape",
     "output_mode_mass_ratio",
     "output_mode_frequency_hz",
     "output_mode_damping_ratio",
@@ -93,6 +94,7 @@ FITTABLE = (
 NOT_FITTED_BY_DEFAULT = ("contact_damping_s_per_m", "hardening_coefficient",
                          "preload_path_hertz_n_per_um1p5", "stage_friction_n",
                          "contact_exponent", "stage_stiction_n", "stribeck_velocity_um_per_s",
+                         "stribeck_shape",
                          "output_mode_mass_ratio", "output_mode_frequency_hz",
                          "output_mode_damping_ratio", "pzt_creep_fraction", "pzt_creep_time_s")
 DEFAULT_PARAMS = tuple(p for p in FITTABLE if p not in NOT_FITTED_BY_DEFAULT)
@@ -102,7 +104,7 @@ UNITS = {
     "stage_damping_ratio": "1", "mount_damping_ratio": "1", "hysteresis_fraction": "1",
     "contact_damping_s_per_m": "s/m", "hardening_coefficient": "N/um^2 per (N/um)^n",
     "preload_path_hertz_n_per_um1p5": "N/um^1.5", "stage_friction_n": "N", "stage_mass_kg": "kg", "contact_exponent": "1",
-    "stage_stiction_n": "N", "stribeck_velocity_um_per_s": "um/s",
+    "stage_stiction_n": "N", "stribeck_velocity_um_per_s": "um/s", "stribeck_shape": "1",
     "output_mode_mass_ratio": "1", "output_mode_frequency_hz": "Hz",
     "output_mode_damping_ratio": "1", "pzt_creep_fraction": "1", "pzt_creep_time_s": "s",
 }
@@ -153,7 +155,7 @@ STRUCTURES: dict[str, dict[str, float | None]] = {
     "contact_exponent": {"contact_exponent": 2.0},
     "coulomb_friction": {"stage_friction_n": None},
     "stribeck_friction": {"stage_friction_n": None, "stage_stiction_n": 0.1,
-                          "stribeck_velocity_um_per_s": 100.0},
+                          "stribeck_velocity_um_per_s": 100.0, "stribeck_shape": 1.0},
 }
 #: A fit whose reduced χ² is above this tries each structure in STRUCTURES (the records hold
 #: more than the sensor's noise about the model: SECOND_START_CHI2's test).
@@ -507,6 +509,8 @@ def _specs(names: tuple[str, ...], stage: Any, k1_node: int) -> list[_Spec]:
             out.append(_Spec(name, False, 0.0, 5.0))  # StageParams' range
         elif name == "stribeck_velocity_um_per_s":
             out.append(_Spec(name, True, math.log(1.0), math.log(1e5)))
+        elif name == "stribeck_shape":
+            out.append(_Spec(name, True, math.log(0.25), math.log(4.0)))
         elif name == "output_mode_mass_ratio":
             out.append(_Spec(name, True, math.log(1e-3), math.log(1.0)))
         elif name == "output_mode_frequency_hz":

@@ -141,6 +141,7 @@ class BankDetector:
             mp[B.M_VF] = p[MK.P_VF]
             mp[B.M_FST] = p[MK.P_FST]
             mp[B.M_IVST] = p[MK.P_IVST]
+            mp[B.M_SST] = p[MK.P_SST]
             mp[B.M_MODE_DT_M] = dt / p[MK.P_MR] if p[MK.P_MR] > 0.0 else 0.0
             mp[B.M_KR] = p[MK.P_KR]
             mp[B.M_CR] = p[MK.P_CR]

@@ -42,7 +42,8 @@ M_NC = 20  # the contact law's exponent (1: linear)
 M_FST, M_IVST = 21, 22  # the friction's stiction excess, N; 1/(Stribeck velocity), s/m
 # the output mode: dt/m_r (0: no mode), its spring k_r (N/m) and damper c_r (N·s/m)
 M_MODE_DT_M, M_KR, M_CR = 23, 24, 25
-N_MP = 26
+M_SST = 26  # the Stribeck curve's shape exponent
+N_MP = 27
 # Member state (per row of the (n_members, N_MS) array)
 Q_UB, Q_VB, Q_US, Q_VS, Q_Y, Q_XPREV, Q_FC, Q_OFFSET, Q_SEP_SINCE, Q_LL, Q_ACTIVE = (
     0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
@@ -104,7 +105,7 @@ def _member_step(x0: float, mps: np.ndarray, qs: np.ndarray, j: int, a_s: float,
             x0, dx0, u_b, v_b, u_s, v_s, dt, mps[j, M_KH], mps[j, M_MBDT], mps[j, M_INVB],
             mps[j, M_KC], mps[j, M_ALPHA], mps[j, M_NC], mps[j, M_MSDT], mps[j, M_CS],
             mps[j, M_K1], mps[j, M_K2], mps[j, M_KS], mps[j, M_FF], mps[j, M_VF],
-            mps[j, M_FST], mps[j, M_IVST], mps[j, M_BASE], f_r, False)
+            mps[j, M_FST], mps[j, M_IVST], mps[j, M_SST], mps[j, M_BASE], f_r, False)
         if mode_on:
             v_r -= f_r * dt_m
             u_r += v_r * dt

@@ -155,7 +155,8 @@ R_M, R_CS, R_K1, R_K2, R_KS, R_FF, R_VF, R_BASE, R_LEVER, R_XREF, R_ASENS, R_BSE
 R_GAP_SHADOW = 22  # not the model's: 1 when the gap observer's PZT is the shadow PZT (detector)
 R_NC = 23  # the contact law's exponent (1: linear)
 R_FST, R_IVST = 24, 25  # the friction's stiction excess, N; 1/(Stribeck velocity), s/m
-N_RPAR = 26
+R_SST = 26  # the Stribeck curve's shape exponent
+N_RPAR = 27
 # Q_UB, Q_VB: the base behind the stack (its end is at u_b + x0); Q_US, Q_VS: the stage.
 Q_UB, Q_VB, Q_US, Q_VS, Q_Y, Q_XPREV = range(6)
 N_RSTATE = 6
@@ -192,22 +193,22 @@ def reference_step(v_amp: float, p: np.ndarray, q: np.ndarray, z: np.ndarray, r:
     ms_dt = p[R_M] / dt
     cs, k1, k2, ks = p[R_CS], p[R_K1], p[R_K2], p[R_KS]
     ff, vf, base = p[R_FF], p[R_VF], p[R_BASE]
-    fst, ivst = p[R_FST], p[R_IVST]
+    fst, ivst, sst = p[R_FST], p[R_IVST], p[R_SST]
     for _ in range(n_sub):
         # Shadow base, free of the stage (contact stiffness 0; its stage result is unused).
         sub, svb, _, _, _ = contact_substep(x0, 0.0, q[Q_SUP], q[Q_SVP], 0.0, 0.0, dt, kh,
                                             mb_dt, inv_b, 0.0, alpha, n_exp, ms_dt, cs, k1, k2,
-                                            ks, ff, vf, fst, ivst, base, 0.0, False)
+                                            ks, ff, vf, fst, ivst, sst, base, 0.0, False)
         q[Q_SUP] = sub
         q[Q_SVP] = svb
         if free_pzt:
             u_b, v_b, _, _, _ = contact_substep(x0, 0.0, u_b, v_b, 0.0, 0.0, dt, kh, mb_dt, inv_b,
                                                 0.0, alpha, n_exp, ms_dt, cs, k1, k2, ks, ff, vf,
-                                                fst, ivst, base, 0.0, False)
+                                                fst, ivst, sst, base, 0.0, False)
             continue
         u_b, v_b, u_s, v_s, _ = contact_substep(x0, dx0, u_b, v_b, u_s, v_s, dt, kh, mb_dt,
                                                 inv_b, kc, alpha, n_exp, ms_dt, cs, k1, k2, ks,
-                                                ff, vf, fst, ivst, base, 0.0, True)
+                                                ff, vf, fst, ivst, sst, base, 0.0, True)
     q[Q_UB], q[Q_VB], q[Q_US], q[Q_VS] = u_b, v_b, u_s, v_s
     q[Q_X0] = x0
     x_out = p[R_LEVER] * (u_s - p[R_XREF]) * 1e6

@@ -30,7 +30,7 @@ _FROM_MODEL = {
     "P_DT": K.R_DT, "P_NSUB": K.R_NSUB, "P_D": K.R_D, "P_LIN": K.R_LIN, "P_HREF": K.R_HREF,
     "P_KH": K.R_KH, "P_MB": K.R_MB, "P_CH": K.R_CH, "P_KC": K.R_KC, "P_NC": K.R_NC, "P_ALPHA": K.R_ALPHA,
     "P_M": K.R_M, "P_CS": K.R_CS, "P_K1": K.R_K1, "P_K2": K.R_K2, "P_KS": K.R_KS,
-    "P_FF": K.R_FF, "P_VF": K.R_VF, "P_FST": K.R_FST, "P_IVST": K.R_IVST, "P_BASE": K.R_BASE, "P_LEVER": K.R_LEVER,
+    "P_FF": K.R_FF, "P_VF": K.R_VF, "P_FST": K.R_FST, "P_IVST": K.R_IVST, "P_SST": K.R_SST, "P_BASE": K.R_BASE, "P_LEVER": K.R_LEVER,
     "P_XREF": K.R_XREF, "P_ASENS": K.R_ASENS, "P_BSENS": K.R_BSENS,
 }
 _STATE_FROM_MODEL = {"S_UB": K.Q_UB, "S_VB": K.Q_VB, "S_US": K.Q_US, "S_VS": K.Q_VS,

@@ -90,6 +90,7 @@ from sim_device.model.layout import (  # noqa: F401  (re-exported: the kernel's 
     P_NSUB,
     P_SIGMA,
     P_SLEW,
+    P_SST,
     P_TS,
     P_UPREF,
     P_VF,
@@ -155,7 +156,7 @@ def pi_free_stroke(v_amp: float, z: np.ndarray, r: np.ndarray, w: np.ndarray, li
 def contact_substep(x0: float, dx0: float, u_b: float, v_b: float, u_s: float, v_s: float,
                     dt: float, kh: float, mb_dt: float, inv_b: float, kc: float, alpha: float,
                     n_exp: float, ms_dt: float, cs: float, k1: float, k2: float, ks: float,
-                    ff: float, vf: float, fst: float, ivst: float, base: float,
+                    ff: float, vf: float, fst: float, ivst: float, sst: float, base: float,
                     f_ext: float, held: bool) -> tuple[float, float, float, float, float]:
     """One sub-step dt of the base and the stage; returns (u_b, v_b, u_s, v_s, F_c).
 
@@ -173,7 +174,7 @@ def contact_substep(x0: float, dx0: float, u_b: float, v_b: float, u_s: float, v
     # (friction's magnitude at the step's start velocity: Stribeck's curve, F_f when fst = 0)
     # (f_ext: a force from outside the chain on the stage, the output mode's F_r, or 0)
     v_s = _damped_velocity(v_s, fc - _spring(u_s, k1, k2, ks) + f_ext, ms_dt, cs,
-                           _friction_magnitude(v_s, ff, fst, ivst), vf)
+                           _friction_magnitude(v_s, ff, fst, ivst, sst), vf)
     u_b += v_b * dt
     u_s += v_s * dt
     return u_b, v_b, u_s, v_s, fc
@@ -223,6 +224,7 @@ def step_block(
     vf = p[P_VF]
     fst = p[P_FST]
     ivst = p[P_IVST]
+    sst = p[P_SST]
     # the output mode (a mass on a spring and damper to the stage that the sensor looks at)
     mode_on = p[P_MR] > 0.0
     k_r = p[P_KR]
@@ -283,7 +285,7 @@ def step_block(
             f_r = _mode_force(u_s, v_s, u_r, v_r, k_r, c_r) if mode_on else 0.0
             u_b, v_b, u_s, v_s, fc = contact_substep(
                 x0, (x0 - x0_prev) * inv_dt, u_b, v_b, u_s, v_s, dt, kh, mb_dt, inv_b, kc, alpha,
-                n_exp, ms_dt, cs, k1, k2, ks, ff, vf, fst, ivst, base, f_r, False)
+                n_exp, ms_dt, cs, k1, k2, ks, ff, vf, fst, ivst, sst, base, f_r, False)
             if mode_on:
                 v_r -= f_r * inv_mr_dt
                 u_r += v_r * dt

@@ -101,15 +101,19 @@ def contact_tangent(force: float, k: float, n_exp: float, f_ref: float) -> float
     return n_exp * k * (max(force, 0.0) / f_ref) ** ((n_exp - 1.0) / n_exp)
 
 
-def friction_magnitude_n(v: float, ff: float, f_st: float, inv_v_st: float) -> float:
+def friction_magnitude_n(v: float, ff: float, f_st: float, inv_v_st: float,
+                         shape: float) -> float:
     """The magnitude of the stage's sliding friction at velocity v, N.
 
-    F(v) = F_f + F_st/(1 + (v/v_St)²): the Coulomb level F_f plus a stiction excess F_st that
-    fades above the Stribeck velocity v_St (a Lorentzian Stribeck curve, Hess–Soom's form;
-    inv_v_st = 1/v_St). F_st = 0 is the smoothed Coulomb law's F_f exactly.
+    F(v) = F_f + F_st·exp(−|v/v_St|^δ): the Coulomb level F_f plus a stiction excess F_st that
+    fades above the Stribeck velocity v_St (the generalised exponential Stribeck curve,
+    Armstrong-Hélouvry's; δ = `shape`, 2 Gaussian, 1 exponential; inv_v_st = 1/v_St).
+    F_st = 0 is the smoothed Coulomb law's F_f exactly.
     """
-    x = v * inv_v_st
-    return ff + f_st / (1.0 + x * x)
+    if f_st == 0.0:
+        return ff
+    x = abs(v) * inv_v_st
+    return ff + f_st * np.exp(-(x ** shape))
 
 
 def crept_stroke(x0: float, c: float, g: float, a: float) -> tuple[float, float]:

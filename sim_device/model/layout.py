@@ -16,14 +16,16 @@ P_LEVER, P_XREF, P_UPREF, P_ASENS, P_CAP, P_TS, P_MODE, P_HREF = 22, 23, 24, 25,
 P_KS, P_BSENS, P_SIGMA = 30, 31, 32
 # P_NC: the contact law's exponent n (1: linear; laws.contact_force_n)
 P_NC = 33
-# P_FST, P_IVST: the friction's stiction excess (N) and 1/(its Stribeck velocity) (s/m)
+# P_FST, P_IVST: the friction's stiction excess (N) and 1/(its Stribeck velocity) (s/m); P_SST:
+# the Stribeck curve's shape exponent δ (P_* indices are in the order they were added)
 P_FST, P_IVST = 34, 35
 # P_MR, P_KR, P_CR: the output mode's mass (kg; 0: no mode), spring (N/m) and damper (N·s/m)
 P_MR, P_KR, P_CR = 36, 37, 38
 # P_GCR, P_ACR: the stack's creep, its fraction G (0: none) and per-sub-step filter coefficient
 # a = 1 − e^(−dt/τ)
 P_GCR, P_ACR = 39, 40
-N_PARAMS = 41
+P_SST = 41
+N_PARAMS = 42
 #: The contact law's reference force, N (params.CONTACT_REFERENCE_FORCE_N: this module imports
 #: nothing; a test checks the two agree).
 CONTACT_REFERENCE_FORCE_N = 5.0

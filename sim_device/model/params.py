@@ -158,7 +158,7 @@ class StageParams(BaseModel):
     stage_stiction_n: float = Field(
         default=0.0, ge=0.0, le=5.0,
         description="Stiction: the friction's excess over stage_friction_n at rest, fading above "
-        "the Stribeck velocity, F(v) = F_f + F_st/(1 + (v/v_St)²) (0: the Coulomb law, the "
+        "the Stribeck velocity, F(v) = F_f + F_st·exp(−|v/v_St|^δ) (0: the Coulomb law, the "
         "calibrated model). Identified from records when the Coulomb law does not describe "
         "them (docs/identification.md).",
     )
@@ -166,6 +166,11 @@ class StageParams(BaseModel):
         default=100.0, gt=0.0, le=1e6,
         description="Stribeck velocity v_St of the stiction's fade, interface µm/s (no effect "
         "with stage_stiction_n = 0).",
+    )
+    stribeck_shape: float = Field(
+        default=1.0, ge=0.25, le=4.0,
+        description="Shape exponent δ of the Stribeck curve exp(−|v/v_St|^δ) (1: exponential, "
+        "2: Gaussian; no effect with stage_stiction_n = 0).",
     )
     assembly_clearance_um: float = Field(
         default=0.3, ge=0.0, le=10.0,

@@ -149,6 +149,7 @@ class TimeDomainModel:
         p[K.P_VF] = st.friction_smoothing_um_per_s * 1e-6
         p[K.P_FST] = st.stage_stiction_n
         p[K.P_IVST] = 1.0 / (st.stribeck_velocity_um_per_s * 1e-6)
+        p[K.P_SST] = st.stribeck_shape
         # the output mode: m_r = μ·M on k_r = m_r·ω_r² and c_r = 2ζ_r·m_r·ω_r (μ = 0: none)
         m_r = st.output_mode_mass_ratio * st.stage_mass_kg
         w_r = 2.0 * math.pi * st.output_mode_frequency_hz

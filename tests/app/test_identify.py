@@ -455,3 +455,21 @@ def test_an_unknown_structure_is_refused_in_one_line(model_runs: dict[str, Path]
     assert "--structure 'second_mode_x' is not a structure" in err and "contact_exponent" in err
     assert len(err.splitlines()) == 1
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_an_output_modes_start_is_where_the_residual_rings(tmp_path: Path) -> None:
+    """residual_peak_hz: on a plant with a resonator under its target (the second_mode variant,
+    1500 Hz alone, its own kernel) the model's residual peaks at the resonator's ring, which is
+    where the output_mode structure's fit starts."""
+    from types import SimpleNamespace
+
+    exp = tmp_path / "steps.toml"
+    exp.write_text(HERTZ_CHARACTERISE)
+    stage, chain = load_model_params()
+    out = tmp_path / "runs"
+    assert main(["run", str(exp), "--sim", "--out", str(out),
+                 "--set", 'sim.variant="second_mode"']) == 0
+    recs = [ident.load_record(p, chain) for p in sorted(out.glob("*staircase-10N.h5"))]
+    result = SimpleNamespace(stage=stage, chain=chain, records=[])  # the stage file's fit
+    peak = ident.residual_peak_hz(result, recs)  # type: ignore[arg-type]
+    assert peak is not None and 1400.0 < peak < 1800.0, peak

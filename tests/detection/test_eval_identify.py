@@ -99,6 +99,12 @@ def test_identify_options_are_refused_without_identify(capsys: pytest.CaptureFix
     assert "--identify-band-hz: only with --identify" in capsys.readouterr().err
     assert main(["eval-detector", "--identify", "--identify-band-hz", "100", "--limit", "1"]) == 2
     assert "--identify-band-hz 100: Value of 100 Hz is not in range" in capsys.readouterr().err
+    assert main(["eval-detector", "--identify-structure", "none", "--limit", "1"]) == 2
+    assert "--identify-structure: only with --identify" in capsys.readouterr().err
+    assert main(["eval-detector", "--identify", "--identify-structure", "bracket",
+                 "--limit", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--identify-structure 'bracket' is not a structure" in err and "output_mode" in err
     assert main(["eval-detector", "--detector-set", "nosuch=1", "--limit", "1"]) == 2
     assert "--detector-set: nosuch: not a DetectorConfig field" in capsys.readouterr().err
     assert main(["eval-detector", "--detector-set", "bank_observer_tau_s=-1", "--limit", "1"]) == 2

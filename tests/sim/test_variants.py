@@ -256,6 +256,22 @@ def test_the_model_given_creep_computes_what_the_one_decade_creep_variant_does()
         V.static_output_um(model, 0.0, 10.0, hold_s=1.0), abs=2e-3)
 
 
+def test_the_model_given_stiction_computes_what_the_stribeck_variant_does() -> None:
+    """StageParams.stage_stiction_n etc.: the model's generalised Stribeck curve at the
+    variant's Gaussian shape follows the variant's kernel (its own code)."""
+    cfg = FrictionLawConfig()  # Stribeck: 0.05 N sliding, 0.15 N breakaway, 200 µm/s
+    sticky = STAGE.model_copy(update={
+        "stage_friction_n": cfg.coulomb_n, "stage_stiction_n": cfg.static_n - cfg.coulomb_n,
+        "stribeck_velocity_um_per_s": cfg.stribeck_um_per_s, "stribeck_shape": 2.0})
+    drive = square_drive()
+    for preload in (0.5, 10.0):
+        ref = V.FrictionLaw(STAGE, CHAIN, FS, 0.0, preload, 3, params=cfg).advance(drive)
+        mine = TimeDomainModel(sticky, CHAIN, FS, 0.0, preload, 3).advance(drive)
+        plain = model(FS, 0.0, preload, 3).advance(drive)
+        assert np.abs(plain.sensor_um - ref.sensor_um).max() > 0.05  # the law shows
+        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
+
+
 def test_sensor_drift_and_hum_are_added_to_the_reading_only() -> None:
     drive = square_drive(10_000, 2.0)
     ref = model(FS, 0.0, 10.0, 5).advance(drive)
