@@ -141,10 +141,10 @@ CHOICE_REL_UNCERTAINTY = {
 }
 #: Structure the model can be given when its default one does not describe the records: each
 #: name, the parameters it adds to the fit and where each starts (None: the starting stage
-#: file's value; docs/identification.md). A power-law contact starts at n = 2, above Hertz's
-#: 1.5: from the linear law's n = 1 (the bound) the fit slides into a valley where the preloads
-#: absorb the law (measured: n 1.09, reduced χ² 163 on a Hertz plant; from 2, n 1.43 and χ²
-#: 3.8). Friction: the Coulomb level alone, or with stiction fading above a Stribeck velocity.
+#: file's value; docs/identification.md, "Structure", where the starts were measured). A
+#: power-law contact starts at n = 2, above Hertz's 1.5: from the linear law's n = 1 (the
+#: bound) the fit of a Hertz plant slides into a valley where the preloads absorb the law.
+#: Friction: the Coulomb level alone, or with stiction fading above a Stribeck velocity.
 #: An output mode: its frequency starts where the default fit's residual peaks above the
 #: model's modes (NaN here: residual_peak_hz), its mass at a few per cent of the stage's.
 #: The stack's creep: a few per cent of the stroke through a lag of 0.1 s (records last 1–5 s).
@@ -1200,8 +1200,13 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                 continue
             extra["output_mode_frequency_hz"] = peak
         start = type(stage).model_validate({**stage.model_dump(), **extra})
-        res = _identify_one(records, start, chain, (*params, *extra), holdout, max_nfev, loo,
-                            band_hz, origin=stage)
+        try:
+            res = _identify_one(records, start, chain, (*params, *extra), holdout, max_nfev,
+                                loo, band_hz, origin=stage)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            # a structure that cannot be fitted is not kept; the default fit stands
+            tried.append(f"{name} (not fitted: {str(exc).splitlines()[0]})")
+            continue
         tried.append(f"{name} {res.reduced_chi2:.3g}")
         if res.reduced_chi2 < best.reduced_chi2:
             best, best_name = res, name

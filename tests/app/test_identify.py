@@ -473,3 +473,27 @@ def test_an_output_modes_start_is_where_the_residual_rings(tmp_path: Path) -> No
     result = SimpleNamespace(stage=stage, chain=chain, records=[])  # the stage file's fit
     peak = ident.residual_peak_hz(result, recs)  # type: ignore[arg-type]
     assert peak is not None and 1400.0 < peak < 1800.0, peak
+
+
+def test_a_structure_that_cannot_be_fitted_leaves_the_default_fit(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A structure's fit that fails (a parameter the optimizer drove out of its model's range,
+    a singular system) is reported and skipped: the default fit, already done, is kept."""
+    from types import SimpleNamespace
+
+    stage, chain = load_model_params()
+    base = SimpleNamespace(reduced_chi2=40.0, notes=["fitted"], structure=[])
+    calls = []
+
+    def fake_one(records, start, ch, params, *rest, origin=None):  # type: ignore[no-untyped-def]
+        calls.append(tuple(params))
+        if origin is None:
+            return base
+        raise ValueError("contact_exponent: Input should be less than or equal to 3\nmore")
+
+    monkeypatch.setattr(ident, "_identify_one", fake_one)
+    got = ident.identify([object()], stage, chain, structures=("contact_exponent",))  # type: ignore[list-item]
+    assert got is base and got.structure == []
+    assert calls[1][-1] == "contact_exponent"
+    assert got.notes[-1].startswith("structure: default kept (reduced chi2 40 with the default")
+    assert "contact_exponent (not fitted: contact_exponent: Input should be" in got.notes[-1]
