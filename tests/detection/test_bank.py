@@ -85,6 +85,36 @@ def test_a_member_at_the_true_preload_is_the_model_itself(factory) -> None:  # t
     np.testing.assert_allclose(predicted, out.sensor_um, rtol=0, atol=1e-9)
 
 
+def test_a_member_with_the_structure_terms_is_the_model_with_them(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # The same with a stage file that has every structure term identification can add (a
+    # power-law contact, stiction, an output mode, creep: docs/model.md): the members step the
+    # model's own kernel functions with them, so the member at the true preload is still the
+    # model's sensor output.
+    from app.identify import render_params_toml
+    from sim_device.model.params import load_model_params
+
+    stage, chain = load_model_params()
+    rich = stage.model_copy(update={
+        "contact_exponent": 1.4, "stage_stiction_n": 0.05, "stribeck_velocity_um_per_s": 150.0,
+        "stribeck_shape": 1.5, "output_mode_mass_ratio": 0.04, "output_mode_frequency_hz": 1400.0,
+        "output_mode_damping_ratio": 0.03, "pzt_creep_fraction": 0.03, "pzt_creep_time_s": 0.02})
+    path = tmp_path / "rich.toml"
+    path.write_text(render_params_toml(rich, chain, "every structure term on"))
+    case = Case("square", 100.0, 20.0, 20.0, 0.35, 7.0, 0.0, 3, 1, "t")
+    ao, _, _, contact, out = _stream(case, model_plant_factory(str(path)))
+    assert not contact.all()
+    plain = _stream(case, model_plant_factory())[4]
+    assert np.abs(plain.sensor_um - out.sensor_um).max() > 0.5  # the terms show
+    det = make_detector(FS, _context(case, 0.35), DetectorConfig(
+        bank_span=1.01, bank_step=0.5, bank_observer_tau_s=0.0, stage_path=str(path)))
+    assert isinstance(det, BankDetector) and det.member_preloads_n.tolist()[1] == 0.35
+    det.keep_trace = True
+    det.feed(0, ao, out.sensor_um, out.amplifier_v)
+    trace = np.concatenate(det.trace)
+    assert np.all(trace[:, 3] == 1)
+    np.testing.assert_allclose(trace[:, 1], out.sensor_um, rtol=0, atol=1e-9)
+
+
 def test_fits_the_preload_from_a_wrong_estimate(factory) -> None:  # type: ignore[no-untyped-def]
     # a 100 Hz, 0–40 V square at 1.5× its threshold: contact throughout
     true_n = 1.5 * _threshold_n(factory, "square", 100.0, 20.0, 20.0, 0.0, 6)
