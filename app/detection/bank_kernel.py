@@ -3,11 +3,15 @@
 Each member is the calibrated two-body model (sim_device.model) at one preload of a ladder around
 the estimate, driven by the MEASURED amplifier voltage. The equations are not copied: the
 hysteresis and the contact sub-step are the model kernel's own functions (`pi_free_stroke`,
-`contact_substep`), inlined here. Per member step (d raw samples boxcar-averaged into one):
+`contact_substep`, and the structure terms' laws: `_crept_stroke`, `_mode_force`), inlined
+here; a stage file with structure (docs/model.md: creep, an output mode, a power-law contact,
+stiction) is stepped with it. Per member step (d raw samples boxcar-averaged into one):
 
-    x0 = d_eff·(w_0·V̄ + Σ w_i·play_{r_i}(V̄) − H_ref)          (one hysteresis, shared)
-    (u_b, v_b, u_s, v_s, F_c) ← n_sub × contact_substep(x0, …)    (base, stage; unilateral)
-    x = lever·(u_s − x_ref)·1e6 + c_j;  y += (x_prev − y)·a + (x − x_prev)·b   (sensor filter)
+    x0 = d_eff·(w_0·V̄ + Σ w_i·play_{r_i}(V̄) − H_ref)          (one hysteresis, shared;
+                                                                 then the creep lag, shared)
+    (u_b, v_b, u_s, v_s, F_c) ← n_sub × contact_substep(x0, …)    (base, stage; unilateral;
+                                                                 the output mode u_r with it)
+    x = lever·(u_r or u_s − x_ref)·1e6 + c_j;  y += (x_prev − y)·a + (x − x_prev)·b  (sensor)
     ŷ = y − (y − y_prev)·(d − 1)/(2d)                             (mean over the d raw samples)
     e_j = ȳ − ŷ;  L_j ← L0_j + λ·(L_j − L0_j) − e_j²/(2σ²τ)       (log-likelihood, forgetting
                                                                  towards the prior L0_j; τ the
