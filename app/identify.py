@@ -40,7 +40,10 @@ Time-domain least squares on the recorded signals (docs/identification.md):
   hardening from its law k2 = γ·(k1(Δy) − k1(0))^n;
 - cross-validation: each held-out record is predicted by the identified stage (its preload at
   the torque tool's estimate refined by the same prior-weighted fit of the preload alone, the
-  model parameters frozen), or, without one, leave-one-record-out refits (capped).
+  model parameters frozen), or, without one, leave-one-record-out refits (capped);
+- structure: when the default structure's reduced χ² is above STRUCTURE_CHI2, each of
+  STRUCTURES (a power-law contact, friction by Coulomb or Stribeck, an output mode, creep:
+  docs/model.md) is fitted in turn and the best kept if it halves the χ² (identify).
 
 Only reads records (never writes them). Errors are IdentifyError with one line naming the file,
 the value and what is allowed.
