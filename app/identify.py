@@ -1205,7 +1205,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
         start = type(stage).model_validate({**stage.model_dump(), **extra})
         try:
             res = _identify_one(records, start, chain, (*params, *extra), holdout, max_nfev,
-                                loo, band_hz, origin=stage)
+                                loo, band_hz, origin=stage, start_residuals=[
+                                    r.start_residual_um_rms for r in base.cross_validation])
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             # a structure that cannot be fitted is not kept; the default fit stands
             tried.append(f"{name} (not fitted: {str(exc).splitlines()[0]})")
@@ -1226,12 +1227,15 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
 
 def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple[str, ...],
                   holdout: list[IdRecord] | None, max_nfev: int | None, loo: bool,
-                  band_hz: float | None, origin: Any = None) -> IdentificationResult:
+                  band_hz: float | None, origin: Any = None,
+                  start_residuals: list[float] | None = None) -> IdentificationResult:
     """One fit of `params` to the records; standard errors; cross-validation (holdout, else LOO).
 
     origin: the stage file the identification started from when `stage` is it with a
     structure's start values (its values are the fitted ones' `start` and its held-out
     prediction the one the identified stage must beat); None: `stage` itself.
+    start_residuals: that held-out prediction when already made (the default structure's fit
+    made it: the same records, the same starting stage), one per held-out record.
 
     band_hz: the fit's band corner, Hz (DEFAULT_BAND_HZ: None, the whole band; BAND_HZ the
     one the method is designed at; None or 0: the whole band): the fitted residual
@@ -1404,10 +1408,11 @@ def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple
         # the same records predicted by the stage the fit started from: identification must
         # earn its place (a plant the model's structure cannot describe can be fitted into a
         # worse stage than the one it started from)
-        before = predict_records(origin if origin is not None else stage, chain, holdout,
-                                 k1_node=node)
-        for row, b in zip(cv, before, strict=True):
-            row.start_residual_um_rms = b.residual_um_rms
+        if start_residuals is None:
+            start_residuals = [b.residual_um_rms for b in predict_records(
+                origin if origin is not None else stage, chain, holdout, k1_node=node)]
+        for row, b_rms in zip(cv, start_residuals, strict=True):
+            row.start_residual_um_rms = b_rms
         worse = [r for r in cv if r.residual_um_rms > WORSE_FACTOR * r.start_residual_um_rms]
         if worse:
             notes.append("WARNING: the identified stage predicts " + ", ".join(

@@ -26,8 +26,10 @@ P_MR, P_KR, P_CR = 36, 37, 38
 P_GCR, P_ACR = 39, 40
 P_SST = 41
 N_PARAMS = 42
-#: The contact law's reference force, N (params.CONTACT_REFERENCE_FORCE_N: this module imports
-#: nothing; a test checks the two agree).
+#: The reference force F_r of a nonlinear contact law (StageParams.contact_exponent), N: where
+#: the law's secant stiffness is k_c (a choice of scale, the middle of the 0–10 N preloads the
+#: rig is run at, so that k_c and n are little correlated; with n = 1 it drops out). Its one
+#: copy: params.py re-exports it.
 CONTACT_REFERENCE_FORCE_N = 5.0
 # Rows of the output array `out` (float64, shape (6, n)); `contact` is a separate bool array.
 O_AMP, O_PZT, O_DISP, O_SENS, O_FORCE, O_CURRENT = 0, 1, 2, 3, 4, 5

@@ -32,6 +32,8 @@ from pydantic import (
     model_validator,
 )
 
+from sim_device.model.layout import CONTACT_REFERENCE_FORCE_N  # noqa: F401  (re-exported)
+
 #: The three offsets Δy at which the paper measured the stage (mm); the stiffness coefficients
 #: are given at these and interpolated monotonically in between.
 TESTED_OFFSETS_MM: tuple[float, float, float] = (0.0, 3.5, 7.0)
@@ -40,11 +42,6 @@ TESTED_OFFSETS_MM: tuple[float, float, float] = (0.0, 3.5, 7.0)
 OFFSET_MIN_MM = 0.0
 OFFSET_MAX_MM = 7.0
 
-
-#: The reference force F_r of a nonlinear contact law (StageParams.contact_exponent), N: where
-#: the law's secant stiffness is k_c (a choice of scale, the middle of the 0–10 N preloads the
-#: rig is run at, so that k_c and n are little correlated; with n = 1 it drops out).
-CONTACT_REFERENCE_FORCE_N = 5.0
 
 
 def default_stage_config_path() -> Path:

@@ -482,10 +482,12 @@ def test_a_structure_that_cannot_be_fitted_leaves_the_default_fit(
     from types import SimpleNamespace
 
     stage, chain = load_model_params()
-    base = SimpleNamespace(reduced_chi2=40.0, notes=["fitted"], structure=[])
+    base = SimpleNamespace(reduced_chi2=40.0, notes=["fitted"], structure=[],
+                           cross_validation=[])
     calls = []
 
-    def fake_one(records, start, ch, params, *rest, origin=None):  # type: ignore[no-untyped-def]
+    def fake_one(records, start, ch, params, *rest, origin=None,  # type: ignore[no-untyped-def]
+                 start_residuals=None):
         calls.append(tuple(params))
         if origin is None:
             return base

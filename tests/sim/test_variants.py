@@ -185,13 +185,28 @@ def test_a_hertz_contact_moves_the_static_output_as_its_own_statics_say() -> Non
     assert plant.contact_tangent_n_per_um(f_ref) == pytest.approx(kc, rel=1e-9)
 
 
+def _assert_the_model_follows(variant: type, params: object, stage: object) -> None:
+    """The model with a structure term (stage) against the variant plant of that physics
+    (its own kernel), at 0.5 and 10 N: the term shows (the plain model is off the variant by
+    more than 0.05 µm), and the model follows the variant to 1e-6 µm through impacts, run in
+    blocks of 777 samples (its state carries across them)."""
+    drive = square_drive()
+    for preload in (0.5, 10.0):
+        ref = variant(STAGE, CHAIN, FS, 0.0, preload, 3, params=params).advance(drive)
+        m = TimeDomainModel(stage, CHAIN, FS, 0.0, preload, 3)  # type: ignore[arg-type]
+        mine = type(ref).concatenate([m.advance(drive[i:i + 777])
+                                      for i in range(0, drive.shape[0], 777)])
+        plain = model(FS, 0.0, preload, 3).advance(drive)
+        assert np.abs(plain.sensor_um - ref.sensor_um).max() > 0.05  # the term shows
+        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
+        assert (mine.contact != ref.contact).sum() <= 2
+
+
 def test_the_model_given_the_variants_contact_law_computes_what_the_variant_does() -> None:
-    """StageParams.contact_exponent: the model's own power-law contact (k_c the secant at δ_0)
-    set to the Hertz variant's law follows the variant's kernel (its own code) through impacts."""
-    from sim_device.model import layout
+    """StageParams.contact_exponent: the model's own power-law contact (k_c the secant at F_r)
+    set to the Hertz variant's law follows the variant's kernel."""
     from sim_device.model.params import CONTACT_REFERENCE_FORCE_N as F_R
 
-    assert layout.CONTACT_REFERENCE_FORCE_N == F_R  # the kernel's copy of the choice
     params = ContactExponentConfig()
     kc = contact_stiffness_n_per_um(STAGE)
     n, f_ref = params.exponent, params.reference_force_n
@@ -201,14 +216,7 @@ def test_the_model_given_the_variants_contact_law_computes_what_the_variant_does
     hertz = STAGE.model_copy(update={"contact_exponent": n,
                                      "lever_input_stiffness_n_per_um": lever})
     assert contact_stiffness_n_per_um(hertz) == pytest.approx(kc_secant, rel=1e-12)
-    drive = square_drive()
-    for preload in (0.5, 10.0):
-        ref = V.ContactExponent(STAGE, CHAIN, FS, 0.0, preload, 3, params=params).advance(drive)
-        mine = TimeDomainModel(hertz, CHAIN, FS, 0.0, preload, 3).advance(drive)
-        linear = model(FS, 0.0, preload, 3).advance(drive)
-        assert np.abs(linear.sensor_um - ref.sensor_um).max() > 0.05  # the law shows
-        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
-        assert (mine.contact != ref.contact).sum() <= 2
+    _assert_the_model_follows(V.ContactExponent, params, hertz)
     # the statics and the modal analysis use the same law: its tangent at f_ref is the variant's
     m = modal.modal(hertz, CHAIN, 0.0, f_ref)
     assert m.contact_stiffness_n_per_um == pytest.approx(kc, rel=1e-6)
@@ -216,41 +224,24 @@ def test_the_model_given_the_variants_contact_law_computes_what_the_variant_does
 
 def test_the_model_given_an_output_mode_computes_what_the_second_mode_variant_does() -> None:
     """StageParams.output_mode_*: the model's own output mode set to the second_mode variant's
-    resonator follows the variant's kernel (its own code), the sensor on the mode's mass."""
+    resonator follows the variant's kernel, the sensor on the mode's mass."""
     from drivers.config import SecondModeConfig
 
     cfg = SecondModeConfig()
     moded = STAGE.model_copy(update={"output_mode_mass_ratio": cfg.mass_ratio,
                                      "output_mode_frequency_hz": cfg.frequency_hz,
                                      "output_mode_damping_ratio": cfg.damping_ratio})
-    drive = square_drive()
-    for preload in (0.5, 10.0):
-        ref = V.SecondMode(STAGE, CHAIN, FS, 0.0, preload, 3, params=cfg).advance(drive)
-        parts = [TimeDomainModel(moded, CHAIN, FS, 0.0, preload, 3)]
-        mine = type(ref).concatenate([parts[0].advance(drive[i:i + 777])
-                                      for i in range(0, drive.shape[0], 777)])
-        plain = model(FS, 0.0, preload, 3).advance(drive)
-        assert np.abs(plain.sensor_um - ref.sensor_um).max() > 0.05  # the mode shows
-        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
-        assert (mine.contact != ref.contact).sum() <= 2
+    _assert_the_model_follows(V.SecondMode, cfg, moded)
     with pytest.raises(ValueError, match="output_mode_mass_ratio 0.05"):
         V.SecondMode(moded, CHAIN, FS, 0.0, 0.5, 3)  # a variant starts from the plain model
 
 
 def test_the_model_given_creep_computes_what_the_one_decade_creep_variant_does() -> None:
     """StageParams.pzt_creep_*: the model's own creep lag set to a one-filter creep variant
-    (its own code) follows it; settled, the stroke is the model's without creep."""
+    follows it; settled, the stroke is the model's without creep."""
     cfg = CreepConfig(gain_per_decade=0.04, tau_min_s=0.02, decades=1)
     crept = STAGE.model_copy(update={"pzt_creep_fraction": 0.04, "pzt_creep_time_s": 0.02})
-    drive = square_drive()
-    for preload in (0.5, 10.0):
-        ref = V.Creep(STAGE, CHAIN, FS, 0.0, preload, 3, params=cfg).advance(drive)
-        m = TimeDomainModel(crept, CHAIN, FS, 0.0, preload, 3)
-        mine = type(ref).concatenate([m.advance(drive[i:i + 777])
-                                      for i in range(0, drive.shape[0], 777)])
-        plain = model(FS, 0.0, preload, 3).advance(drive)
-        assert np.abs(plain.sensor_um - ref.sensor_um).max() > 0.05  # the creep shows
-        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
+    _assert_the_model_follows(V.Creep, cfg, crept)
     assert V.static_output_um(lambda *a: TimeDomainModel(crept, CHAIN, *a), 0.0, 10.0,
                               hold_s=1.0) == pytest.approx(
         V.static_output_um(model, 0.0, 10.0, hold_s=1.0), abs=2e-3)
@@ -258,18 +249,12 @@ def test_the_model_given_creep_computes_what_the_one_decade_creep_variant_does()
 
 def test_the_model_given_stiction_computes_what_the_stribeck_variant_does() -> None:
     """StageParams.stage_stiction_n etc.: the model's generalised Stribeck curve at the
-    variant's Gaussian shape follows the variant's kernel (its own code)."""
+    variant's Gaussian shape follows the variant's kernel."""
     cfg = FrictionLawConfig()  # Stribeck: 0.05 N sliding, 0.15 N breakaway, 200 µm/s
     sticky = STAGE.model_copy(update={
         "stage_friction_n": cfg.coulomb_n, "stage_stiction_n": cfg.static_n - cfg.coulomb_n,
         "stribeck_velocity_um_per_s": cfg.stribeck_um_per_s, "stribeck_shape": 2.0})
-    drive = square_drive()
-    for preload in (0.5, 10.0):
-        ref = V.FrictionLaw(STAGE, CHAIN, FS, 0.0, preload, 3, params=cfg).advance(drive)
-        mine = TimeDomainModel(sticky, CHAIN, FS, 0.0, preload, 3).advance(drive)
-        plain = model(FS, 0.0, preload, 3).advance(drive)
-        assert np.abs(plain.sensor_um - ref.sensor_um).max() > 0.05  # the law shows
-        np.testing.assert_allclose(mine.sensor_um, ref.sensor_um, rtol=0, atol=1e-6)
+    _assert_the_model_follows(V.FrictionLaw, cfg, sticky)
 
 
 def test_sensor_drift_and_hum_are_added_to_the_reading_only() -> None:
