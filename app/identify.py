@@ -1162,6 +1162,95 @@ def residual_peak_hz(result: IdentificationResult, records: list[IdRecord]) -> f
     return best
 
 
+#: Structures whose start is searched rather than set: a point of this grid (each axis
+#: geometric), then a grid of half the spacing about the best point, then Nelder–Mead in the
+#: logarithms (at most SEARCH_MAX_NFEV evaluations), all on the fitted records' reduced χ² at
+#: the starting stage file's other values and the torque tool's preload estimates (no fit: one
+#: simulation of the records per point, about 0.1 s). A Stribeck curve has no start that serves
+#: every rig: on the `friction_law` plant the fit from the table's one start (the file's
+#: F_f, 0.1 N, 100 µm/s, shape 1) stopped at reduced χ² 18 and from a shape of 2 at 190 (the
+#: characterisation before its fitted triangle), in valleys where the stage's other parameters
+#: absorb the friction (docs/identification.md, "Structure"). The grid spans the stage's plausible friction (10 mN to 0.3 N, breakaway as
+#: much again, Stribeck velocities 10 µm/s to 1 mm/s: the stage's slowest ramps to its ring).
+STRUCTURE_SEARCH: dict[str, dict[str, tuple[float, ...]]] = {
+    "stribeck_friction": {
+        "stage_friction_n": (0.01, 0.03, 0.1, 0.3),
+        "stage_stiction_n": (0.01, 0.03, 0.1, 0.3),
+        "stribeck_velocity_um_per_s": (10.0, 30.0, 100.0, 300.0, 1000.0),
+        "stribeck_shape": (1.0, 2.0),
+    },
+}
+#: The search's Nelder–Mead: at most this many evaluations.
+SEARCH_MAX_NFEV = 150
+#: An axis of STRUCTURE_SEARCH whose every value is a start of its own: the other axes are
+#: searched with it held there, and each start is fitted (the lower reduced χ² kept). The
+#: Stribeck curve's shape: at the stage file's other values a shape of about 1.4 describes the
+#: friction_law plant's records best (reduced χ² 27 at the torque tool's preloads; the plant's
+#: own shape, 2, gives 31), and the one fit from there stopped at 2.03–2.07 with the held-out
+#: run at 4.1× the noise; the start searched at shape 2 is fitted to 1.65 and 2.9×, the
+#: plant's values within 2 % (docs/identification.md, "Structure").
+SEARCH_BRANCH: dict[str, str] = {"stribeck_friction": "stribeck_shape"}
+
+
+@dataclass(frozen=True)
+class SearchedStart:
+    values: dict[str, float]  # where the structure's fit starts
+    reduced_chi2: float  # the fitted records' at that point (the torque tool's preloads)
+    evaluations: int
+
+
+def search_start(records: list[IdRecord], stage: Any, chain: Any,
+                 axes: dict[str, tuple[float, ...]], k1_node: int = 0,
+                 max_nfev: int = SEARCH_MAX_NFEV) -> SearchedStart:
+    """Where a structure's fit starts: the lowest reduced χ² of the records over `axes`.
+
+    Coarse grid (every combination of the axes' values), a grid of half the spacing about its
+    best point (each axis' value times r^(−1/2), 1, r^(1/2), r its spacing), then Nelder–Mead in
+    the logarithms from the best point (at most max_nfev evaluations). Each point: the records
+    simulated by `stage` with the axes' parameters at the point, at the torque tool's preload
+    estimates (nothing fitted: the search chooses where the least squares start, it does not
+    replace them). A point StageParams refuses, or whose simulation fails, counts as +inf.
+    """
+    from scipy.optimize import minimize
+
+    if not axes or any(len(v) < 2 or min(v) <= 0.0 for v in axes.values()):
+        raise IdentifyError(f"a structure's search needs two or more positive values per axis "
+                            f"(got {axes})")
+    corr = amplifier_correction(records)
+    if corr is not None:
+        a, b = corr
+        records = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in records]
+    fixed = [replace(r, preload_uncertainty_n=math.nan) for r in records]
+    names = tuple(axes)
+    seen: dict[tuple[float, ...], float] = {}
+
+    def chi2(values: tuple[float, ...]) -> float:
+        key = tuple(float(v) for v in values)
+        if key in seen:
+            return seen[key]
+        try:
+            st = type(stage).model_validate({**stage.model_dump(), **dict(zip(names, key, strict=True))})
+            prob = _Problem(st, chain, fixed, (), k1_node)
+            r = prob.fun(prob.x0())
+            c = float(r @ r) / max(1, len(r))
+        except (ValueError, ArithmeticError):
+            c = math.inf
+        seen[key] = c if math.isfinite(c) else math.inf
+        return seen[key]
+
+    import itertools
+
+    best = min(itertools.product(*axes.values()), key=chi2)
+    fine = [(v / math.sqrt(ax[1] / ax[0]), v, v * math.sqrt(ax[1] / ax[0]))
+            for v, ax in zip(best, axes.values(), strict=True)]
+    best = min(itertools.product(*fine), key=chi2)
+    res = minimize(lambda z: chi2(tuple(np.exp(z))), np.log(best), method="Nelder-Mead",
+                   options={"maxfev": max_nfev, "xatol": 1e-3, "fatol": 1e-3})
+    point = tuple(np.exp(res.x)) if chi2(tuple(np.exp(res.x))) <= chi2(best) else best
+    return SearchedStart({n: float(v) for n, v in zip(names, point, strict=True)}, chi2(point),
+                         len(seen))
+
+
 def check_structures(names: tuple[str, ...] | None) -> tuple[str, ...]:
     """The structures identification may try (None: all of STRUCTURES); unknown names refused."""
     if names is None:
@@ -1191,6 +1280,7 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
     if base.reduced_chi2 <= STRUCTURE_CHI2 or not names:
         return base
     best, best_name, tried = base, "", []
+    searched: list[str] = []
     for name in names:
         extra = {p: (getattr(stage, p) if v is None else v)
                  for p, v in STRUCTURES[name].items() if p not in params}
@@ -1202,20 +1292,37 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                 tried.append(f"{name} (no residual peak above {MODE_SEARCH_MIN_HZ:g} Hz)")
                 continue
             extra["output_mode_frequency_hz"] = peak
-        start = type(stage).model_validate({**stage.model_dump(), **extra})
-        try:
-            res = _identify_one(records, start, chain, (*params, *extra), holdout, max_nfev,
-                                loo, band_hz, origin=stage, start_residuals=[
-                                    r.start_residual_um_rms for r in base.cross_validation])
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-            # a structure that cannot be fitted is not kept; the default fit stands
-            tried.append(f"{name} (not fitted: {str(exc).splitlines()[0]})")
-            continue
-        tried.append(f"{name} {res.reduced_chi2:.3g}")
-        if res.reduced_chi2 < best.reduced_chi2:
-            best, best_name = res, name
+        starts: list[tuple[str, dict[str, float]]] = [(name, extra)]
+        if name in STRUCTURE_SEARCH:
+            starts = []
+            axes = dict(STRUCTURE_SEARCH[name])
+            branch = SEARCH_BRANCH.get(name)
+            for b in (axes.pop(branch) if branch else (None,)):
+                fixed = {} if b is None else {branch: float(b)}
+                found = search_start(records, stage.model_copy(update=fixed), chain, axes)
+                values = {**fixed, **found.values}
+                label = name if b is None else f"{name} ({branch} {b:g})"
+                starts.append((label, {**extra, **{p: v for p, v in values.items()
+                                                   if p in extra}}))
+                searched.append(f"{label} started at " + ", ".join(
+                    f"{p} {v:.4g}" for p, v in values.items())
+                    + f" (searched: {found.evaluations} points, reduced chi2 "
+                    f"{found.reduced_chi2:.3g} at the torque tool's preloads)")
+        for label, values in starts:
+            start = type(stage).model_validate({**stage.model_dump(), **values})
+            try:
+                res = _identify_one(records, start, chain, (*params, *values), holdout,
+                                    max_nfev, loo, band_hz, origin=stage, start_residuals=[
+                                        r.start_residual_um_rms for r in base.cross_validation])
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                # a structure that cannot be fitted is not kept; the default fit stands
+                tried.append(f"{label} (not fitted: {str(exc).splitlines()[0]})")
+                continue
+            tried.append(f"{label} {res.reduced_chi2:.3g}")
+            if res.reduced_chi2 < best.reduced_chi2:
+                best, best_name = res, name
     summary = (f"reduced chi2 {base.reduced_chi2:.3g} with the default structure; tried "
-               + ", ".join(tried))
+               + ", ".join(tried) + "".join(f"; {t}" for t in searched))
     if best is base or best.reduced_chi2 > STRUCTURE_GAIN * base.reduced_chi2:
         base.notes.append(f"structure: default kept ({summary}; a structure is kept at "
                           f"<= {STRUCTURE_GAIN:g} of the default's)")

@@ -34,7 +34,7 @@ def _characterise(out: Path, extra: list[str]) -> dict[str, Path]:
     assert rc == 0
     files = {p.name.split("characterise-")[1].removesuffix(".h5"): p for p in out.glob("*.h5")}
     assert set(files) == {"staircase-2N", "staircase-10N", "sweep-10N", "ringdown-10N",
-                          "holdout-10N", "staircase-10N-7mm", "sweep-10N-7mm",
+                          "holdout-10N", "triangle-10N", "staircase-10N-7mm", "sweep-10N-7mm",
                           "ringdown-10N-7mm", "staircase-2N-7mm"}
     return files
 
@@ -499,3 +499,38 @@ def test_a_structure_that_cannot_be_fitted_leaves_the_default_fit(
     assert calls[1][-1] == "contact_exponent"
     assert got.notes[-1].startswith("structure: default kept (reduced chi2 40 with the default")
     assert "contact_exponent (not fitted: contact_exponent: Input should be" in got.notes[-1]
+
+
+def test_a_stribeck_curves_start_is_searched_on_the_records(tmp_path: Path) -> None:
+    """search_start: on records of a plant with another friction law (the friction_law
+    variant's Stribeck curve: its own kernel), the searched start describes the records better
+    than the structure table's fixed start and than the stage file's Coulomb friction, within
+    the evaluations it was given; it is a point of the parameters' allowed range."""
+    exp = tmp_path / "steps.toml"
+    exp.write_text(HERTZ_CHARACTERISE)
+    stage, chain = load_model_params()
+    out = tmp_path / "runs"
+    assert main(["run", str(exp), "--sim", "--out", str(out),
+                 "--set", 'sim.variant="friction_law"']) == 0
+    recs = [ident.load_record(p, chain) for p in sorted(out.glob("*staircase-*.h5"))]
+    axes = ident.STRUCTURE_SEARCH["stribeck_friction"]
+    found = ident.search_start(recs, stage, chain, axes, max_nfev=30)
+    n_grid = math.prod(len(v) for v in axes.values()) + 3 ** len(axes)
+    assert found.evaluations <= n_grid + 30 + 1
+
+    def chi2(values: dict[str, float]) -> float:
+        st = stage.model_copy(update=values)
+        fixed = [replace(r, preload_uncertainty_n=math.nan) for r in recs]
+        prob = ident._Problem(st, chain, fixed, (), 0)
+        r = prob.fun(prob.x0())
+        return float(r @ r) / len(r)
+
+    table = {p: (getattr(stage, p) if v is None else v)
+             for p, v in ident.STRUCTURES["stribeck_friction"].items()}
+    assert found.reduced_chi2 == pytest.approx(chi2(found.values))
+    assert found.reduced_chi2 < 0.5 * chi2(table)
+    assert found.reduced_chi2 < 0.5 * chi2({})
+    assert set(found.values) == set(axes)
+    type(stage).model_validate({**stage.model_dump(), **found.values})  # inside its ranges
+    with pytest.raises(ident.IdentifyError, match="two or more positive values per axis"):
+        ident.search_start(recs, stage, chain, {"stage_stiction_n": (0.1,)})
