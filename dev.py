@@ -4,6 +4,7 @@
     python3 dev.py console [stagelab args...]   set up, then open the operator console on the
                                                  embedded simulated rig
     python3 dev.py test [pytest args...]         set up, then lint, type-check and run the tests
+                                                 (on two pytest-xdist workers unless -n is given)
 
 Needs only Python >= 3.11. The environment lives in .venv/ beside this file and is re-installed
 whenever pyproject.toml or setup.py changes.
@@ -89,8 +90,24 @@ def main(argv: list[str]) -> int:
     if rc == 0:
         rc = _run([BIN / "mypy", "drivers", "sim_device"])
     if rc == 0:
-        rc = _run([PY, "-m", "pytest", *rest])
+        rc = _run([PY, "-m", "pytest", *_workers(rest), *rest])
     return rc
+
+
+#: pytest-xdist workers for the suite: CI's machines have two cores, and much of the suite waits
+#: on simulated rigs and subprocesses, so two workers nearly halve its time (about 11 min on one).
+WORKERS = 2
+
+
+def _workers(rest: list[str]) -> list[str]:
+    """-n WORKERS --dist loadgroup (tests/conftest.py's groups keep a module's expensive shared
+    fixtures on one worker), unless the caller chose (-n, --numprocesses, --dist, -p no:xdist)
+    or this machine has a single core."""
+    chosen = any(a in ("-n", "--numprocesses", "--dist", "no:xdist", "-pno:xdist")
+                 or a.startswith(("-n", "--numprocesses=", "--dist=")) for a in rest)
+    if chosen or (os.cpu_count() or 1) < 2:
+        return []
+    return ["-n", str(WORKERS), "--dist", "loadgroup"]
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import itertools
+import threading
 from pathlib import Path
 
 import pytest
@@ -99,16 +100,23 @@ def test_abort_during_a_campaign_stops_it_and_keeps_the_finished_records(tmp_pat
         Sine(name="b", cycles=40, frequency_hz=100, sample_rate_hz=RATE),
         Sine(name="c", cycles=10, frequency_hz=100, sample_rate_hz=RATE),
     ])
-    handle = eng.start(camp)
     runs_seen: set[int] = set()
+    # Attached at start, so it sees the first run's blocks too (subscribed after start(), it
+    # missed all of them on a loaded machine); it waits for start() to hand back the handle.
+    started = threading.Event()
+    handles: list = []
 
     def cb(block) -> None:
+        assert started.wait(10.0), "start() did not return"
+        handle = handles[0]
         p = handle.progress()
         runs_seen.add(p.run_index)
         if p.run_index == 1 and p.fraction > 0.5:
             handle.abort("stop the campaign")
 
-    handle.subscribe(cb)
+    handle = eng.start(camp, subscribers=[cb])
+    handles.append(handle)
+    started.set()
     results = handle.wait(30)
     assert [r.status for r in results] == ["complete", "aborted"]
     assert results[1].abort_reason == "stop the campaign"

@@ -84,6 +84,12 @@ class Gated:
         self.thread.start()
         self.client = TwinDaq(self.endpoints, self.config, timeout_s=2.0)
         self.client.connect()
+        # connect() registers the stream's consumer with a credit on the stream socket, which
+        # the service reads on a turn of its own: a block played before that turn has no
+        # consumer and is dropped (realtime: the FPGA's clock waits for no one). The tests
+        # start from a registered consumer, a state set up, not a timing.
+        assert _wait_for(lambda: self.service.stream_identity is not None), \
+            "the service did not register the stream's consumer within 5 s"
 
     def stop(self) -> None:
         try:

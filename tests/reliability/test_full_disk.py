@@ -23,6 +23,17 @@ STAGELAB = [sys.executable, "-m", "app.cli.main"]
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
+def _rows_flushed(out: Path) -> int:
+    """Rows the run's record (still being written) holds as flushed; 0 if there is none yet."""
+    found = list(out.glob("*.h5"))
+    if not found:
+        return 0
+    try:
+        return int(read_run(found[0]).data["command_v"].size)
+    except OSError:  # RecordUnreadable: not laid down yet
+        return 0
+
+
 @pytest.fixture
 def small_disk(tmp_path: Path):
     mnt = tmp_path / "disk"
@@ -53,9 +64,10 @@ def test_the_disk_filling_mid_run_stops_it_in_one_line_with_the_record_kept(
                             stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90
-        while not list(small_disk.glob("*.h5")) and time.monotonic() < deadline:
+        # the disk fills once the record holds rows (a flush came before the fault), however
+        # long the run took to get there on a loaded machine (a fixed 0.5 s once was too short)
+        while not _rows_flushed(small_disk) and time.monotonic() < deadline:
             time.sleep(0.05)  # polling another process's file, bounded by the deadline
-        time.sleep(0.5)
         with open(small_disk / "filler", "wb") as f:  # another writer fills the disk
             try:
                 while True:

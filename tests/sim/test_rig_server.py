@@ -124,8 +124,20 @@ def test_watchdog_ramps_to_zero_when_heartbeats_stop() -> None:
         daq.write_ao_v("ao0", 5.0)
         assert tr.rig.ao_v()["ao0"] == 5.0
         daq.abandon()  # the client "crashes": no heartbeat, no release
+        lease = tr.server.leases["daq"]
         clock.advance(cfg.watchdog.timeout_s + 0.01)
-        wait_until(lambda: tr.rig.watchdog.trips == 1)
+
+        def tripped() -> bool:
+            # A heartbeat sent just before stop_heartbeat() is not waited for (the schedule
+            # does not wait on replies), so on a loaded machine the rig may take it only after
+            # the clock moved: it renews the lease at the new time. Let the lease lapse again
+            # from that renewal; the trip is then detected the same timeout + 0.01 s after the
+            # last renewal, which the asserts below check.
+            if tr.rig.watchdog.trips == 0 and lease.holder and lease.last_seen >= clock():
+                clock.advance(cfg.watchdog.timeout_s + 0.01)
+            return bool(tr.rig.watchdog.trips == 1)
+
+        wait_until(tripped)
         assert tr.rig.ao_v()["ao0"] == 0.0
         assert tr.rig.state()["amplifier_v"] == pytest.approx(0.0, abs=1e-9)
         wd = tr.rig.watchdog
