@@ -1185,10 +1185,10 @@ SEARCH_MAX_NFEV = 150
 #: An axis of STRUCTURE_SEARCH whose every value is a start of its own: the other axes are
 #: searched with it held there, and each start is fitted (the lower reduced χ² kept). The
 #: Stribeck curve's shape: at the stage file's other values a shape of about 1.4 describes the
-#: friction_law plant's records best (reduced χ² 27 at the torque tool's preloads; the plant's
-#: own shape, 2, gives 31), and the one fit from there stopped at 2.03–2.07 with the held-out
-#: run at 4.1× the noise; the start searched at shape 2 is fitted to 1.65 and 2.9×, the
-#: plant's values within 2 % (docs/identification.md, "Structure").
+#: friction_law plant's records best (reduced χ² 27.9 at the torque tool's preloads; the
+#: plant's own shape, 2, gives 30.3), and the one fit from there stayed in that valley (χ² 2.05,
+#: shape 1.46, the held-out run at 4.5× the noise); the start searched at shape 2 is fitted to
+#: χ² 1.80 and the plant's values within 6 %, the one at shape 1 to 3.21 (docs/identification.md).
 SEARCH_BRANCH: dict[str, str] = {"stribeck_friction": "stribeck_shape"}
 
 

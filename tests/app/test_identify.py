@@ -34,7 +34,7 @@ def _characterise(out: Path, extra: list[str]) -> dict[str, Path]:
     assert rc == 0
     files = {p.name.split("characterise-")[1].removesuffix(".h5"): p for p in out.glob("*.h5")}
     assert set(files) == {"staircase-2N", "staircase-10N", "sweep-10N", "ringdown-10N",
-                          "holdout-10N", "triangle-10N", "staircase-10N-7mm", "sweep-10N-7mm",
+                          "holdout-10N", "staircase-10N-7mm", "sweep-10N-7mm",
                           "ringdown-10N-7mm", "staircase-2N-7mm"}
     return files
 
