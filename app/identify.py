@@ -52,6 +52,7 @@ the value and what is allowed.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -1167,11 +1168,12 @@ def residual_peak_hz(result: IdentificationResult, records: list[IdRecord]) -> f
 #: logarithms (at most SEARCH_MAX_NFEV evaluations), all on the fitted records' reduced χ² at
 #: the starting stage file's other values and the torque tool's preload estimates (no fit: one
 #: simulation of the records per point, about 0.1 s). A Stribeck curve has no start that serves
-#: every rig: on the `friction_law` plant the fit from the table's one start (the file's
-#: F_f, 0.1 N, 100 µm/s, shape 1) stopped at reduced χ² 18 and from a shape of 2 at 190 (the
-#: characterisation before its fitted triangle), in valleys where the stage's other parameters
-#: absorb the friction (docs/identification.md, "Structure"). The grid spans the stage's plausible friction (10 mN to 0.3 N, breakaway as
-#: much again, Stribeck velocities 10 µm/s to 1 mm/s: the stage's slowest ramps to its ring).
+#: every rig: on the `friction_law` plant the fit from the table's one start (the file's F_f,
+#: 0.1 N, 100 µm/s, shape 1) stopped at reduced χ² 18 and from a shape of 2 at 190, in valleys
+#: where the stage's other parameters absorb the friction (docs/identification.md,
+#: "Structure"). The grid spans the stage's plausible friction: 10 mN to 0.3 N sliding, the
+#: breakaway as much again, Stribeck velocities 10 µm/s to 1 mm/s (its slowest ramps to its
+#: ring).
 STRUCTURE_SEARCH: dict[str, dict[str, tuple[float, ...]]] = {
     "stribeck_friction": {
         "stage_friction_n": (0.01, 0.03, 0.1, 0.3),
@@ -1209,7 +1211,9 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
     the logarithms from the best point (at most max_nfev evaluations). Each point: the records
     simulated by `stage` with the axes' parameters at the point, at the torque tool's preload
     estimates (nothing fitted: the search chooses where the least squares start, it does not
-    replace them). A point StageParams refuses, or whose simulation fails, counts as +inf.
+    replace them), the drive corrected by the amplifier's settled gain and offset read from
+    these records' monitors. A point StageParams refuses, or whose simulation fails, counts as
+    +inf.
     """
     from scipy.optimize import minimize
 
@@ -1237,8 +1241,6 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
             c = math.inf
         seen[key] = c if math.isfinite(c) else math.inf
         return seen[key]
-
-    import itertools
 
     best = min(itertools.product(*axes.values()), key=chi2)
     fine = [(v / math.sqrt(ax[1] / ax[0]), v, v * math.sqrt(ax[1] / ax[0]))
@@ -1271,8 +1273,10 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
 
     structures: what the model may be given beyond `params` when they do not describe the
     records (names from STRUCTURES; None: all, (): none). When the fit's reduced χ² is above
-    STRUCTURE_CHI2 each is fitted in turn (its parameters added, from its start) and the one
-    with the lowest reduced χ² is kept if that is at most STRUCTURE_GAIN of the default's;
+    STRUCTURE_CHI2 each is fitted in turn (its parameters added, from its start: the table's,
+    or for those in STRUCTURE_SEARCH one searched start per value of its SEARCH_BRANCH axis,
+    search_start) and the one with the lowest reduced χ² is kept if that is at most
+    STRUCTURE_GAIN of the default's;
     the result's notes say what was tried and what was kept. Everything else as _identify_one.
     """
     names = check_structures(structures)

@@ -457,18 +457,24 @@ def test_an_unknown_structure_is_refused_in_one_line(model_runs: dict[str, Path]
     assert not (tmp_path / "x.toml").exists()
 
 
+def _staircases_on(tmp_path: Path, variant: str) -> Path:
+    """HERTZ_CHARACTERISE's staircases run on the simulated rig serving `variant`; their dir."""
+    exp = tmp_path / "steps.toml"
+    exp.write_text(HERTZ_CHARACTERISE)
+    out = tmp_path / "runs"
+    assert main(["run", str(exp), "--sim", "--out", str(out),
+                 "--set", f'sim.variant="{variant}"']) == 0
+    return out
+
+
 def test_an_output_modes_start_is_where_the_residual_rings(tmp_path: Path) -> None:
     """residual_peak_hz: on a plant with a resonator under its target (the second_mode variant,
     1500 Hz alone, its own kernel) the model's residual peaks at the resonator's ring, which is
     where the output_mode structure's fit starts."""
     from types import SimpleNamespace
 
-    exp = tmp_path / "steps.toml"
-    exp.write_text(HERTZ_CHARACTERISE)
     stage, chain = load_model_params()
-    out = tmp_path / "runs"
-    assert main(["run", str(exp), "--sim", "--out", str(out),
-                 "--set", 'sim.variant="second_mode"']) == 0
+    out = _staircases_on(tmp_path, "second_mode")
     recs = [ident.load_record(p, chain) for p in sorted(out.glob("*staircase-10N.h5"))]
     result = SimpleNamespace(stage=stage, chain=chain, records=[])  # the stage file's fit
     peak = ident.residual_peak_hz(result, recs)  # type: ignore[arg-type]
@@ -506,12 +512,8 @@ def test_a_stribeck_curves_start_is_searched_on_the_records(tmp_path: Path) -> N
     variant's Stribeck curve: its own kernel), the searched start describes the records better
     than the structure table's fixed start and than the stage file's Coulomb friction, within
     the evaluations it was given; it is a point of the parameters' allowed range."""
-    exp = tmp_path / "steps.toml"
-    exp.write_text(HERTZ_CHARACTERISE)
     stage, chain = load_model_params()
-    out = tmp_path / "runs"
-    assert main(["run", str(exp), "--sim", "--out", str(out),
-                 "--set", 'sim.variant="friction_law"']) == 0
+    out = _staircases_on(tmp_path, "friction_law")
     recs = [ident.load_record(p, chain) for p in sorted(out.glob("*staircase-*.h5"))]
     axes = ident.STRUCTURE_SEARCH["stribeck_friction"]
     found = ident.search_start(recs, stage, chain, axes, max_nfev=30)
