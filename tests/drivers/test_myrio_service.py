@@ -160,8 +160,21 @@ def test_watchdog_ramps_the_output_to_zero_when_the_controller_goes_quiet() -> N
         client.write_ao_v("ao0", 4.0)
         assert served.daq.status().ao_v["ao0"] == pytest.approx(4.0)
         client.abandon()  # the client crashed: no heartbeat, no release
-        clock.advance(served.config.watchdog.timeout_s + 0.01)
-        assert _wait_for(lambda: served.service.watchdog.trips == 1)
+        lease = served.service.lease
+        timeout_s = served.config.watchdog.timeout_s
+        clock.advance(timeout_s + 0.01)
+
+        def tripped() -> bool:
+            # A heartbeat sent just before abandon() is not waited for, so on a loaded machine
+            # the service may take it only after the clock moved: it renews the lease at the
+            # new time. Let the lease lapse again from that renewal; the trip is then detected
+            # the same timeout + 0.01 s after the last renewal, which the asserts below check.
+            if (served.service.watchdog.trips == 0 and lease.holder
+                    and lease.last_seen >= clock()):
+                clock.advance(timeout_s + 0.01)
+            return served.service.watchdog.trips == 1
+
+        assert _wait_for(tripped)
         assert served.daq.status().ao_v["ao0"] == 0.0
         assert served.service.watchdog.detected_after_s <= served.config.watchdog.timeout_s + 0.02
         assert [w for w in served.fpga.writes if w[0] == "A_AO0"][-1] == ("A_AO0", 0)
