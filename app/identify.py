@@ -1201,9 +1201,19 @@ class SearchedStart:
     evaluations: int
 
 
+def _drive_corrected(recs: list[IdRecord], corr: tuple[float, float] | None
+                     ) -> list[IdRecord]:
+    """Copies of recs with the drive corrected by amplifier_correction's (gain, offset)."""
+    if corr is None:
+        return recs
+    a, b = corr
+    return [replace(r, amp_input_v=a * r.amp_input_v + b) for r in recs]
+
+
 def search_start(records: list[IdRecord], stage: Any, chain: Any,
                  axes: dict[str, tuple[float, ...]], k1_node: int = 0,
-                 max_nfev: int = SEARCH_MAX_NFEV) -> SearchedStart:
+                 max_nfev: int = SEARCH_MAX_NFEV,
+                 monitors: list[IdRecord] | None = None) -> SearchedStart:
     """Where a structure's fit starts: the lowest reduced χ² of the records over `axes`.
 
     Coarse grid (every combination of the axes' values), a grid of half the spacing about its
@@ -1212,7 +1222,7 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
     simulated by `stage` with the axes' parameters at the point, at the torque tool's preload
     estimates (nothing fitted: the search chooses where the least squares start, it does not
     replace them), the drive corrected by the amplifier's settled gain and offset read from
-    these records' monitors. A point StageParams refuses, or whose simulation fails, counts as
+    the monitors of these records and of `monitors` (the held-out ones: as the fit reads it). A point StageParams refuses, or whose simulation fails, counts as
     +inf.
     """
     from scipy.optimize import minimize
@@ -1220,10 +1230,8 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
     if not axes or any(len(v) < 2 or min(v) <= 0.0 for v in axes.values()):
         raise IdentifyError(f"a structure's search needs two or more positive values per axis "
                             f"(got {axes})")
-    corr = amplifier_correction(records)
-    if corr is not None:
-        a, b = corr
-        records = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in records]
+    corr = amplifier_correction([*records, *(monitors or [])])
+    records = _drive_corrected(records, corr)
     fixed = [replace(r, preload_uncertainty_n=math.nan) for r in records]
     names = tuple(axes)
     seen: dict[tuple[float, ...], float] = {}
@@ -1303,7 +1311,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
             branch = SEARCH_BRANCH.get(name)
             for b in (axes.pop(branch) if branch else (None,)):
                 fixed = {} if b is None else {branch: float(b)}
-                found = search_start(records, stage.model_copy(update=fixed), chain, axes)
+                found = search_start(records, stage.model_copy(update=fixed), chain, axes,
+                                     monitors=holdout)
                 values = {**fixed, **found.values}
                 label = name if b is None else f"{name} ({branch} {b:g})"
                 starts.append((label, {**extra, **{p: v for p, v in values.items()
@@ -1401,8 +1410,7 @@ def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple
     if corr is not None:
         a, b = corr
         # copies: the caller's records are left as they were read
-        records = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in records]
-        holdout = [replace(r, amp_input_v=a * r.amp_input_v + b) for r in holdout]
+        records, holdout = _drive_corrected(records, corr), _drive_corrected(holdout, corr)
         g = float(records[0].chain.gain_v_per_v)
         amp_notes.append(f"the amplifier's settled gain read from its monitor: {a:.4f} x "
                          f"nominal, offset {b * g:+.3f} V at the PZT (the drive corrected)")
