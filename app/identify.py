@@ -849,6 +849,13 @@ class IdentificationResult:
         }
 
 
+#: The range of the common preload scale κ (the torque tool's estimates' nut factor), in the
+#: fit and in a structure's search.
+PRELOAD_SCALE_BOUNDS = (0.5, 2.0)
+#: The bound of a record's own preload deviation e_j, in units of its readings' scatter.
+PRELOAD_DEVIATION_MAX = 50.0
+
+
 class _Problem:
     """Residuals and a block-aware forward-difference Jacobian over the records."""
 
@@ -862,9 +869,14 @@ class _Problem:
     H_COV = 0.03
 
     def __init__(self, stage: Any, chain: Any, recs: list[IdRecord], names: tuple[str, ...],
-                 k1_node: int) -> None:
+                 k1_node: int, scale_start: float = 1.0,
+                 preload_starts: tuple[float, ...] | None = None) -> None:
         self.stage, self.chain, self.recs, self.names, self.k1_node = (
             stage, chain, recs, names, k1_node)
+        #: where the common preload scale κ and each record's preload start (a searched
+        #: start's; else κ = 1 and every preload at its estimate)
+        self.scale_start = float(scale_start)
+        self.preload_starts = preload_starts
         self.specs = _specs(names, stage, k1_node)
         self.fit_pre = [math.isfinite(r.preload_uncertainty_n) and r.preload_uncertainty_n > 0
                         for r in recs]
@@ -890,15 +902,21 @@ class _Problem:
              zip(self.specs, (_value(self.stage, self.chain, n, self.k1_node)
                               for n in self.names), strict=True)]
         if self.scale_col is not None:
-            x.append(0.0)
-        x += [0.0 for _ in self.pre_cols]
+            x.append(math.log(self.scale_start))
+        for j in self.pre_cols:
+            # e_j where κ·F_est + s_j·e_j is the record's preload start (within the bounds)
+            rec = self.recs[j]
+            e = (0.0 if self.preload_starts is None or rec.preload_scatter_n <= 0.0 else
+                 (self.preload_starts[j] - self.scale_start * rec.preload_estimate_n)
+                 / rec.preload_scatter_n)
+            x.append(min(max(e, -PRELOAD_DEVIATION_MAX), PRELOAD_DEVIATION_MAX))
         return np.asarray(x, dtype=np.float64)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        sc = [] if self.scale_col is None else [math.log(0.5)]
-        sh = [] if self.scale_col is None else [math.log(2.0)]
-        lo = [s.low for s in self.specs] + sc + [-50.0 for _ in self.pre_cols]
-        hi = [s.high for s in self.specs] + sh + [50.0 for _ in self.pre_cols]
+        sc = [] if self.scale_col is None else [math.log(PRELOAD_SCALE_BOUNDS[0])]
+        sh = [] if self.scale_col is None else [math.log(PRELOAD_SCALE_BOUNDS[1])]
+        lo = [s.low for s in self.specs] + sc + [-PRELOAD_DEVIATION_MAX for _ in self.pre_cols]
+        hi = [s.high for s in self.specs] + sh + [PRELOAD_DEVIATION_MAX for _ in self.pre_cols]
         return np.asarray(lo), np.asarray(hi)
 
     def values(self, x: np.ndarray) -> dict[str, float]:
@@ -1166,14 +1184,17 @@ def residual_peak_hz(result: IdentificationResult, records: list[IdRecord]) -> f
 #: Structures whose start is searched rather than set: a point of this grid (each axis
 #: geometric), then a grid of half the spacing about the best point, then Nelder–Mead in the
 #: logarithms (at most SEARCH_MAX_NFEV evaluations), all on the fitted records' reduced χ² at
-#: the starting stage file's other values and the torque tool's preload estimates (no fit: one
-#: simulation of the records per point, about 0.1 s). A Stribeck curve has no start that serves
-#: every rig: on the `friction_law` plant the fit from the table's one start (the file's F_f,
-#: 0.1 N, 100 µm/s, shape 1) stopped at reduced χ² 18 and from a shape of 2 at 190, in valleys
-#: where the stage's other parameters absorb the friction (docs/identification.md,
-#: "Structure"). The grid spans the stage's plausible friction: 10 mN to 0.3 N sliding, the
-#: breakaway as much again, Stribeck velocities 10 µm/s to 1 mm/s (its slowest ramps to its
-#: ring).
+#: the starting stage file's other values and the torque tool's preload estimates times a
+#: common scale κ, itself searched (no fit: one simulation of the records per point, about
+#: 0.1 s). A Stribeck curve has no start that serves every rig: on the `friction_law` plant the
+#: fit from the table's one start (the file's F_f, 0.1 N, 100 µm/s, shape 1) stopped at reduced
+#: χ² 18 and from a shape of 2 at 190, in valleys where the stage's other parameters absorb the
+#: friction (docs/identification.md, "Structure"). κ is searched with the friction: that
+#: plant's torque tool reads 7 % high, and at its estimates (κ = 1) the preloads' error
+#: dominates the records' χ² (30.3 at the plant's own friction, 30.5 at the start then found);
+#: at κ = 0.935 the plant's friction gives 2.51 and that start 4.47. The grid spans the stage's
+#: plausible friction: 10 mN to 0.3 N sliding, the breakaway as much again, Stribeck velocities
+#: 10 µm/s to 1 mm/s (its slowest ramps to its ring).
 STRUCTURE_SEARCH: dict[str, dict[str, tuple[float, ...]]] = {
     "stribeck_friction": {
         "stage_friction_n": (0.01, 0.03, 0.1, 0.3),
@@ -1184,6 +1205,23 @@ STRUCTURE_SEARCH: dict[str, dict[str, tuple[float, ...]]] = {
 }
 #: The search's Nelder–Mead: at most this many evaluations.
 SEARCH_MAX_NFEV = 150
+#: Each of the search's two profiles of κ: at most this many evaluations.
+SEARCH_PROFILE_MAX_NFEV = 30
+#: At the searched point each record's own preload is profiled: a grid of this many points
+#: over κ·F_est·(1 ± SEARCH_PRELOAD_SPAN), then Brent's method within a step of its best. One
+#: κ does not fit every record: the torque tool's readings scatter about it (on the
+#: friction_law plant the κ searched with the friction was 0.961 and the fit from there ended
+#: with every 10 N preload 1–2 % high and the held-out run at 2.9× the noise; from the plant's
+#: own preloads, at 1.7×).
+SEARCH_PRELOAD_POINTS = 41
+SEARCH_PRELOAD_SPAN = 0.1
+#: The search's polish: this many rounds of each record's preload profiled, then Nelder–Mead in
+#: the axes at those preloads (at most SEARCH_POLISH_NFEV evaluations each). On the
+#: friction_law plant the common-κ search stopped at a Stribeck velocity 2 % off the plant's
+#: (χ² 1.53 at the profiled preloads); two rounds reached 0.5 % (χ² 1.17; the plant's own
+#: friction at its own preloads: 1.15).
+SEARCH_POLISH_ROUNDS = 2
+SEARCH_POLISH_NFEV = 80
 #: An axis of STRUCTURE_SEARCH whose every value is a start of its own: the other axes are
 #: searched with it held there, and each start is fitted (the lower reduced χ² kept). The
 #: Stribeck curve's shape: at the stage file's other values a shape of about 1.4 describes the
@@ -1197,8 +1235,11 @@ SEARCH_BRANCH: dict[str, str] = {"stribeck_friction": "stribeck_shape"}
 @dataclass(frozen=True)
 class SearchedStart:
     values: dict[str, float]  # where the structure's fit starts
-    reduced_chi2: float  # the fitted records' at that point (the torque tool's preloads)
+    reduced_chi2: float  # the fitted records' at that point and preloads_n
     evaluations: int
+    preload_scale: float = 1.0  # κ at that point: where the fit's common preload scale starts
+    #: each record's preload of least χ² at that point, N (where the fit's preloads start)
+    preloads_n: tuple[float, ...] | None = None
 
 
 def _drive_corrected(recs: list[IdRecord], corr: tuple[float, float] | None
@@ -1214,35 +1255,47 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
                  axes: dict[str, tuple[float, ...]], k1_node: int = 0,
                  max_nfev: int = SEARCH_MAX_NFEV,
                  monitors: list[IdRecord] | None = None) -> SearchedStart:
-    """Where a structure's fit starts: the lowest reduced χ² of the records over `axes`.
+    """Where a structure's fit starts: the lowest reduced χ² of the records over `axes` and
+    their preloads.
 
-    Coarse grid (every combination of the axes' values), a grid of half the spacing about its
-    best point (each axis' value times r^(−1/2), 1, r^(1/2), r its spacing), then Nelder–Mead in
-    the logarithms from the best point (at most max_nfev evaluations). Each point: the records
-    simulated by `stage` with the axes' parameters at the point, at the torque tool's preload
-    estimates (nothing fitted: the search chooses where the least squares start, it does not
-    replace them), the drive corrected by the amplifier's settled gain and offset read from
-    the monitors of these records and of `monitors` (the held-out ones: as the fit reads it). A point StageParams refuses, or whose simulation fails, counts as
-    +inf.
+    Each point: the records simulated by `stage` with the axes' parameters at the point, each
+    at a preload (nothing else is fitted: the search chooses where the least squares start, it
+    does not replace them), the drive corrected by the amplifier's settled gain and offset read
+    from the monitors of these records and of `monitors` (the held-out ones: as the fit reads
+    it). A point StageParams refuses, or whose simulation fails, counts as +inf.
+
+    First at the torque tool's estimates times a common scale κ: κ profiled (Brent's method in
+    log κ over PRELOAD_SCALE_BOUNDS) at the stage file's values; the coarse grid (every
+    combination of the axes' values) at that κ, κ profiled again at its best point; a grid of
+    half the spacing about it (each axis' value times r^(−1/2), 1, r^(1/2), r its spacing);
+    Nelder–Mead in the logarithms of the axes and κ together (at most max_nfev evaluations).
+    Then SEARCH_POLISH_ROUNDS times: each record's own preload profiled (_profile_preload) and
+    Nelder–Mead in the axes at those preloads (at most SEARCH_POLISH_NFEV evaluations).
     """
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize, minimize_scalar
 
     if not axes or any(len(v) < 2 or min(v) <= 0.0 for v in axes.values()):
         raise IdentifyError(f"a structure's search needs two or more positive values per axis "
                             f"(got {axes})")
     corr = amplifier_correction([*records, *(monitors or [])])
     records = _drive_corrected(records, corr)
-    fixed = [replace(r, preload_uncertainty_n=math.nan) for r in records]
+    max_pre = float(stage.max_preload_n)
     names = tuple(axes)
     seen: dict[tuple[float, ...], float] = {}
 
-    def chi2(values: tuple[float, ...]) -> float:
-        key = tuple(float(v) for v in values)
+    def at(values: tuple[float, ...]) -> Any:
+        return type(stage).model_validate({**stage.model_dump(),
+                                           **dict(zip(names, values, strict=True))})
+
+    def chi2(values: tuple[float, ...], preloads: tuple[float, ...]) -> float:
+        key = (*(float(v) for v in values), *preloads)
         if key in seen:
             return seen[key]
         try:
-            st = type(stage).model_validate({**stage.model_dump(), **dict(zip(names, key, strict=True))})
-            prob = _Problem(st, chain, fixed, (), k1_node)
+            fixed = [replace(r, preload_uncertainty_n=math.nan,
+                             preload_estimate_n=min(max(p, 0.0), max_pre))
+                     for r, p in zip(records, preloads, strict=True)]
+            prob = _Problem(at(key[:len(names)]), chain, fixed, (), k1_node)
             r = prob.fun(prob.x0())
             c = float(r @ r) / max(1, len(r))
         except (ValueError, ArithmeticError):
@@ -1250,15 +1303,74 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
         seen[key] = c if math.isfinite(c) else math.inf
         return seen[key]
 
-    best = min(itertools.product(*axes.values()), key=chi2)
+    def scaled(kappa: float) -> tuple[float, ...]:
+        return tuple(float(kappa * r.preload_estimate_n) for r in records)
+
+    lo, hi = (math.log(b) for b in PRELOAD_SCALE_BOUNDS)
+
+    def profile(values: tuple[float, ...]) -> float:
+        """The κ of least χ² at these values."""
+        res = minimize_scalar(lambda z: chi2(values, scaled(math.exp(z))), bounds=(lo, hi),
+                              method="bounded",
+                              options={"xatol": 2e-3, "maxiter": SEARCH_PROFILE_MAX_NFEV})
+        return float(math.exp(res.x))
+
+    kappa = profile(tuple(float(getattr(stage, n)) for n in names))
+    best = min(itertools.product(*axes.values()), key=lambda v: chi2(v, scaled(kappa)))
+    kappa = profile(best)
     fine = [(v / math.sqrt(ax[1] / ax[0]), v, v * math.sqrt(ax[1] / ax[0]))
             for v, ax in zip(best, axes.values(), strict=True)]
-    best = min(itertools.product(*fine), key=chi2)
-    res = minimize(lambda z: chi2(tuple(np.exp(z))), np.log(best), method="Nelder-Mead",
+    best = min(itertools.product(*fine), key=lambda v: chi2(v, scaled(kappa)))
+
+    def with_kappa(z: np.ndarray) -> float:
+        return chi2(tuple(np.exp(z[:-1])), scaled(float(np.exp(np.clip(z[-1], lo, hi)))))
+
+    res = minimize(with_kappa, np.log([*best, kappa]), method="Nelder-Mead",
                    options={"maxfev": max_nfev, "xatol": 1e-3, "fatol": 1e-3})
-    point = tuple(np.exp(res.x)) if chi2(tuple(np.exp(res.x))) <= chi2(best) else best
-    return SearchedStart({n: float(v) for n, v in zip(names, point, strict=True)}, chi2(point),
-                         len(seen))
+    if res.fun <= chi2(best, scaled(kappa)):
+        best, kappa = tuple(np.exp(res.x[:-1])), float(np.exp(np.clip(res.x[-1], lo, hi)))
+    preloads = scaled(kappa)
+    for _ in range(SEARCH_POLISH_ROUNDS):
+        st_best = at(best)
+        preloads = tuple(_profile_preload(st_best, chain, r, p, k1_node)
+                         for r, p in zip(records, preloads, strict=True))
+        fixed_pre = preloads
+        res = minimize(lambda z: chi2(tuple(np.exp(z)), fixed_pre), np.log(best),
+                       method="Nelder-Mead",
+                       options={"maxfev": SEARCH_POLISH_NFEV, "xatol": 1e-3, "fatol": 1e-3})
+        if res.fun <= chi2(best, preloads):
+            best = tuple(np.exp(res.x))
+    return SearchedStart({n: float(v) for n, v in zip(names, best, strict=True)},
+                         chi2(best, preloads), len(seen), kappa, preloads)
+
+
+def _profile_preload(stage: Any, chain: Any, rec: IdRecord, centre_n: float,
+                     k1_node: int) -> float:
+    """The preload of least χ² for one record at this stage, N: a grid of
+    SEARCH_PRELOAD_POINTS over centre·(1 ± SEARCH_PRELOAD_SPAN) (the residual is rough in the
+    preload: friction's dead band), then Brent's method within a step of the grid's best."""
+    from scipy.optimize import minimize_scalar
+
+    max_pre = float(stage.max_preload_n)
+
+    def chi2(pre: float) -> float:
+        one = replace(rec, preload_uncertainty_n=math.nan,
+                      preload_estimate_n=min(max(pre, 0.0), max_pre))
+        try:
+            prob = _Problem(stage, chain, [one], (), k1_node)
+            r = prob.fun(prob.x0())
+        except (ValueError, ArithmeticError):
+            return math.inf
+        return float(r @ r)
+
+    grid = centre_n * (1.0 + SEARCH_PRELOAD_SPAN * np.linspace(-1.0, 1.0, SEARCH_PRELOAD_POINTS))
+    costs = [chi2(float(p)) for p in grid]
+    i = int(np.argmin(costs))
+    step = float(grid[1] - grid[0])
+    res = minimize_scalar(chi2, bounds=(float(grid[i]) - step, float(grid[i]) + step),
+                          method="bounded", options={"xatol": 1e-3 * step, "maxiter": 12})
+    best = float(res.x) if res.fun < costs[i] else float(grid[i])
+    return min(max(best, 0.0), max_pre)
 
 
 def check_structures(names: tuple[str, ...] | None) -> tuple[str, ...]:
@@ -1304,7 +1416,8 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                 tried.append(f"{name} (no residual peak above {MODE_SEARCH_MIN_HZ:g} Hz)")
                 continue
             extra["output_mode_frequency_hz"] = peak
-        starts: list[tuple[str, dict[str, float]]] = [(name, extra)]
+        starts: list[tuple[str, dict[str, float], float, tuple[float, ...] | None]] = [
+            (name, extra, 1.0, None)]
         if name in STRUCTURE_SEARCH:
             starts = []
             axes = dict(STRUCTURE_SEARCH[name])
@@ -1316,17 +1429,20 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
                 values = {**fixed, **found.values}
                 label = name if b is None else f"{name} ({branch} {b:g})"
                 starts.append((label, {**extra, **{p: v for p, v in values.items()
-                                                   if p in extra}}))
+                                                   if p in extra}}, found.preload_scale,
+                               found.preloads_n))
                 searched.append(f"{label} started at " + ", ".join(
                     f"{p} {v:.4g}" for p, v in values.items())
-                    + f" (searched: {found.evaluations} points, reduced chi2 "
-                    f"{found.reduced_chi2:.3g} at the torque tool's preloads)")
-        for label, values in starts:
+                    + f", preload scale {found.preload_scale:.4g} (searched: "
+                    f"{found.evaluations} points, reduced chi2 {found.reduced_chi2:.3g} at each "
+                    "record's profiled preload)")
+        for label, values, kappa, preloads in starts:
             start = type(stage).model_validate({**stage.model_dump(), **values})
             try:
                 res = _identify_one(records, start, chain, (*params, *values), holdout,
                                     max_nfev, loo, band_hz, origin=stage, start_residuals=[
-                                        r.start_residual_um_rms for r in base.cross_validation])
+                                        r.start_residual_um_rms for r in base.cross_validation],
+                                    preload_scale_start=kappa, preload_starts=preloads)
             except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
                 # a structure that cannot be fitted is not kept; the default fit stands
                 tried.append(f"{label} (not fitted: {str(exc).splitlines()[0]})")
@@ -1348,7 +1464,9 @@ def identify(records: list[IdRecord], stage: Any, chain: Any,
 def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple[str, ...],
                   holdout: list[IdRecord] | None, max_nfev: int | None, loo: bool,
                   band_hz: float | None, origin: Any = None,
-                  start_residuals: list[float] | None = None) -> IdentificationResult:
+                  start_residuals: list[float] | None = None,
+                  preload_scale_start: float = 1.0,
+                  preload_starts: tuple[float, ...] | None = None) -> IdentificationResult:
     """One fit of `params` to the records; standard errors; cross-validation (holdout, else LOO).
 
     origin: the stage file the identification started from when `stage` is it with a
@@ -1356,6 +1474,9 @@ def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple
     prediction the one the identified stage must beat); None: `stage` itself.
     start_residuals: that held-out prediction when already made (the default structure's fit
     made it: the same records, the same starting stage), one per held-out record.
+    preload_scale_start, preload_starts: where the common preload scale κ and each record's
+    preload start, N (a structure's searched start's; 1 and None: the torque tool's estimates
+    as they are).
 
     band_hz: the fit's band corner, Hz (DEFAULT_BAND_HZ: None, the whole band; BAND_HZ the
     one the method is designed at; None or 0: the whole band): the fitted residual
@@ -1431,13 +1552,15 @@ def _identify_one(records: list[IdRecord], stage: Any, chain: Any, params: tuple
             + ", ".join(f"{r.band_noise_um_rms / r.noise_um_rms:.2f}" for r in records)
             + " of each record's whole-band floor; the cross-validation in the whole band")
     t0 = time.monotonic()
-    prob = _Problem(stage, chain, records, tuple(params), node)
+    prob = _Problem(stage, chain, records, tuple(params), node, preload_scale_start,
+                    preload_starts)
     sol = _solve(prob, prob.x0(), max_nfev)
     starts = 1
     if 2.0 * sol.cost / max(1, len(sol.fun) - len(sol.x)) > SECOND_START_CHI2:
         # not at the noise floor: a rig the model does not describe well has more than one
         # valley; a second start with fine steps, and the lower cost is kept
-        fine = _Problem(stage, chain, records, tuple(params), node)
+        fine = _Problem(stage, chain, records, tuple(params), node, preload_scale_start,
+                        preload_starts)
         fine.H_LOG, fine.H_LIN, fine.H_PRE = 1e-3, 1e-4, 0.05
         sol2 = _solve(fine, fine.x0(), max_nfev)
         prob.nfev += fine.nfev

@@ -493,7 +493,7 @@ def test_a_structure_that_cannot_be_fitted_leaves_the_default_fit(
     calls = []
 
     def fake_one(records, start, ch, params, *rest, origin=None,  # type: ignore[no-untyped-def]
-                 start_residuals=None):
+                 start_residuals=None, preload_scale_start=1.0, preload_starts=None):
         calls.append(tuple(params))
         if origin is None:
             return base
@@ -511,25 +511,34 @@ def test_a_stribeck_curves_start_is_searched_on_the_records(tmp_path: Path) -> N
     """search_start: on records of a plant with another friction law (the friction_law
     variant's Stribeck curve: its own kernel), the searched start describes the records better
     than the structure table's fixed start and than the stage file's Coulomb friction, within
-    the evaluations it was given; it is a point of the parameters' allowed range."""
+    the evaluations it was given; it is a point of the parameters' allowed range, and so is
+    the common preload scale searched with it."""
     stage, chain = load_model_params()
     out = _staircases_on(tmp_path, "friction_law")
     recs = [ident.load_record(p, chain) for p in sorted(out.glob("*staircase-*.h5"))]
     axes = ident.STRUCTURE_SEARCH["stribeck_friction"]
     found = ident.search_start(recs, stage, chain, axes, max_nfev=30)
     n_grid = math.prod(len(v) for v in axes.values()) + 3 ** len(axes)
-    assert found.evaluations <= n_grid + 30 + 1
+    assert found.evaluations <= (n_grid + 30 + 2 * ident.SEARCH_PROFILE_MAX_NFEV
+                                 + ident.SEARCH_POLISH_ROUNDS * (ident.SEARCH_POLISH_NFEV + 1) + 1)
 
-    def chi2(values: dict[str, float]) -> float:
+    def chi2(values: dict[str, float], preloads: tuple[float, ...] | None = None) -> float:
         st = stage.model_copy(update=values)
-        fixed = [replace(r, preload_uncertainty_n=math.nan) for r in recs]
+        fixed = [replace(r, preload_uncertainty_n=math.nan,
+                         preload_estimate_n=r.preload_estimate_n if preloads is None else p)
+                 for r, p in zip(recs, preloads or [None] * len(recs), strict=True)]
         prob = ident._Problem(st, chain, fixed, (), 0)
         r = prob.fun(prob.x0())
         return float(r @ r) / len(r)
 
     table = {p: (getattr(stage, p) if v is None else v)
              for p, v in ident.STRUCTURES["stribeck_friction"].items()}
-    assert found.reduced_chi2 == pytest.approx(chi2(found.values))
+    lo, hi = ident.PRELOAD_SCALE_BOUNDS
+    assert lo <= found.preload_scale <= hi
+    assert found.preloads_n is not None and len(found.preloads_n) == len(recs)
+    assert found.reduced_chi2 == pytest.approx(chi2(found.values, found.preloads_n))
+    # the records' own preloads are no worse a start than the torque tool's estimates
+    assert found.reduced_chi2 <= chi2(found.values)
     assert found.reduced_chi2 < 0.5 * chi2(table)
     assert found.reduced_chi2 < 0.5 * chi2({})
     assert set(found.values) == set(axes)
