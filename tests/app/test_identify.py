@@ -541,6 +541,13 @@ def test_a_stribeck_curves_start_is_searched_on_the_records(tmp_path: Path) -> N
     assert found.reduced_chi2 <= chi2(found.values)
     assert found.reduced_chi2 < 0.5 * chi2(table)
     assert found.reduced_chi2 < 0.5 * chi2({})
+    # the fit starts there: its κ and every record's preload at the searched ones
+    prob = ident._Problem(stage.model_copy(update=found.values), chain, recs, (), 0,
+                          found.preload_scale, found.preloads_n)
+    x0 = prob.x0()
+    assert math.exp(x0[prob.scale_col]) == pytest.approx(found.preload_scale)
+    for j in range(len(recs)):
+        assert prob.preload(x0, j) == pytest.approx(found.preloads_n[j], rel=1e-9)
     assert set(found.values) == set(axes)
     type(stage).model_validate({**stage.model_dump(), **found.values})  # inside its ranges
     with pytest.raises(ident.IdentifyError, match="two or more positive values per axis"):
