@@ -1334,8 +1334,7 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
         st_best = at(best)
         preloads = tuple(_profile_preload(st_best, chain, r, p, k1_node)
                          for r, p in zip(records, preloads, strict=True))
-        fixed_pre = preloads
-        res = minimize(lambda z: chi2(tuple(np.exp(z)), fixed_pre), np.log(best),
+        res = minimize(lambda z, pre=preloads: chi2(tuple(np.exp(z)), pre), np.log(best),
                        method="Nelder-Mead",
                        options={"maxfev": SEARCH_POLISH_NFEV, "xatol": 1e-3, "fatol": 1e-3})
         if res.fun <= chi2(best, preloads):
