@@ -228,6 +228,14 @@ class TwinLink:
                 left_ms = int((deadline - now) * 1000)
                 if left_ms <= 0:
                     waited = f"no reply from {self.address} within {now - t_sent:.2f} s"
+                    # A request that timed out must not reach a rig later: ZeroMQ keeps it
+                    # queued while the peer is away and delivers it to whatever binds the
+                    # address next (a restarted rig), where a stale command would be obeyed
+                    # — a write or a waveform would drive the stage, any command would claim
+                    # the lease from the session that reconnects. The socket and its queue
+                    # are dropped; the next request goes out on a new one.
+                    self._sock.close(linger=0)
+                    self._sock = self.socket()
                     if self.link_lost:  # the heartbeat agrees: the rig is gone, not just slow
                         raise NotConnected(self.device, name, f"{waited}; heartbeat lost")
                     raise DeviceTimeout(self.device, name, waited)

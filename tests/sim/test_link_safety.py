@@ -24,7 +24,7 @@ from tests_support import wait_until
 from drivers import wire
 from drivers.config import EndpointsConfig, RigConfig
 from drivers.daq_twin import UPLOAD_CHUNK_SAMPLES, TwinDaq, TwinLink
-from drivers.errors import LimitError, NotConnected
+from drivers.errors import DeviceTimeout, LimitError, NotConnected
 from sim_device.rig import linear_factory
 from sim_device.server import ThreadedRig
 
@@ -363,3 +363,50 @@ def test_slew_is_checked_across_chunk_junctions_and_a_refusal_sends_nothing(
         daq.load_waveform(np.ones(1000), append=True)
     daq.load_waveform(np.linspace(0.0, 0.4, 1000), append=True)  # 8 mV of PZT a sample
     assert rec.uploads == [(False, 1000), (True, 1000)]
+
+
+# ------------------------------------------------- a timed-out request stays out of a later rig
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_timed_out_command_never_reaches_a_rig_that_binds_the_address_later() -> None:
+    """A command sent while the rig is away times out, and is then dropped with its socket:
+    a rig that binds the address afterwards (restarted on the same port) never receives it —
+    ZeroMQ would otherwise deliver it there, and a stale write would drive the stage. The link
+    goes on working on a new socket."""
+    port = _free_port()
+    link = TwinLink("daq", f"tcp://127.0.0.1:{port}", timeout_s=0.3)
+    link._sock = link.socket()  # opened by hand: no rig is there to answer a hello
+    with pytest.raises(DeviceTimeout):
+        link.request(wire.DaqWriteAo(id=0, channel="ao0", voltage_v=1.0))
+    ctx = zmq.Context.instance()
+    rig = ctx.socket(zmq.ROUTER)
+    rig.setsockopt(zmq.LINGER, 0)
+    rig.bind(f"tcp://127.0.0.1:{port}")
+    try:
+        # ZeroMQ reconnects every 0.1 s: a queued message would arrive well within this
+        assert not rig.poll(1000, zmq.POLLIN), "the timed-out command reached the new rig"
+        got: list[str] = []
+
+        def answer() -> None:
+            if rig.poll(3000, zmq.POLLIN):
+                identity, *frames = rig.recv_multipart()
+                mtype, header, _ = wire.decode(frames)
+                got.append(mtype)
+                rig.send_multipart([identity, *wire.ok(header.id, {"pong": True})])
+
+        th = threading.Thread(target=answer)
+        th.start()
+        assert link.request(wire.DaqStatus(id=0), timeout_s=3.0) == {"pong": True}
+        th.join(5.0)
+        assert got == [wire.TYPE_OF[wire.DaqStatus]]
+    finally:
+        rig.close(linger=0)
+        link.close(release=False)
