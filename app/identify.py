@@ -1211,8 +1211,8 @@ SEARCH_PROFILE_MAX_NFEV = 30
 #: over κ·F_est·(1 ± SEARCH_PRELOAD_SPAN), then Brent's method within a step of its best. One
 #: κ does not fit every record: the torque tool's readings scatter about it (on the
 #: friction_law plant the κ searched with the friction was 0.961 and the fit from there ended
-#: with every 10 N preload 1–2 % high and the held-out run at 2.9× the noise; from the plant's
-#: own preloads, at 1.7×).
+#: with every 10 N preload 1–2 % high and the held-out run at 2.4× the noise; from the plant's
+#: own friction and κ 0.935, at 1.7×).
 SEARCH_PRELOAD_POINTS = 41
 SEARCH_PRELOAD_SPAN = 0.1
 #: The search's polish: this many rounds of each record's preload profiled, then Nelder–Mead in
