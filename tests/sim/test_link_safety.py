@@ -5,7 +5,8 @@ side (drivers/daq_twin.py) and the rig's (sim_device/server.py), on a served rig
 - under watch_progress a frozen control loop lets the lease lapse (the watchdog ramps the AO to
   0 V) although the heartbeat thread lives and another thread polls status;
 - closing a session, and releasing the lease, ramp a driven AO to 0 V first;
-- the client's memory per load is bounded by the upload chunk, not the waveform's length.
+- the client's memory per load is bounded by the upload chunk, not the waveform's length;
+- a request that timed out against a dead rig never reaches the rig restarted on its port.
 """
 
 from __future__ import annotations
