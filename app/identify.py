@@ -1228,7 +1228,8 @@ SEARCH_POLISH_NFEV = 80
 #: friction_law plant's records best (reduced χ² 27.9 at the torque tool's preloads; the
 #: plant's own shape, 2, gives 30.3), and the one fit from there stayed in that valley (χ² 2.05,
 #: shape 1.46, the held-out run at 4.5× the noise); the start searched at shape 2 is fitted to
-#: χ² 1.80 and the plant's values within 6 %, the one at shape 1 to 3.21 (docs/identification.md).
+#: χ² 1.19 and the plant's values within 0.5 %, the one at shape 1 to 2.89
+#: (docs/identification.md).
 SEARCH_BRANCH: dict[str, str] = {"stribeck_friction": "stribeck_shape"}
 
 
