@@ -1252,6 +1252,23 @@ def _drive_corrected(recs: list[IdRecord], corr: tuple[float, float] | None
     return [replace(r, amp_input_v=a * r.amp_input_v + b) for r in recs]
 
 
+def _chi2_at_preloads(stage: Any, chain: Any, recs: list[IdRecord],
+                      preloads: tuple[float, ...], k1_node: int) -> float:
+    """Reduced χ² of the records simulated by `stage`, each at its given preload (clamped to
+    [0, max_preload_n]; nothing fitted); +inf for a stage the simulation refuses."""
+    max_pre = float(stage.max_preload_n)
+    fixed = [replace(r, preload_uncertainty_n=math.nan,
+                     preload_estimate_n=min(max(p, 0.0), max_pre))
+             for r, p in zip(recs, preloads, strict=True)]
+    try:
+        prob = _Problem(stage, chain, fixed, (), k1_node)
+        r = prob.fun(prob.x0())
+    except (ValueError, ArithmeticError):
+        return math.inf
+    c = float(r @ r) / max(1, len(r))
+    return c if math.isfinite(c) else math.inf
+
+
 def search_start(records: list[IdRecord], stage: Any, chain: Any,
                  axes: dict[str, tuple[float, ...]], k1_node: int = 0,
                  max_nfev: int = SEARCH_MAX_NFEV,
@@ -1280,7 +1297,6 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
                             f"(got {axes})")
     corr = amplifier_correction([*records, *(monitors or [])])
     records = _drive_corrected(records, corr)
-    max_pre = float(stage.max_preload_n)
     names = tuple(axes)
     seen: dict[tuple[float, ...], float] = {}
 
@@ -1290,18 +1306,13 @@ def search_start(records: list[IdRecord], stage: Any, chain: Any,
 
     def chi2(values: tuple[float, ...], preloads: tuple[float, ...]) -> float:
         key = (*(float(v) for v in values), *preloads)
-        if key in seen:
-            return seen[key]
-        try:
-            fixed = [replace(r, preload_uncertainty_n=math.nan,
-                             preload_estimate_n=min(max(p, 0.0), max_pre))
-                     for r, p in zip(records, preloads, strict=True)]
-            prob = _Problem(at(key[:len(names)]), chain, fixed, (), k1_node)
-            r = prob.fun(prob.x0())
-            c = float(r @ r) / max(1, len(r))
-        except (ValueError, ArithmeticError):
-            c = math.inf
-        seen[key] = c if math.isfinite(c) else math.inf
+        if key not in seen:
+            try:
+                st = at(key[:len(names)])
+            except ValueError:  # a point StageParams refuses
+                seen[key] = math.inf
+            else:
+                seen[key] = _chi2_at_preloads(st, chain, records, preloads, k1_node)
         return seen[key]
 
     def scaled(kappa: float) -> tuple[float, ...]:
@@ -1354,14 +1365,7 @@ def _profile_preload(stage: Any, chain: Any, rec: IdRecord, centre_n: float,
     max_pre = float(stage.max_preload_n)
 
     def chi2(pre: float) -> float:
-        one = replace(rec, preload_uncertainty_n=math.nan,
-                      preload_estimate_n=min(max(pre, 0.0), max_pre))
-        try:
-            prob = _Problem(stage, chain, [one], (), k1_node)
-            r = prob.fun(prob.x0())
-        except (ValueError, ArithmeticError):
-            return math.inf
-        return float(r @ r)
+        return _chi2_at_preloads(stage, chain, [rec], (pre,), k1_node)
 
     grid = centre_n * (1.0 + SEARCH_PRELOAD_SPAN * np.linspace(-1.0, 1.0, SEARCH_PRELOAD_POINTS))
     costs = [chi2(float(p)) for p in grid]
